@@ -1,0 +1,160 @@
+"""The only producer of a Model: scene spec + base -> Model and the rest State."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.bases import Base, build_base
+from sim.control import quat_to_matrix
+from sim.kernels.forces import measure_bend_rest_all
+from sim.model import Model, partition_strands
+from sim.scene import SceneError, SceneSpec
+from sim.state import State
+
+__all__ = ["build", "build_model", "rest_state", "root_frames"]
+
+
+def root_frames(root_dir: np.ndarray) -> np.ndarray:
+    """(S, 3, 3) orthonormal frames, rows (d, u1, u2), u1 perpendicular to d."""
+    d = root_dir / np.linalg.norm(root_dir, axis=1, keepdims=True)
+    helper = np.zeros_like(d)
+    idx = np.argmin(np.abs(d), axis=1)
+    helper[np.arange(len(d)), idx] = 1.0
+    u1 = np.cross(d, helper)
+    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+    u2 = np.cross(d, u1)
+    return np.stack([d, u1, u2], axis=1)
+
+
+def _rest_curves(
+    frames: np.ndarray, lengths: np.ndarray, segments: int, curvature: np.ndarray, torsion: float
+) -> np.ndarray:
+    """(S, segments+1, 3) rest shapes from the root (origin) along constant curvature and
+    torsion (a helix; straight where curvature is 0), sampled at equal arc length."""
+    S = len(frames)
+    ds = lengths / segments
+    T, N, B = frames[:, 0].copy(), frames[:, 1].copy(), frames[:, 2].copy()
+    out = np.zeros((S, segments + 1, 3))
+    # The Darboux vector w = tau T + kappa B is constant in the moving frame, so the
+    # frame turns rigidly by |w| ds per segment about w (exact for a helix).
+    w = torsion * T + curvature[:, None] * B
+    wn = np.linalg.norm(w, axis=1)
+    axis = np.where(wn[:, None] > 0, w / np.maximum(wn, 1e-300)[:, None], 0.0)
+    angle = wn * ds
+
+    def rotate(v: np.ndarray, ang: np.ndarray) -> np.ndarray:
+        c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+        return (
+            v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, axis=1, keepdims=True) * (1 - c)
+        )
+
+    for j in range(segments):
+        # segment j points along the curve's tangent at its mid arc length
+        Tm = rotate(T, angle / 2)
+        out[:, j + 1] = out[:, j] + Tm * ds[:, None]
+        T = rotate(T, angle)
+    return out
+
+
+def build_model(spec: SceneSpec, base: Base) -> Model:
+    """Model arrays from the scene and the base's roots and per-root properties."""
+    hair = spec.hair
+    sim = spec.simulation
+    dtype = np.dtype(sim.dtype)
+    props = base.properties
+    S = len(base.root_local)
+    if S == 0:
+        raise SceneError("base: no strands (the hair region is empty)")
+    clamped = hair.root == "clamped"
+    if base.strands is not None:
+        points, strand_offsets = base.strands
+        strand_offsets = np.asarray(strand_offsets, dtype=np.int64)
+        rest = np.asarray(points, dtype=np.float64)
+        frames = root_frames(base.root_dir)
+    else:
+        frames = root_frames(base.root_dir)
+        n = hair.segments
+        curves = _rest_curves(frames, props["length"], n, props["curvature"], hair.torsion)
+        rest = (curves + base.root_local[:, None, :]).reshape(-1, 3)
+        strand_offsets = np.arange(S + 1, dtype=np.int64) * (n + 1)
+    V = int(strand_offsets[-1])
+    counts = np.diff(strand_offsets)
+    if np.any(counts < 2):
+        raise SceneError("hair.segments: every strand needs at least one segment")
+    strand_of_vertex = np.repeat(np.arange(S), counts)
+    is_root = np.zeros(V, dtype=bool)
+    is_root[strand_offsets[:-1]] = True
+    is_last = np.zeros(V, dtype=bool)
+    is_last[strand_offsets[1:] - 1] = True
+
+    seg = np.zeros(V)
+    seg[:-1] = np.linalg.norm(rest[1:] - rest[:-1], axis=1)
+    seg[is_last] = 0.0
+    prev_seg = np.zeros(V)
+    prev_seg[1:] = seg[:-1]
+    prev_seg[is_root] = 0.0
+    l_vor = 0.5 * (seg + prev_seg)
+
+    mu = props["mass_per_length"][strand_of_vertex]
+    ei = props["bend_stiffness"][strand_of_vertex]
+    ea = props["stretch_stiffness"][strand_of_vertex]
+    mass = mu * l_vor
+    if np.any(mass[~is_root] <= 0):
+        bad = int(strand_of_vertex[np.argmax((mass <= 0) & ~is_root)])
+        raise SceneError(f"hair: strand {bad} has a vertex with zero mass (zero-length segments)")
+    inv_mass = np.where(is_root, 0.0, 1.0 / np.where(mass > 0, mass, 1.0))
+    with np.errstate(divide="ignore"):
+        stretch_k = np.where(seg > 0, ea / np.where(seg > 0, seg, 1.0), 0.0)
+        # interior: EI / l_vor; clamped root: half cell -> 2 EI / L_0; tip: none
+        bend_k = np.where((l_vor > 0) & ~is_last, ei / np.where(l_vor > 0, l_vor, 1.0), 0.0)
+    if not clamped:
+        bend_k[is_root] = 0.0
+    bend_k[is_last] = 0.0
+
+    tangent = np.zeros((V, 3))
+    length = np.zeros(V)
+    bend_rest = np.zeros((V, 3))
+    curved = base.strands is not None or bool(np.any(props["curvature"] != 0))
+    if curved:
+        measure_bend_rest_all(rest, strand_offsets, frames, clamped, tangent, length, bend_rest)
+    parts = partition_strands(strand_offsets, sim.partitions)
+    return Model(
+        dtype=dtype,
+        strand_offsets=strand_offsets,
+        partition_strand_offsets=parts,
+        partition_vertex_offsets=strand_offsets[parts].astype(np.int64),
+        vertex_mass=mass.astype(dtype),
+        vertex_inv_mass=inv_mass.astype(dtype),
+        segment_rest_length=seg.astype(dtype),
+        segment_stretch_k=stretch_k.astype(dtype),
+        vertex_bend_k=bend_k.astype(dtype),
+        vertex_bend_rest=bend_rest.astype(dtype),
+        vertex_damping=(props["damping"][strand_of_vertex] * mass).astype(dtype),
+        vertex_drag=(props["drag"][strand_of_vertex] * l_vor).astype(dtype),
+        vertex_rest_local=rest,
+        strand_root_local=rest[strand_offsets[:-1]].copy(),
+        strand_frame_local=frames,
+        strand_color=np.clip(props["color"], 0, 1).astype(np.float32),
+        strand_length=np.add.reduceat(seg, strand_offsets[:-1]),
+        has_rest_curvature=curved,
+        clamped=clamped,
+    )
+
+
+def rest_state(model: Model, base_pos: np.ndarray, base_quat: np.ndarray) -> State:
+    """Every strand at its rest shape under the given base pose, at rest."""
+    R = quat_to_matrix(base_quat)
+    pos = (model.vertex_rest_local @ R.T + base_pos).astype(model.dtype)
+    return State(
+        vertex_pos=pos,
+        vertex_vel=np.zeros_like(pos),
+        base_pos=np.asarray(base_pos, dtype=np.float64).copy(),
+        base_quat=np.asarray(base_quat, dtype=np.float64).copy(),
+    )
+
+
+def build(spec: SceneSpec) -> tuple[Model, State, Base]:
+    """Model, the rest State at the initial base pose, and the Base."""
+    base = build_base(spec.base, spec.hair)
+    model = build_model(spec, base)
+    return model, rest_state(model, base.initial_pos, np.array([1.0, 0, 0, 0])), base

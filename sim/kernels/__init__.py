@@ -1,0 +1,1 @@
+"""Numba kernels: small free functions over flat arrays (outputs last, marked `# outputs`)."""

@@ -1,0 +1,499 @@
+"""Solid-leaf BSP tree of a closed triangle mesh, and collision against it.
+
+The tree is built once per scene in NumPy (:func:`build_bsp_tree`) into flat arrays;
+the Numba kernels classify points (:func:`bsp_classify_point`), cast rays from inside
+to the first solid-to-empty crossing (:func:`bsp_ray_exit`) and push penetrating hair
+vertices out along the cheapest of a few directions (:func:`collide_bsp`).
+
+Tree layout (Thibault & Naylor 1987, "Set operations on polyhedra using binary space
+partitioning trees"; Ericson 2005, "Real-Time Collision Detection", section 8.4):
+node i has the plane ``node_plane[i] = (nx, ny, nz, d)`` (unit normal, n.x = d); the
+front half-space n.x - d > 0 is outside for outward normals. ``node_front[i]`` and
+``node_back[i]`` are child indices (>= 0) or leaves: :data:`BSP_EMPTY` (-1, outside)
+or :data:`BSP_SOLID` (-2, inside). Node 0 is the root.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = [
+    "BSP_EMPTY",
+    "BSP_EPS",
+    "BSP_MAX_DEPTH",
+    "BSP_SOLID",
+    "BspTree",
+    "bsp_classify_point",
+    "bsp_classify_points",
+    "bsp_push_directions",
+    "bsp_ray_exit",
+    "build_bsp_tree",
+    "collide_bsp",
+]
+
+BSP_EMPTY = -1
+"""Leaf code: outside the solid."""
+BSP_SOLID = -2
+"""Leaf code: inside the solid."""
+BSP_EPS = 1e-9
+"""[m] a point with n.x - d >= -BSP_EPS goes to the front (outside) side, so points on a
+face plane classify the same way every time (as outside)."""
+BSP_MAX_DEPTH = 256
+"""Largest tree depth; the kernels' traversal stacks have this many entries."""
+
+# Far bound [m] of rays cast by collide_bsp: "no exit found" if none before it.
+_FAR = 1e30
+# Extra ray casts from the landing point when it is still inside (thin gaps).
+_RECAST_COUNT = 4
+
+
+@dataclass(frozen=True, eq=False)
+class BspTree:
+    """A solid-leaf BSP tree in flat arrays (see the module docstring for the layout).
+
+    Attributes:
+        node_plane: shape (node_count, 4), float64: unit normal and offset d [m].
+        node_front: shape (node_count,), int64: front child, or a leaf code < 0.
+        node_back: shape (node_count,), int64: back child, or a leaf code < 0.
+        depth: number of planes on the longest root-to-leaf path.
+    """
+
+    node_plane: np.ndarray
+    node_front: np.ndarray
+    node_back: np.ndarray
+    depth: int
+
+    @property
+    def node_count(self) -> int:
+        """Number of interior nodes (planes)."""
+        return int(self.node_plane.shape[0])
+
+
+def _split_triangles(
+    tri: np.ndarray, dist: np.ndarray, keep_front: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clip triangles to one side of a plane (Sutherland-Hodgman), fan-triangulated.
+
+    Args:
+        tri: shape (S, 3, 3) triangles that straddle the plane.
+        dist: shape (S, 3) signed distances of their corners, snapped to 0 within eps.
+        keep_front: keep the part with dist >= 0 (else dist <= 0).
+
+    Returns:
+        shape (S', 3, 3): one or two triangles per input, winding preserved, and
+        shape (S',): the input row of each.
+    """
+    s = tri.shape[0]
+    cand = np.empty((s, 6, 3))
+    mask = np.empty((s, 6), dtype=bool)
+    side = dist >= 0 if keep_front else dist <= 0
+    for k in range(3):
+        a, b = tri[:, k], tri[:, (k + 1) % 3]
+        da, db = dist[:, k], dist[:, (k + 1) % 3]
+        cand[:, 2 * k] = a
+        mask[:, 2 * k] = side[:, k]
+        crossing = da * db < 0
+        t = np.divide(da, da - db, out=np.zeros_like(da), where=crossing)
+        cand[:, 2 * k + 1] = a + t[:, None] * (b - a)
+        mask[:, 2 * k + 1] = crossing
+    order = np.argsort(~mask, axis=1, kind="stable")
+    poly = np.take_along_axis(cand, order[:, :, None], axis=1)
+    count = mask.sum(axis=1)
+    first = poly[:, [0, 1, 2]]
+    quad = count >= 4
+    second = poly[quad][:, [0, 2, 3]]
+    rows = np.concatenate([np.arange(s), np.flatnonzero(quad)])
+    return np.concatenate([first, second]), rows
+
+
+def _partition(
+    pieces: np.ndarray,
+    pid: np.ndarray,
+    normal: np.ndarray,
+    n: np.ndarray,
+    off: float,
+    plane_id: int,
+    eps: float,
+    min_area2: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sort pieces to the front and back of the plane n.x = off, splitting straddlers.
+
+    With ``plane_id >= 0`` (a face plane) pieces in the plane are consumed: they lie on
+    the boundary between the two cells. With ``plane_id < 0`` (a free plane) they go to
+    the side their own normal faces, so they are still used as splitters later.
+
+    Returns:
+        front pieces (M1, 3, 3), their plane ids (M1,), back pieces, their plane ids.
+    """
+    dist = pieces @ n - off
+    dist[np.abs(dist) <= eps] = 0.0
+    pos = (dist > 0).any(axis=1)
+    neg = (dist < 0).any(axis=1)
+    go_front = pos & ~neg
+    go_back = neg & ~pos
+    split = pos & neg
+    if plane_id >= 0:
+        on_plane = pid == plane_id
+        go_front &= ~on_plane
+        go_back &= ~on_plane
+        split &= ~on_plane
+    else:
+        coplanar = ~pos & ~neg
+        facing = normal[pid] @ n > 0
+        go_front |= coplanar & facing
+        go_back |= coplanar & ~facing
+    front_p, front_id = [pieces[go_front]], [pid[go_front]]
+    back_p, back_id = [pieces[go_back]], [pid[go_back]]
+    if np.any(split):
+        st, sd, sid = pieces[split], dist[split], pid[split]
+        for keep, out_p, out_id in ((True, front_p, front_id), (False, back_p, back_id)):
+            part, rows = _split_triangles(st, sd, keep)
+            c = np.cross(part[:, 1] - part[:, 0], part[:, 2] - part[:, 0])
+            ok = np.einsum("ij,ij->i", c, c) > min_area2  # drop slivers of zero area
+            out_p.append(part[ok])
+            out_id.append(sid[rows][ok])
+    return (np.concatenate(front_p), np.concatenate(front_id),
+            np.concatenate(back_p), np.concatenate(back_id))
+
+
+def build_bsp_tree(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    free_split_above: int = 24,
+    candidate_count: int = 12,
+    split_weight: float = 3.0,
+    seed: int = 0,
+) -> BspTree:
+    """Build a solid-leaf BSP tree of a closed, outward-oriented triangle mesh.
+
+    Nodes with more than ``free_split_above`` pieces are cut like a kd-tree: an
+    axis-aligned plane through the median piece centroid along the widest axis (face
+    planes alone give a chain as deep as the face count on convex parts, since all
+    other faces lie behind each face plane). Smaller nodes are cut by face planes: of
+    ``candidate_count`` faces drawn at random (seeded) from the node's pieces, the one
+    with the lowest ``split_weight * straddling + |front - back|`` wins. Straddling
+    pieces are split. Pieces in a face plane are consumed at that node (they bound
+    both cells); pieces in a free plane go to the side their normal faces. An empty
+    front side of a face plane is an EMPTY leaf, an empty back side a SOLID leaf
+    (the cell touches the splitting face from its outer or inner side, and holds no
+    surface, so it is all outside or all inside).
+
+    Args:
+        vertices: [m], shape (N, 3).
+        faces: shape (F, 3), int; counter-clockwise seen from outside. The mesh must be
+            closed (see ``sim.bases.mesh.check_closed``), else the tree is meaningless.
+        free_split_above: node size above which axis-aligned planes are used.
+        candidate_count: faces scored per face-plane node.
+        split_weight: cost of a split relative to one unit of imbalance.
+        seed: seed of the candidate sampling (the tree is deterministic for a seed).
+
+    Returns:
+        :class:`BspTree`.
+
+    Raises:
+        ValueError: no non-degenerate faces, or the tree would exceed BSP_MAX_DEPTH.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    good = length > 0
+    if not np.any(good):
+        raise ValueError("build_bsp_tree: the mesh has no non-degenerate faces")
+    tri = tri[good]
+    normal = cross[good] / length[good, None]
+    offset = np.einsum("ij,ij->i", normal, tri.mean(axis=1))
+    diag = float(np.linalg.norm(np.ptp(tri.reshape(-1, 3), axis=0)))
+    eps = 1e-9 * diag
+    min_area2 = (1e-12 * diag) ** 2
+    rng = np.random.default_rng(seed)
+    axes = np.eye(3)
+
+    planes: list[np.ndarray] = []
+    fronts: list[int] = []
+    backs: list[int] = []
+    max_depth = 0
+    # Work items: (pieces (M,3,3), plane ids (M,), parent node, is_front, depth)
+    stack = [(tri, np.arange(tri.shape[0]), -1, True, 0)]
+    while stack:
+        pieces, pid, parent, is_front, depth = stack.pop()
+        if pieces.shape[0] == 0:
+            # Only face-plane splits leave a side empty (free splits never do).
+            (fronts if is_front else backs)[parent] = BSP_EMPTY if is_front else BSP_SOLID
+            continue
+        node = len(planes)
+        if parent >= 0:
+            (fronts if is_front else backs)[parent] = node
+        depth += 1
+        max_depth = max(max_depth, depth)
+        if depth >= BSP_MAX_DEPTH:
+            raise ValueError(
+                f"build_bsp_tree: tree depth reached {BSP_MAX_DEPTH}; the mesh may be "
+                f"degenerate or too large"
+            )
+        m = pieces.shape[0]
+        parts = None
+        if m > free_split_above:
+            centroid = pieces.mean(axis=1)
+            axis = int(np.argmax(np.ptp(pieces.reshape(-1, 3), axis=0)))
+            off = float(np.median(centroid[:, axis]))
+            n = axes[axis]
+            parts = _partition(pieces, pid, normal, n, off, -1, eps, min_area2)
+            if parts[0].shape[0] == 0 or parts[2].shape[0] == 0:
+                parts = None  # all on one side: use a face plane here
+        if parts is None:
+            cand = np.unique(pid[rng.integers(0, m, size=min(candidate_count, m))])
+            if cand.shape[0] > 1:
+                d = np.einsum("mkj,cj->cmk", pieces, normal[cand]) - offset[cand, None, None]
+                pos = (d > eps).any(axis=2)
+                neg = (d < -eps).any(axis=2)
+                straddle = (pos & neg).sum(axis=1)
+                front = (pos & ~neg).sum(axis=1)
+                back = (neg & ~pos).sum(axis=1)
+                best = int(np.argmin(split_weight * straddle + np.abs(front - back)))
+            else:
+                best = 0
+            plane = int(cand[best])
+            n, off = normal[plane], float(offset[plane])
+            parts = _partition(pieces, pid, normal, n, off, plane, eps, min_area2)
+        planes.append(np.array([n[0], n[1], n[2], off]))
+        fronts.append(BSP_EMPTY)
+        backs.append(BSP_SOLID)
+        front_p, front_id, back_p, back_id = parts
+        stack.append((back_p, back_id, node, False, depth))
+        stack.append((front_p, front_id, node, True, depth))
+
+    return BspTree(
+        node_plane=np.array(planes, dtype=np.float64).reshape(-1, 4),
+        node_front=np.array(fronts, dtype=np.int64),
+        node_back=np.array(backs, dtype=np.int64),
+        depth=max_depth,
+    )
+
+
+@njit(cache=True)
+def bsp_classify_point(
+    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
+    x: float, y: float, z: float,
+) -> bool:
+    """Is the point (x, y, z) [m] inside the solid? Points within BSP_EPS of a plane go
+    to its front (outside) side."""
+    node = 0
+    while node >= 0:
+        s = (node_plane[node, 0] * x + node_plane[node, 1] * y + node_plane[node, 2] * z
+             - node_plane[node, 3])
+        node = node_front[node] if s >= -BSP_EPS else node_back[node]
+    return node == BSP_SOLID
+
+
+@njit(cache=True, parallel=True)
+def bsp_classify_points(
+    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
+    points: np.ndarray,
+    out_inside: np.ndarray,
+) -> None:
+    """Classify many points: ``points`` [m] shape (n, 3) -> ``out_inside`` bool (n,)."""
+    for i in prange(points.shape[0]):
+        inside = bsp_classify_point(
+            node_plane, node_front, node_back, points[i, 0], points[i, 1], points[i, 2]
+        )
+        out_inside[i] = inside  # outputs
+
+
+@njit(cache=True)
+def _ray_exit(
+    node_plane, node_front, node_back, ox, oy, oz, dx, dy, dz, max_t,
+    stack_node, stack_t0, stack_t1,
+):
+    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses;
+    returns the entry t of the first EMPTY leaf, or max_t if there is none. The three
+    stacks (BSP_MAX_DEPTH,) are scratch space."""
+    top = 0
+    node = 0
+    t0 = 0.0
+    t1 = max_t
+    while True:
+        while node >= 0:
+            nx = node_plane[node, 0]
+            ny = node_plane[node, 1]
+            nz = node_plane[node, 2]
+            s0 = nx * ox + ny * oy + nz * oz - node_plane[node, 3]
+            sd = nx * dx + ny * dy + nz * dz
+            tc = -s0 / sd if sd != 0.0 else -1.0
+            if sd != 0.0 and t0 < tc < t1:
+                # The ray crosses this plane inside [t0, t1]: near side first.
+                if sd < 0.0:
+                    near, far = node_front[node], node_back[node]
+                else:
+                    near, far = node_back[node], node_front[node]
+                stack_node[top] = far
+                stack_t0[top] = tc
+                stack_t1[top] = t1
+                top += 1
+                node = near
+                t1 = tc
+            else:
+                s = s0 + sd * (0.5 * (t0 + t1))
+                node = node_front[node] if s >= -BSP_EPS else node_back[node]
+        if node == BSP_EMPTY:
+            return t0
+        if top == 0:
+            return max_t
+        top -= 1
+        node = stack_node[top]
+        t0 = stack_t0[top]
+        t1 = stack_t1[top]
+
+
+@njit(cache=True)
+def bsp_ray_exit(
+    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
+    origin: np.ndarray, direction: np.ndarray, max_t: float,
+) -> float:
+    """Distance [m] along ``direction`` (unit, (3,)) from ``origin`` ((3,)) to the first
+    solid-to-empty crossing; 0 if the origin is already outside, ``max_t`` if the ray
+    stays inside up to ``max_t``. Allocates its scratch stacks: for batch use see
+    :func:`collide_bsp`."""
+    stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
+    stack_t0 = np.empty(BSP_MAX_DEPTH)
+    stack_t1 = np.empty(BSP_MAX_DEPTH)
+    return _ray_exit(
+        node_plane, node_front, node_back,
+        float(origin[0]), float(origin[1]), float(origin[2]),
+        float(direction[0]), float(direction[1]), float(direction[2]), max_t,
+        stack_node, stack_t0, stack_t1,
+    )
+
+
+@njit(cache=True)
+def _push_distance(
+    node_plane, node_front, node_back, x, y, z, dx, dy, dz, margin, max_t,
+    stack_node, stack_t0, stack_t1,
+):
+    """Distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
+    exit and outside; >= max_t if that is not found before max_t."""
+    start = 0.0
+    for _ in range(_RECAST_COUNT):
+        t = start + _ray_exit(
+            node_plane, node_front, node_back,
+            x + start * dx, y + start * dy, z + start * dz, dx, dy, dz, max_t - start,
+            stack_node, stack_t0, stack_t1,
+        )
+        if t + margin >= max_t:
+            return max_t
+        land = t + margin
+        if not bsp_classify_point(
+            node_plane, node_front, node_back, x + land * dx, y + land * dy, z + land * dz
+        ):
+            return land
+        start = land  # landed in another solid part (a gap thinner than margin): go on
+    return max_t
+
+
+@njit(cache=True, parallel=True)
+def collide_bsp(
+    vertex_pos: np.ndarray,
+    vertex_inv_mass: np.ndarray,
+    partition_vertex_offsets: np.ndarray,
+    base_rot: np.ndarray,
+    base_pos: np.ndarray,
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
+    directions: np.ndarray,
+    margin: float,
+    out_depth: np.ndarray,
+    out_count: np.ndarray,
+) -> None:
+    """Push vertices that are inside the BSP solid out to ``margin`` beyond its surface.
+
+    Each free vertex (inv_mass > 0) is taken into the base frame,
+    local = base_rot.T @ (x - base_pos); if it is in a solid leaf, rays are cast along
+    each of the K ``directions`` and it moves along the one with the shortest exit,
+    to exit + margin; the result is taken back to world coordinates. A vertex for
+    which no direction finds an exit is left alone.
+
+    Args:
+        vertex_pos: [m], shape (V, 3), float32 or float64; updated in place.
+        vertex_inv_mass: [1/kg], shape (V,); vertices with 0 are fixed (roots).
+        partition_vertex_offsets: shape (P + 1,), int64 vertex ranges per partition.
+        base_rot: shape (3, 3), float64, world-from-local rotation of the base.
+        base_pos: [m], shape (3,), float64, base origin in world coordinates.
+        node_plane, node_front, node_back: the :class:`BspTree` arrays.
+        directions: shape (K, 3), float64 unit vectors in the base frame
+            (:func:`bsp_push_directions`).
+        margin: [m] distance beyond the surface to land at (> BSP_EPS to be outside).
+        out_depth: [m], shape (P,), float64: largest push distance per partition.
+        out_count: shape (P,), int64: vertices pushed per partition.
+    """
+    partition_count = partition_vertex_offsets.shape[0] - 1
+    direction_count = directions.shape[0]
+    for p in prange(partition_count):
+        stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
+        stack_t0 = np.empty(BSP_MAX_DEPTH)
+        stack_t1 = np.empty(BSP_MAX_DEPTH)
+        depth = 0.0
+        count = 0
+        for v in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
+            if vertex_inv_mass[v] <= 0.0:
+                continue
+            wx = float(vertex_pos[v, 0]) - base_pos[0]
+            wy = float(vertex_pos[v, 1]) - base_pos[1]
+            wz = float(vertex_pos[v, 2]) - base_pos[2]
+            lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+            ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+            lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+            if not bsp_classify_point(node_plane, node_front, node_back, lx, ly, lz):
+                continue
+            best = _FAR
+            best_k = -1
+            for k in range(direction_count):
+                t = _push_distance(
+                    node_plane, node_front, node_back, lx, ly, lz,
+                    directions[k, 0], directions[k, 1], directions[k, 2], margin, best,
+                    stack_node, stack_t0, stack_t1,
+                )
+                if t < best:
+                    best = t
+                    best_k = k
+            if best_k < 0:
+                continue
+            lx += best * directions[best_k, 0]
+            ly += best * directions[best_k, 1]
+            lz += best * directions[best_k, 2]
+            vertex_pos[v, 0] = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]  # outputs
+            vertex_pos[v, 1] = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]  # outputs
+            vertex_pos[v, 2] = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]  # outputs
+            depth = max(depth, best)
+            count += 1
+        out_depth[p] = depth  # outputs
+        out_count[p] = count  # outputs
+
+
+def bsp_push_directions(count: int = 14) -> np.ndarray:
+    """Unit push directions for :func:`collide_bsp`, shape (count, 3), float64.
+
+    Args:
+        count: 6 (the +-axes), 14 (axes and the 8 cube diagonals) or 26 (also the
+            12 edge diagonals).
+    """
+    axes = [v for v in np.eye(3)] + [-v for v in np.eye(3)]
+    cube = [np.array([sx, sy, sz]) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+    edges = []
+    for i in range(3):
+        for s1 in (-1, 1):
+            for s2 in (-1, 1):
+                v = np.zeros(3)
+                v[(i + 1) % 3] = s1
+                v[(i + 2) % 3] = s2
+                edges.append(v)
+    table = {6: axes, 14: axes + cube, 26: axes + cube + edges}
+    if count not in table:
+        raise ValueError(f"bsp_push_directions: count must be 6, 14 or 26, got {count!r}")
+    d = np.array(table[count], dtype=np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)

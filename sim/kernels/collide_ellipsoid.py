@@ -1,0 +1,306 @@
+"""Ellipsoid collision: move penetrating vertices onto an expanded ellipsoid.
+
+Two responses over the same arguments, so both can be measured
+(bench/bench_ellipsoid.py):
+
+- :func:`collide_ellipsoid` moves a vertex to the CLOSEST point of the
+  expanded surface (the smallest displacement that resolves the contact);
+- :func:`project_radial` is the seed's push-out along the ray from the centre.
+
+The expanded ellipsoid has semi-axes ``semi_axes + margin`` (it is an
+ellipsoid, not the offset surface of the head). All arithmetic is float64;
+vertex positions may be float32 or float64 and are written back in their dtype.
+
+Closest point (Eberly, "Distance from a Point to an Ellipse, an Ellipsoid, or a
+Hyperellipsoid", 2013): for a local point y inside, reflected into the first
+octant, the closest surface point is x_i = a_i^2 y_i / (a_i^2 + t) with t the
+root in (-a_min^2, 0] of
+
+    F(t) = sum_i (a_i y_i / (a_i^2 + t))^2 - 1,
+
+which is convex and decreasing there. We solve it in u = t + a_min^2 (so the
+denominators (a_i^2 - a_min^2) + u carry no cancellation) by Newton steps from
+a guaranteed lower bound of the root, which converge monotonically (safe
+without a bracket) and in a few steps for points near the surface. When y has no component along the
+smallest axis (or axes) and F stays negative up to the pole, the closest point
+lies off the formula (Eberly's degenerate case) and is computed directly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["closest_point_on_ellipsoid", "collide_ellipsoid", "project_radial"]
+
+_NEWTON_MAX_ITER = 64
+_TIE_RTOL = 1e-12  # semi-axes this close to the smallest count as equal to it
+
+
+@njit(cache=True, inline="always")
+def _square(v):
+    return v * v
+
+
+@njit(cache=True, inline="always")
+def _f_and_slope(u, z0, z1, z2, a0, a1, a2, d0, d1, d2):
+    """F(u) and dF/du; a term with y_i = 0 is 0 even where its denominator is."""
+    f = -1.0
+    df = 0.0
+    if z0 > 0.0:
+        e = d0 + u
+        r = a0 * z0 / e
+        f += r * r
+        df -= 2.0 * r * r / e
+    if z1 > 0.0:
+        e = d1 + u
+        r = a1 * z1 / e
+        f += r * r
+        df -= 2.0 * r * r / e
+    if z2 > 0.0:
+        e = d2 + u
+        r = a2 * z2 / e
+        f += r * r
+        df -= 2.0 * r * r / e
+    return f, df
+
+
+@njit(cache=True)
+def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
+    """Closest point of the ellipsoid surface to an INTERIOR point (float64 scalars).
+
+    Args:
+        y0, y1, y2: the point [m], local frame, with sum (y_i / a_i)^2 <= 1.
+        a0, a1, a2: semi-axes [m], > 0.
+
+    Returns:
+        (x0, x1, x2) [m] on the surface; at the exact centre, or on the medial
+        set where two points are equally close, the one on the + side of the
+        smallest axis.
+    """
+    s0 = 1.0 if y0 >= 0.0 else -1.0
+    s1 = 1.0 if y1 >= 0.0 else -1.0
+    s2 = 1.0 if y2 >= 0.0 else -1.0
+    z0 = abs(y0)
+    z1 = abs(y1)
+    z2 = abs(y2)
+    amin = min(a0, min(a1, a2))
+    amin2 = amin * amin
+    # d_i = a_i^2 - amin^2 >= 0; tied axes get exactly 0.
+    tie = _TIE_RTOL * amin
+    d0 = 0.0 if a0 - amin <= tie else a0 * a0 - amin2
+    d1 = 0.0 if a1 - amin <= tie else a1 * a1 - amin2
+    d2 = 0.0 if a2 - amin <= tie else a2 * a2 - amin2
+    # Component of y in the subspace of the smallest axis (or axes).
+    pole = 0.0
+    if d0 == 0.0:
+        pole += z0 * z0
+    if d1 == 0.0:
+        pole += z1 * z1
+    if d2 == 0.0:
+        pole += z2 * z2
+
+    if pole == 0.0:
+        # F(u) stays finite as u -> 0: its limit decides whether a root exists.
+        f_lim = -1.0
+        if d0 > 0.0:
+            f_lim += _square(a0 * z0 / d0)
+        if d1 > 0.0:
+            f_lim += _square(a1 * z1 / d1)
+        if d2 > 0.0:
+            f_lim += _square(a2 * z2 / d2)
+        if f_lim <= 0.0:
+            # Degenerate case: the free axes take x_i = a_i^2 y_i / d_i and the
+            # smallest axis takes what is left of the surface equation.
+            x0 = a0 * a0 * z0 / d0 if d0 > 0.0 else 0.0
+            x1 = a1 * a1 * z1 / d1 if d1 > 0.0 else 0.0
+            x2 = a2 * a2 * z2 / d2 if d2 > 0.0 else 0.0
+            rest = 1.0 - _square(x0 / a0) - _square(x1 / a1) - _square(x2 / a2)
+            rest = math.sqrt(max(rest, 0.0))
+            # Put the remainder on the last tied axis (z for a sphere).
+            if d2 == 0.0:
+                x2 = a2 * rest
+            elif d1 == 0.0:
+                x1 = a1 * rest
+            else:
+                x0 = a0 * rest
+            return s0 * x0, s1 * x1, s2 * x2
+
+    # Newton on F(u), u in [0, amin^2], from a point left of the root: F is
+    # convex and decreasing, so the iterates then rise monotonically to the
+    # root with no overshoot. Two lower bounds of the root:
+    # - one Newton step from u = amin^2 (t = 0, where F <= 0): a tangent of a
+    #   convex function stays below it, so the step lands left of the root;
+    # - each term of F is <= 1 at the root, so u >= a_i y_i - d_i and
+    #   u >= amin |y_pole|; this one stays good near the degenerate case, where
+    #   the root is tiny and the first bound is not.
+    f, df = _f_and_slope(amin2, z0, z1, z2, a0, a1, a2, d0, d1, d2)
+    u = amin2 - f / df if f < 0.0 else amin2
+    u = max(u, amin * math.sqrt(pole))
+    u = max(u, a0 * z0 - d0)
+    u = max(u, a1 * z1 - d1)
+    u = max(u, a2 * z2 - d2)
+    u = min(max(u, 0.0), amin2)
+    for _ in range(_NEWTON_MAX_ITER):
+        f, df = _f_and_slope(u, z0, z1, z2, a0, a1, a2, d0, d1, d2)
+        if not f > 0.0:
+            break  # at the root, or past it by rounding
+        u_new = min(u - f / df, amin2)
+        if u_new - u <= 1e-15 * u_new:
+            u = u_new
+            break
+        u = u_new
+    x0 = a0 * a0 * z0 / (d0 + u) if z0 > 0.0 else 0.0
+    x1 = a1 * a1 * z1 / (d1 + u) if z1 > 0.0 else 0.0
+    x2 = a2 * a2 * z2 / (d2 + u) if z2 > 0.0 else 0.0
+    # Remove the last rounding residue of the surface equation (a relative
+    # change of ~1e-16): the point is then on the surface to machine precision.
+    scale = 1.0 / math.sqrt(_square(x0 / a0) + _square(x1 / a1) + _square(x2 / a2))
+    return s0 * x0 * scale, s1 * x1 * scale, s2 * x2 * scale
+
+
+@njit(cache=True)
+def _radial_point(y0, y1, y2, a0, a1, a2, g):
+    """Surface point on the centre-to-point ray; ``g`` = sum (y_i/a_i)^2 < 1."""
+    if g == 0.0:
+        # No ray at the centre: leave along the smallest semi-axis (+ side).
+        if a0 <= a1 and a0 <= a2:
+            return a0, 0.0, 0.0
+        if a1 <= a2:
+            return 0.0, a1, 0.0
+        return 0.0, 0.0, a2
+    s = 1.0 / math.sqrt(g)
+    return y0 * s, y1 * s, y2 * s
+
+
+@njit(cache=True)
+def _collide_range(
+    vertex_pos, vertex_inv_mass, begin, end, base_rot, base_pos, a0, a1, a2, closest
+):
+    """Resolve vertices begin..end; returns (largest displacement [m], moved count)."""
+    r00, r01, r02 = base_rot[0, 0], base_rot[0, 1], base_rot[0, 2]
+    r10, r11, r12 = base_rot[1, 0], base_rot[1, 1], base_rot[1, 2]
+    r20, r21, r22 = base_rot[2, 0], base_rot[2, 1], base_rot[2, 2]
+    p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
+    ia0 = 1.0 / a0
+    ia1 = 1.0 / a1
+    ia2 = 1.0 / a2
+    depth = 0.0
+    count = 0
+    for v in range(begin, end):
+        if not vertex_inv_mass[v] > 0.0:
+            continue
+        w0 = np.float64(vertex_pos[v, 0]) - p0
+        w1 = np.float64(vertex_pos[v, 1]) - p1
+        w2 = np.float64(vertex_pos[v, 2]) - p2
+        # local = R^T (x - p)
+        y0 = r00 * w0 + r10 * w1 + r20 * w2
+        y1 = r01 * w0 + r11 * w1 + r21 * w2
+        y2 = r02 * w0 + r12 * w1 + r22 * w2
+        g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
+        if not g < 1.0:
+            continue
+        if closest:
+            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
+        else:
+            x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
+        moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
+        if moved > depth:
+            depth = moved
+        count += 1
+        # world = R local + p
+        vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
+        vertex_pos[v, 1] = r10 * x0 + r11 * x1 + r12 * x2 + p1
+        vertex_pos[v, 2] = r20 * x0 + r21 * x1 + r22 * x2 + p2
+    return depth, count
+
+
+@njit(cache=True, parallel=True)
+def collide_ellipsoid(
+    vertex_pos,
+    vertex_inv_mass,
+    partition_vertex_offsets,
+    base_rot,
+    base_pos,
+    semi_axes,
+    margin,
+    out_depth,
+    out_count,
+):
+    """Move vertices inside the expanded ellipsoid to its closest surface point.
+
+    Args:
+        vertex_pos: [m], shape (V, 3), float32 or float64, world frame; updated
+            in place.
+        vertex_inv_mass: [1/kg], shape (V,); vertices with inv_mass <= 0 (roots,
+            pinned) are not touched.
+        partition_vertex_offsets: int64, shape (P + 1,); partition p owns vertices
+            offsets[p]..offsets[p+1].
+        base_rot: float64 (3, 3), world-from-local rotation of the head.
+        base_pos: float64 (3,) [m], head centre in the world.
+        semi_axes: float64 (3,) [m], head semi-axes (a, b, c).
+        margin: [m], added to each semi-axis.
+        out_depth: float64 (P,), outputs: largest displacement [m] per partition.
+        out_count: int64 (P,), outputs: number of vertices moved per partition.
+    """
+    a0 = semi_axes[0] + margin
+    a1 = semi_axes[1] + margin
+    a2 = semi_axes[2] + margin
+    for p in prange(partition_vertex_offsets.shape[0] - 1):
+        depth, count = _collide_range(
+            vertex_pos,
+            vertex_inv_mass,
+            partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1],
+            base_rot,
+            base_pos,
+            a0,
+            a1,
+            a2,
+            True,
+        )
+        # outputs
+        out_depth[p] = depth
+        out_count[p] = count
+
+
+@njit(cache=True, parallel=True)
+def project_radial(
+    vertex_pos,
+    vertex_inv_mass,
+    partition_vertex_offsets,
+    base_rot,
+    base_pos,
+    semi_axes,
+    margin,
+    out_depth,
+    out_count,
+):
+    """The seed's response: push inside vertices out along the centre-to-point ray.
+
+    Same arguments and outputs as :func:`collide_ellipsoid`. The displacement is
+    larger than needed wherever the ray is not normal to the surface (everywhere
+    on a non-spherical head except the six axis points). A vertex exactly at the
+    centre leaves along the smallest semi-axis.
+    """
+    a0 = semi_axes[0] + margin
+    a1 = semi_axes[1] + margin
+    a2 = semi_axes[2] + margin
+    for p in prange(partition_vertex_offsets.shape[0] - 1):
+        depth, count = _collide_range(
+            vertex_pos,
+            vertex_inv_mass,
+            partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1],
+            base_rot,
+            base_pos,
+            a0,
+            a1,
+            a2,
+            False,
+        )
+        # outputs
+        out_depth[p] = depth
+        out_count[p] = count

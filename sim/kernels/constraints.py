@@ -1,0 +1,170 @@
+"""Post-step stages: roots, length projection, velocity correction, guard, measures, wind."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = [
+    "compute_air_velocity",
+    "constrain_lengths",
+    "correct_velocities",
+    "find_nonfinite_strands",
+    "measure_strands",
+    "place_roots",
+]
+
+
+@njit(cache=True, parallel=True)
+def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_frame):
+    # outputs: root_pos (S, 3), root_frame (S, 3, 3)
+    """World root positions and frames from the base pose (world = R local + p)."""
+    for s in prange(root_local.shape[0]):
+        for k in range(3):
+            root_pos[s, k] = (
+                base_rot[k, 0] * root_local[s, 0]
+                + base_rot[k, 1] * root_local[s, 1]
+                + base_rot[k, 2] * root_local[s, 2]
+                + base_pos[k]
+            )
+            for r in range(3):
+                root_frame[s, r, k] = (
+                    base_rot[k, 0] * frame_local[s, r, 0]
+                    + base_rot[k, 1] * frame_local[s, r, 1]
+                    + base_rot[k, 2] * frame_local[s, r, 2]
+                )
+
+
+@njit(cache=True, parallel=True)
+def constrain_lengths(
+    strand_offsets, partition_strand_offsets, rest_length, tolerance, pos
+):  # outputs: pos
+    """Keep every segment within (1 +- tolerance) of its rest length by moving the child
+    vertex along the segment, root to tip (follow-the-leader, Mueller et al. 2012): one
+    sweep satisfies every segment, so collision response never changes hair length."""
+    for p in prange(len(partition_strand_offsets) - 1):
+        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
+            for j in range(strand_offsets[s], strand_offsets[s + 1] - 1):
+                ex = pos[j + 1, 0] - pos[j, 0]
+                ey = pos[j + 1, 1] - pos[j, 1]
+                ez = pos[j + 1, 2] - pos[j, 2]
+                l = math.sqrt(ex * ex + ey * ey + ez * ez)
+                rest = rest_length[j]
+                lo = rest * (1.0 - tolerance)
+                hi = rest * (1.0 + tolerance)
+                if l > hi:
+                    target = hi
+                elif l < lo:
+                    target = lo
+                else:
+                    continue
+                if l < 1e-30:
+                    continue
+                f = target / l
+                pos[j + 1, 0] = pos[j, 0] + ex * f
+                pos[j + 1, 1] = pos[j, 1] + ey * f
+                pos[j + 1, 2] = pos[j, 2] + ez * f
+
+
+@njit(cache=True, parallel=True)
+def correct_velocities(partition_vertex_offsets, pos_before, pos, inv_h, vel):  # outputs: vel
+    """v += (x - x_before) / h for positions moved by collision or length projection."""
+    for p in prange(len(partition_vertex_offsets) - 1):
+        for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
+            for k in range(3):
+                vel[i, k] += (pos[i, k] - pos_before[i, k]) * inv_h
+
+
+@njit(cache=True, parallel=True)
+def find_nonfinite_strands(
+    strand_offsets, partition_strand_offsets, pos, vel, bad
+):  # outputs: bad (S,) uint8
+    """Flag strands with any non-finite position or velocity. Returns the count."""
+    count = 0
+    for p in prange(len(partition_strand_offsets) - 1):
+        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
+            flag = 0
+            for i in range(strand_offsets[s], strand_offsets[s + 1]):
+                for k in range(3):
+                    if not (math.isfinite(pos[i, k]) and math.isfinite(vel[i, k])):
+                        flag = 1
+            bad[s] = flag
+            count += flag
+    return count
+
+
+@njit(cache=True, parallel=True)
+def measure_strands(
+    strand_offsets, partition_strand_offsets, rest_length, pos, vel, out_stretch, out_speed
+):  # outputs: out_stretch (P,), out_speed (P,)
+    """Largest |l/L - 1| and largest speed [m/s] in each partition."""
+    for p in prange(len(partition_strand_offsets) - 1):
+        st = 0.0
+        sp = 0.0
+        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
+            a = strand_offsets[s]
+            b = strand_offsets[s + 1]
+            for j in range(a, b):
+                v2 = vel[j, 0] ** 2 + vel[j, 1] ** 2 + vel[j, 2] ** 2
+                sp = max(sp, math.sqrt(v2))
+                if j < b - 1 and rest_length[j] > 0.0:
+                    l = math.sqrt(
+                        (pos[j + 1, 0] - pos[j, 0]) ** 2
+                        + (pos[j + 1, 1] - pos[j, 1]) ** 2
+                        + (pos[j + 1, 2] - pos[j, 2]) ** 2
+                    )
+                    st = max(st, abs(l / rest_length[j] - 1.0))
+        out_stretch[p] = st
+        out_speed[p] = sp
+
+
+GUST_MODES = 6
+
+
+def gust_modes(seed: int, gust_length: float, gust_period: float) -> np.ndarray:
+    """(GUST_MODES, 8) float64 rows: wave vector (3) [1/m], direction (3), omega [rad/s],
+    phase: a fixed random set of travelling waves for the turbulent gust field."""
+    rng = np.random.default_rng(seed)
+    rows = np.empty((GUST_MODES, 8))
+    for m in range(GUST_MODES):
+        k = rng.normal(size=3)
+        k *= (2 * np.pi / gust_length) * rng.uniform(0.5, 1.5) / np.linalg.norm(k)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        rows[m, 0:3] = k
+        rows[m, 3:6] = d
+        rows[m, 6] = (2 * np.pi / gust_period) * rng.uniform(0.5, 1.5)
+        rows[m, 7] = rng.uniform(0, 2 * np.pi)
+    return rows
+
+
+@njit(cache=True, parallel=True)
+def compute_air_velocity(
+    partition_vertex_offsets, pos, wind, amplitude, modes, t, air_vel
+):  # outputs: air_vel (V, 3)
+    """Air velocity: uniform wind plus amplitude * sum of travelling waves / sqrt(modes)."""
+    nm = modes.shape[0]
+    scale = amplitude / math.sqrt(nm) if nm > 0 else 0.0
+    for p in prange(len(partition_vertex_offsets) - 1):
+        for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
+            ux = wind[0]
+            uy = wind[1]
+            uz = wind[2]
+            if scale != 0.0:
+                for m in range(nm):
+                    ph = (
+                        modes[m, 0] * pos[i, 0]
+                        + modes[m, 1] * pos[i, 1]
+                        + modes[m, 2] * pos[i, 2]
+                        - modes[m, 6] * t
+                        + modes[m, 7]
+                    )
+                    s = scale * math.sin(ph)
+                    ux += s * modes[m, 3]
+                    uy += s * modes[m, 4]
+                    uz += s * modes[m, 5]
+            air_vel[i, 0] = ux
+            air_vel[i, 1] = uy
+            air_vel[i, 2] = uz

@@ -1,0 +1,577 @@
+"""Scene files: TOML -> validated SceneSpec in SI units.
+
+Every error names the key (dotted path) and the bad value. Scenes may carry extra keys
+and tables for other tools; an unknown key that looks like a misspelling of a known one
+(``lenght``) is refused, any other unknown key is kept as a warning.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = [
+    "HAIR_PRESETS",
+    "SCENES_DIR",
+    "BaseSpec",
+    "HairSpec",
+    "MotionSpec",
+    "SceneError",
+    "SceneSpec",
+    "SimulationSpec",
+    "WindSpec",
+    "load_scene",
+    "parse_scene",
+    "resolve_scene_path",
+]
+
+Integrator = Literal["explicit", "implicit", "pbd"]
+INTEGRATORS: tuple[str, ...] = ("explicit", "implicit", "pbd")
+SCENES_DIR = Path(__file__).resolve().parent.parent / "assets" / "scenes"
+
+# Physical presets [SI]. "human": one real human hair (Robbins, Chemical and Physical
+# Behavior of Human Hair: E ~ 4 GPa, r ~ 35 um -> EI ~ 4e-9 N m^2, EA ~ 13 N, ~5e-6 kg/m).
+# "wisp": a clump of ~100 hairs drawn as one strand; bending of a loose clump adds (~100x),
+# stretch is kept soft enough for large steps; heavier per length.
+HAIR_PRESETS: dict[str, dict[str, float]] = {
+    "human": {
+        "mass_per_length": 5e-6,
+        "bend_stiffness": 4e-9,
+        "stretch_stiffness": 13.0,
+        "damping": 0.0,
+        "drag": 1e-4,
+    },
+    "wisp": {
+        "mass_per_length": 5e-4,
+        "bend_stiffness": 4e-7,
+        "stretch_stiffness": 50.0,
+        "damping": 0.5,
+        "drag": 2e-3,
+    },
+}
+
+
+class SceneError(ValueError):
+    """A scene file or table that cannot be used; the message names the key."""
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    integrator: Integrator = "implicit"
+    dt: float = 1.0 / 60.0  # [s] solver step
+    substeps: int = 1  # solver steps per frame; frame time = dt * substeps
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # [m/s^2]
+    dtype: Literal["float32", "float64"] = "float32"
+    partitions: int = 8
+    iterations: int = 4  # pbd constraint iterations per step
+    length_tolerance: float = 0.01  # post-step |l/l0 - 1| bound; 0 disables the projection
+    collision_iterations: int = 2  # collide -> constrain passes per step
+
+    @property
+    def frame_dt(self) -> float:
+        return self.dt * self.substeps
+
+
+@dataclass(frozen=True)
+class WindSpec:
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m/s]
+    turbulence: float = 0.0  # [0..1] gust strength relative to max(|velocity|, 1 m/s)
+    gust_length: float = 0.5  # [m] spatial scale of the gust field
+    gust_period: float = 2.0  # [s] temporal scale of the gust field
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class HairSpec:
+    length: float = 0.3  # [m]
+    segments: int = 32
+    mass_per_length: float = 5e-6  # [kg/m]
+    bend_stiffness: float = 4e-9  # EI [N m^2]
+    stretch_stiffness: float = 13.0  # EA [N]
+    damping: float = 0.0  # [1/s], force = -damping * m * v
+    drag: float = 1e-4  # [N s/m per m of hair], force = -drag * l * (v - v_air)
+    root: Literal["clamped", "spring"] = "clamped"
+    curvature: float = 0.0  # [1/m] rest curvature (0: straight)
+    torsion: float = 0.0  # [1/m] rest torsion (with curvature: a helix, i.e. curly hair)
+    color: tuple[float, float, float] = (0.35, 0.22, 0.12)  # linear RGB 0..1
+    file: Path | None = None  # strands from a .tfx or .hair groom (rest shape = file shape)
+    file_scale: float = 1.0  # groom units -> m
+    file_up: Literal["y", "z"] = "z"  # groom's up axis
+    poles: dict[str, dict[str, Any]] = field(default_factory=dict)  # property -> pole values
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    """A scripted rigid motion of the base (position and orientation against time)."""
+
+    kind: Literal["none", "nod", "shake", "spin", "path"] = "none"
+    amplitude: float = 0.5  # [rad] for nod/shake; [m] unused for spin
+    frequency: float = 1.0  # [Hz] (spin: turns per second)
+    points: tuple[tuple[float, float, float], ...] = ()  # path: [m] waypoints, looped
+    speed: float = 1.0  # path: [m/s]
+
+
+@dataclass(frozen=True)
+class BaseSpec:
+    kind: Literal["explicit", "ellipsoid", "mesh"] = "explicit"
+    # explicit
+    roots: tuple[tuple[float, float, float], ...] = ()
+    directions: tuple[tuple[float, float, float], ...] = ()
+    # ellipsoid
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    semi_axes: tuple[float, float, float] = (0.09, 0.11, 0.12)
+    phi: tuple[float, float] = (0.0, 0.6 * math.pi)
+    theta: tuple[float, float] = (0.0, 2.0 * math.pi)
+    density_expr: str | None = None
+    # mesh
+    path: Path | None = None
+    hair_materials: tuple[str, ...] | None = None
+    materials: dict[str, dict[str, Any]] = field(default_factory=dict)
+    density: float | None = None  # [1/m^2]
+    collision_path: Path | None = None
+    scale: float = 1.0
+    # shared
+    strand_count: int | None = None
+    collision: Literal["none", "ellipsoid", "bsp", "sdf"] = "none"
+    margin: float = 0.003  # [m]
+    seed: int = 0
+    motion: MotionSpec = field(default_factory=MotionSpec)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    name: str
+    simulation: SimulationSpec
+    wind: WindSpec
+    hair: HairSpec
+    base: BaseSpec
+    source: Path | None = None  # the scene file
+    text: str = ""  # the scene file's text, as given
+    warnings: tuple[str, ...] = ()
+
+    def with_simulation(self, **changes: Any) -> SceneSpec:
+        return replace(self, simulation=replace(self.simulation, **changes))
+
+    def with_hair(self, **changes: Any) -> SceneSpec:
+        return replace(self, hair=replace(self.hair, **changes))
+
+    def with_wind(self, **changes: Any) -> SceneSpec:
+        return replace(self, wind=replace(self.wind, **changes))
+
+
+class _Table:
+    """A TOML table being read: every read is checked, leftovers are reported."""
+
+    def __init__(self, data: Any, path: str, warnings: list[str]) -> None:
+        if not isinstance(data, dict):
+            raise SceneError(f"{path}: expected a table, got {type(data).__name__} {data!r}")
+        self.data = data
+        self.path = path
+        self.used: set[str] = set()
+        self.warnings = warnings
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def raw(self, name: str, default: Any = None) -> Any:
+        self.used.add(name)
+        return self.data.get(name, default)
+
+    def number(
+        self,
+        name: str,
+        default: float | None,
+        *,
+        low: float | None = None,
+        high: float | None = None,
+        low_open: bool = False,
+    ) -> float:
+        value = self.raw(name, default)
+        if value is None:
+            raise SceneError(f"{self.key(name)}: missing (a number is required)")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SceneError(f"{self.key(name)}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SceneError(f"{self.key(name)}: must be finite, got {value!r}")
+        if low is not None and (value < low or (low_open and value == low)):
+            bound = ">" if low_open else ">="
+            raise SceneError(f"{self.key(name)}: must be {bound} {low:g}, got {value:g}")
+        if high is not None and value > high:
+            raise SceneError(f"{self.key(name)}: must be <= {high:g}, got {value:g}")
+        return value
+
+    def integer(self, name: str, default: int | None, *, low: int, high: int) -> int:
+        value = self.raw(name, default)
+        if value is None:
+            raise SceneError(f"{self.key(name)}: missing (an integer is required)")
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"{self.key(name)}: expected an integer, got {value!r}")
+        if not low <= value <= high:
+            raise SceneError(f"{self.key(name)}: must be in [{low}, {high}], got {value}")
+        return value
+
+    def choice(self, name: str, default: str, choices: tuple[str, ...]) -> str:
+        value = self.raw(name, default)
+        if value not in choices:
+            raise SceneError(
+                f"{self.key(name)}: unknown value {value!r}; expected one of "
+                + ", ".join(repr(c) for c in choices)
+            )
+        return value
+
+    def string(self, name: str, default: str | None) -> str | None:
+        value = self.raw(name, default)
+        if value is not None and not isinstance(value, str):
+            raise SceneError(f"{self.key(name)}: expected a string, got {value!r}")
+        return value
+
+    def boolean(self, name: str, default: bool) -> bool:
+        value = self.raw(name, default)
+        if not isinstance(value, bool):
+            raise SceneError(f"{self.key(name)}: expected true or false, got {value!r}")
+        return value
+
+    def vector(self, name: str, default: Any, size: int = 3) -> tuple[float, ...]:
+        value = self.raw(name, default)
+        return _vector(value, self.key(name), size)
+
+    def vectors(self, name: str, size: int = 3) -> tuple[tuple[float, ...], ...]:
+        value = self.raw(name, [])
+        if not isinstance(value, list):
+            raise SceneError(f"{self.key(name)}: expected a list of [x, y, z], got {value!r}")
+        return tuple(_vector(v, f"{self.key(name)}[{i}]", size) for i, v in enumerate(value))
+
+    def table(self, name: str) -> _Table:
+        return _Table(self.raw(name, {}), self.key(name), self.warnings)
+
+    def finish(self, known_tables: tuple[str, ...] = ()) -> None:
+        known = sorted(self.used | set(known_tables))
+        for extra in sorted(set(self.data) - self.used - set(known_tables)):
+            close = difflib.get_close_matches(extra, known, n=1, cutoff=0.75)
+            if close:
+                raise SceneError(
+                    f"{self.key(extra)}: unknown key; did you mean {self.key(close[0])!r}?"
+                )
+            self.warnings.append(f"{self.key(extra)}: unknown key, ignored")
+
+
+def _vector(value: Any, key: str, size: int) -> tuple[float, ...]:
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != size
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    ):
+        raise SceneError(f"{key}: expected a list of {size} numbers, got {value!r}")
+    out = tuple(float(v) for v in value)
+    if not all(math.isfinite(v) for v in out):
+        raise SceneError(f"{key}: must be finite, got {value!r}")
+    return out
+
+
+def _path(value: str | None, key: str, base_dir: Path | None) -> Path | None:
+    if value is None:
+        return None
+    p = Path(value)
+    if not p.is_absolute() and base_dir is not None:
+        p = base_dir / p
+    if not p.exists():
+        raise SceneError(f"{key}: file not found: {p}")
+    return p
+
+
+HAIR_KEYS = (
+    "length",
+    "segments",
+    "mass_per_length",
+    "bend_stiffness",
+    "stretch_stiffness",
+    "damping",
+    "drag",
+)
+
+
+def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
+    preset_name = t.string("preset", None)
+    preset: dict[str, float] = {}
+    if preset_name is not None:
+        if preset_name not in HAIR_PRESETS:
+            raise SceneError(
+                f"{t.key('preset')}: unknown preset {preset_name!r}; expected one of "
+                + ", ".join(repr(p) for p in HAIR_PRESETS)
+            )
+        preset = HAIR_PRESETS[preset_name]
+    d = HairSpec()
+
+    def num(name: str, **kw: Any) -> float:
+        return t.number(name, preset.get(name, getattr(d, name)), **kw)
+
+    poles: dict[str, dict[str, Any]] = {}
+    pole_table = t.table("poles")
+    for prop in list(pole_table.data):
+        sub = pole_table.table(prop)
+        if prop not in (*HAIR_KEYS, "color", "curvature"):
+            raise SceneError(f"{sub.path}: not a hair property that can vary by position")
+        values = {}
+        for pole in ("top", "bottom", "left", "right", "front", "back"):
+            if prop == "color":
+                values[pole] = sub.vector(pole, None)
+            else:
+                values[pole] = sub.number(pole, None, low=0.0)
+        sub.finish()
+        poles[prop] = values
+    pole_table.finish(tuple(poles))
+
+    return HairSpec(
+        length=num("length", low=0.0, low_open=True),
+        segments=t.integer("segments", d.segments, low=1, high=4096),
+        mass_per_length=num("mass_per_length", low=0.0, low_open=True),
+        bend_stiffness=num("bend_stiffness", low=0.0),
+        stretch_stiffness=num("stretch_stiffness", low=0.0, low_open=True),
+        damping=num("damping", low=0.0),
+        drag=num("drag", low=0.0),
+        root=t.choice("root", d.root, ("clamped", "spring")),  # type: ignore[arg-type]
+        curvature=num("curvature", low=0.0),
+        torsion=t.number("torsion", d.torsion),
+        color=t.vector("color", list(d.color)),  # type: ignore[arg-type]
+        file=_path(t.string("file", None), t.key("file"), base_dir),
+        file_scale=t.number("file_scale", 1.0, low=0.0, low_open=True),
+        file_up=t.choice("file_up", "z", ("y", "z")),  # type: ignore[arg-type]
+        poles=poles,
+    )
+
+
+def _parse_motion(t: _Table) -> MotionSpec:
+    d = MotionSpec()
+    kind = t.choice("kind", d.kind, ("none", "nod", "shake", "spin", "path"))
+    spec = MotionSpec(
+        kind=kind,  # type: ignore[arg-type]
+        amplitude=t.number("amplitude", d.amplitude),
+        frequency=t.number("frequency", d.frequency, low=0.0),
+        points=t.vectors("points"),  # type: ignore[arg-type]
+        speed=t.number("speed", d.speed, low=0.0, low_open=True),
+    )
+    if kind == "path" and len(spec.points) < 2:
+        raise SceneError(f"{t.key('points')}: a path needs at least 2 points")
+    t.finish()
+    return spec
+
+
+def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
+    if not t.has("kind"):
+        raise SceneError(f"{t.key('kind')}: missing; expected 'explicit', 'ellipsoid' or 'mesh'")
+    kind = t.choice("kind", "explicit", ("explicit", "ellipsoid", "mesh"))
+    d = BaseSpec()
+    motion = _parse_motion(t.table("motion"))
+    common: dict[str, Any] = {
+        "kind": kind,
+        "margin": t.number("margin", d.margin, low=0.0),
+        "seed": t.integer("seed", 0, low=0, high=2**63 - 1),
+        "motion": motion,
+    }
+    if kind == "explicit":
+        if not t.has("roots") and not groom:
+            raise SceneError(f"{t.key('roots')}: missing (explicit base lists root positions)")
+        roots = t.vectors("roots")
+        if not roots and not groom:
+            raise SceneError(f"{t.key('roots')}: needs at least one root")
+        directions = t.vectors("directions") if t.has("directions") else ((0.0, 0.0, -1.0),)
+        if len(directions) == 1:
+            directions = directions * len(roots)
+        if roots and len(directions) != len(roots):
+            raise SceneError(
+                f"{t.key('directions')}: {len(directions)} directions for {len(roots)} roots"
+            )
+        for i, v in enumerate(directions):
+            if math.sqrt(sum(c * c for c in v)) < 1e-12:
+                raise SceneError(f"{t.key('directions')}[{i}]: zero direction")
+        spec = BaseSpec(
+            roots=roots,  # type: ignore[arg-type]
+            directions=directions,  # type: ignore[arg-type]
+            collision=t.choice("collision", "none", ("none",)),  # type: ignore[arg-type]
+            **common,
+        )
+    elif kind == "ellipsoid":
+        semi = t.vector("semi_axes", list(d.semi_axes))
+        if min(semi) <= 0:
+            raise SceneError(f"{t.key('semi_axes')}: must be positive, got {list(semi)}")
+        phi = t.vector("phi", list(d.phi), 2)
+        theta = t.vector("theta", list(d.theta), 2)
+        for key, (lo, hi) in (("phi", phi), ("theta", theta)):
+            if not lo < hi:
+                raise SceneError(f"{t.key(key)}: expected [low, high] with low < high")
+        if not (0.0 <= phi[0] and phi[1] <= math.pi):
+            raise SceneError(f"{t.key('phi')}: must lie in [0, pi], got {list(phi)}")
+        spec = BaseSpec(
+            center=t.vector("center", list(d.center)),  # type: ignore[arg-type]
+            semi_axes=semi,  # type: ignore[arg-type]
+            phi=phi,  # type: ignore[arg-type]
+            theta=theta,  # type: ignore[arg-type]
+            density_expr=t.string("density", None),
+            strand_count=t.integer("strand_count", 1000, low=1, high=10_000_000),
+            collision=t.choice("collision", "ellipsoid", ("none", "ellipsoid")),  # type: ignore[arg-type]
+            **common,
+        )
+    else:
+        path = _path(t.string("path", None), t.key("path"), base_dir)
+        if path is None:
+            raise SceneError(f"{t.key('path')}: missing (a mesh base needs a mesh file)")
+        materials = t.raw("hair_materials", None)
+        if materials is not None and (
+            not isinstance(materials, list)
+            or not materials
+            or not all(isinstance(m, str) for m in materials)
+        ):
+            raise SceneError(
+                f"{t.key('hair_materials')}: expected a non-empty list of names, got {materials!r}"
+            )
+        mat_props: dict[str, dict[str, Any]] = {}
+        mat_table = t.table("materials")
+        for name in list(mat_table.data):
+            sub = mat_table.table(name)
+            props: dict[str, Any] = {}
+            for key in (*HAIR_KEYS[:1], *HAIR_KEYS[2:], "density"):
+                if sub.has(key):
+                    props[key] = sub.number(key, None, low=0.0)
+            if sub.has("color"):
+                props["color"] = sub.vector("color", None)
+            sub.finish()
+            mat_props[name] = props
+        mat_table.finish(tuple(mat_props))
+        has_count, has_density = t.has("strand_count"), t.has("density")
+        if has_count == has_density:
+            raise SceneError(
+                f"{t.path}: give exactly one of 'strand_count' and 'density' for a mesh base"
+            )
+        spec = BaseSpec(
+            path=path,
+            hair_materials=tuple(materials) if materials is not None else None,
+            materials=mat_props,
+            strand_count=t.integer("strand_count", None, low=1, high=10_000_000)
+            if has_count
+            else None,
+            density=t.number("density", None, low=0.0, low_open=True) if has_density else None,
+            collision=t.choice("collision", "bsp", ("none", "bsp", "sdf")),  # type: ignore[arg-type]
+            collision_path=_path(
+                t.string("collision_path", None), t.key("collision_path"), base_dir
+            ),
+            scale=t.number("scale", 1.0, low=0.0, low_open=True),
+            **common,
+        )
+    t.finish(("motion", "materials"))
+    return spec
+
+
+def parse_scene(
+    data: dict[str, Any], *, name: str = "scene", source: Path | None = None, text: str = ""
+) -> SceneSpec:
+    """Validate a parsed TOML document; raises SceneError naming the bad key."""
+    warnings: list[str] = []
+    root = _Table(data, "", warnings)
+    base_dir = source.parent if source is not None else None
+
+    st = root.table("simulation")
+    d = SimulationSpec()
+    integrator = st.choice("integrator", d.integrator, INTEGRATORS)
+    substeps_given = st.has("substeps")
+    substeps = st.integer("substeps", 1, low=1, high=100_000)
+    frame_rate = st.number("frame_rate", 60.0, low=0.0, low_open=True)
+    if st.has("dt"):
+        dt = st.number("dt", None, low=0.0, low_open=True)
+        if not substeps_given:
+            substeps = max(1, round(1.0 / (frame_rate * dt)))
+        elif st.has("frame_rate") and abs(dt * substeps * frame_rate - 1.0) > 1e-6:
+            raise SceneError(
+                f"simulation.frame_rate: {frame_rate:g} Hz disagrees with dt x substeps = "
+                f"{dt * substeps:g} s; give two of dt, substeps, frame_rate"
+            )
+    else:
+        dt = 1.0 / (frame_rate * substeps)
+    if dt > 1.0:
+        raise SceneError(f"simulation.dt: must be <= 1 s, got {dt:g}")
+    sim = SimulationSpec(
+        integrator=integrator,  # type: ignore[arg-type]
+        dt=dt,
+        substeps=substeps,
+        gravity=st.vector("gravity", list(d.gravity)),  # type: ignore[arg-type]
+        dtype=st.choice("dtype", d.dtype, ("float32", "float64")),  # type: ignore[arg-type]
+        partitions=st.integer("partitions", d.partitions, low=1, high=4096),
+        iterations=st.integer("iterations", d.iterations, low=1, high=1000),
+        length_tolerance=st.number("length_tolerance", d.length_tolerance, low=0.0, high=1.0),
+        collision_iterations=st.integer(
+            "collision_iterations", d.collision_iterations, low=1, high=100
+        ),
+    )
+    st.finish()
+
+    wt = root.table("wind")
+    dw = WindSpec()
+    wind = WindSpec(
+        velocity=wt.vector("velocity", list(dw.velocity)),  # type: ignore[arg-type]
+        turbulence=wt.number("turbulence", dw.turbulence, low=0.0, high=1.0),
+        gust_length=wt.number("gust_length", dw.gust_length, low=0.0, low_open=True),
+        gust_period=wt.number("gust_period", dw.gust_period, low=0.0, low_open=True),
+        seed=wt.integer("seed", 0, low=0, high=2**63 - 1),
+    )
+    wt.finish()
+
+    ht = root.table("hair")
+    hair = _parse_hair(ht, base_dir)
+    ht.finish(("poles",))
+
+    if not root.has("base"):
+        raise SceneError("base: missing table (kind = 'explicit' | 'ellipsoid' | 'mesh')")
+    base = _parse_base(root.table("base"), base_dir, groom=hair.file is not None)
+    if hair.poles and base.kind != "ellipsoid":
+        raise SceneError("hair.poles: pole values need an ellipsoid base")
+
+    # Unknown top-level tables are other tools' business; a near-miss is a typo.
+    for extra in sorted(set(data) - root.used):
+        close = difflib.get_close_matches(extra, ["simulation", "wind", "hair", "base"], 1, 0.75)
+        if close:
+            raise SceneError(f"{extra}: unknown table; did you mean {close[0]!r}?")
+    return SceneSpec(
+        name=name,
+        simulation=sim,
+        wind=wind,
+        hair=hair,
+        base=base,
+        source=source,
+        text=text,
+        warnings=tuple(warnings),
+    )
+
+
+def resolve_scene_path(scene: str | Path) -> Path:
+    """A scene file path, or the name of a shipped scene in assets/scenes/."""
+    p = Path(scene)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise SceneError(f"scene file not found: {p}")
+        return p
+    shipped = SCENES_DIR / f"{scene}.toml"
+    if not shipped.exists():
+        names = sorted(q.stem for q in SCENES_DIR.glob("*.toml"))
+        raise SceneError(f"unknown scene {str(scene)!r}; shipped scenes: {', '.join(names)}")
+    return shipped
+
+
+def load_scene(scene: str | Path) -> SceneSpec:
+    """Load and validate a scene file (or a shipped scene by name)."""
+    path = resolve_scene_path(scene)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read scene file: {exc}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML: {exc}") from exc
+    return parse_scene(data, name=path.stem, source=path, text=text)

@@ -1,0 +1,358 @@
+"""Simulation: the one place where a frame is made.
+
+Stage order of a frame (written down once):
+    1. drain the control queue (edits apply between frames, never half-way)
+    2. air velocity from wind and the gust field
+    3. for each substep of h = dt:
+         a. base pose at the end of the substep -> world roots and root frames
+         b. solver step (roots kinematic)
+         c. collision_iterations x (collide in the base frame -> length projection);
+            the velocity takes the position change / h
+         d. guard: a strand with a non-finite value is reset to its rest pose and counted
+    4. Frame(index, time, positions)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from sim.bases import Base
+from sim.builder import build, build_model, rest_state
+from sim.control import Control, quat_slerp, quat_to_matrix
+from sim.frame import Frame
+from sim.kernels.constraints import (
+    compute_air_velocity,
+    constrain_lengths,
+    correct_velocities,
+    find_nonfinite_strands,
+    gust_modes,
+    measure_strands,
+    place_roots,
+)
+from sim.model import Model
+from sim.scene import MotionSpec, SceneSpec
+from sim.solvers import Solver, StepInputs, make_solver
+from sim.state import State
+
+__all__ = ["Simulation", "StepStats", "base_motion_pose", "stable_dt"]
+
+log = logging.getLogger("hairsim.sim")
+
+TOPOLOGY_KEYS = ("length", "segments")
+PROPERTY_KEYS = ("mass_per_length", "bend_stiffness", "stretch_stiffness", "damping", "drag")
+
+
+@dataclass
+class StepStats:
+    frames: int = 0
+    steps: int = 0
+    nonfinite_resets: int = 0
+    solver_failures: int = 0
+    collisions: int = 0  # vertex push-outs, summed
+    max_push: float = 0.0  # [m] largest push-out in the last frame
+    step_seconds: float = 0.0  # wall time of the last frame's substeps
+    wall_seconds: float = 0.0  # wall time of all frames
+    warnings: list[str] = field(default_factory=list)
+
+
+def stable_dt(model: Model) -> float:
+    """Largest stable symplectic-Euler step [s]: 2 / omega_max from a Gershgorin bound on
+    M^-1 K (stretch 2(k_{j-1} + k_j), bending ~16 c / l^2 per row) and the damping limit
+    h < 2 m / c. Exact for a uniform chain's stretch modes."""
+    m = model.vertex_mass.astype(np.float64)
+    k = model.segment_stretch_k.astype(np.float64)
+    c = model.vertex_bend_k.astype(np.float64)
+    L = model.segment_rest_length.astype(np.float64)
+    k_prev = np.zeros_like(k)
+    k_prev[1:] = k[:-1]
+    k_prev[model.strand_offsets[:-1]] = 0.0
+    l_safe = np.where(L > 0, L, np.inf)
+    free = model.vertex_inv_mass > 0
+    rows = 2 * (k + k_prev) + 16 * c / l_safe**2
+    w2 = np.max(rows[free] / m[free])
+    damp = (model.vertex_drag + model.vertex_damping).astype(np.float64)
+    limit = 2.0 / math.sqrt(w2)
+    if np.any(damp[free] > 0):
+        limit = min(limit, float(np.min(2 * m[free] / np.maximum(damp[free], 1e-300))))
+    return limit
+
+
+def _axis_quat(axis: tuple[float, float, float], angle: float) -> np.ndarray:
+    s = math.sin(angle / 2)
+    return np.array([math.cos(angle / 2), axis[0] * s, axis[1] * s, axis[2] * s])
+
+
+def base_motion_pose(
+    motion: MotionSpec, t: float, origin: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scripted base pose (position [m], quaternion) at time t [s]."""
+    w = 2 * math.pi * motion.frequency
+    if motion.kind == "nod":
+        return origin.copy(), _axis_quat((1.0, 0.0, 0.0), motion.amplitude * math.sin(w * t))
+    if motion.kind == "shake":
+        return origin.copy(), _axis_quat((0.0, 0.0, 1.0), motion.amplitude * math.sin(w * t))
+    if motion.kind == "spin":
+        return origin.copy(), _axis_quat((0.0, 0.0, 1.0), w * t)
+    if motion.kind == "path":
+        pts = np.asarray(motion.points, dtype=np.float64)
+        seg = np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1)
+        total = float(np.sum(seg))
+        d = (motion.speed * t) % total if total > 0 else 0.0
+        for i, ls in enumerate(seg):
+            if d <= ls or i == len(seg) - 1:
+                u = d / ls if ls > 0 else 0.0
+                p = pts[i] + u * (pts[(i + 1) % len(pts)] - pts[i])
+                return origin + p, np.array([1.0, 0.0, 0.0, 0.0])
+            d -= ls
+    return origin.copy(), np.array([1.0, 0.0, 0.0, 0.0])
+
+
+class Simulation:
+    """Model + State + Control + solver; ``submit`` edits, ``step_frame`` advances."""
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.spec = spec
+        self.model, self.state, self.base = build(spec)
+        self.control = Control(
+            gravity=np.asarray(spec.simulation.gravity, dtype=np.float64),
+            wind_velocity=np.asarray(spec.wind.velocity, dtype=np.float64),
+            turbulence=spec.wind.turbulence,
+            base_pos=self.base.initial_pos.copy(),
+            base_scripted=spec.base.motion.kind != "none",
+        )
+        self.stats = StepStats()
+        self.frame_index = 0
+        self._queue: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        self._modes = gust_modes(spec.wind.seed, spec.wind.gust_length, spec.wind.gust_period)
+        self._set_model(self.model)
+        self.stats.warnings.extend(spec.warnings)
+        self.stats.warnings.extend(self.check_stability())
+        for w in self.stats.warnings:
+            log.warning("%s", w)
+
+    # -- set-up -------------------------------------------------------------------------
+    def _set_model(self, model: Model) -> None:
+        self.model = model
+        V, S, P = model.vertex_count, model.strand_count, model.partition_count
+        self.solver: Solver = make_solver(
+            self.spec.simulation.integrator, model, iterations=self.spec.simulation.iterations
+        )
+        self.air_vel = np.zeros((V, 3), dtype=model.dtype)
+        self.root_pos = np.zeros((S, 3))
+        self.root_frame = np.zeros((S, 3, 3))
+        self.pos_before = np.zeros((V, 3), dtype=model.dtype)
+        self._bad = np.zeros(S, dtype=np.uint8)
+        self._depth = np.zeros(P)
+        self._count = np.zeros(P, dtype=np.int64)
+        self._stretch = np.zeros(P)
+        self._speed = np.zeros(P)
+
+    def check_stability(self) -> list[str]:
+        """Warnings about the chosen step: explicit past its stability limit."""
+        sim = self.spec.simulation
+        if sim.integrator != "explicit":
+            return []
+        limit = stable_dt(self.model)
+        if sim.dt > limit:
+            return [
+                f"explicit integrator: dt = {sim.dt:.3g} s exceeds its stability limit "
+                f"{limit:.3g} s (from stiffness and mass); the run will blow up and strands "
+                f"will be reset: use dt <= {limit:.3g} s, more substeps, or 'implicit'/'pbd'"
+            ]
+        return []
+
+    @property
+    def frame_dt(self) -> float:
+        return self.spec.simulation.dt * self.spec.simulation.substeps
+
+    # -- controls -----------------------------------------------------------------------
+    def submit(self, edit: dict[str, Any]) -> None:
+        """Queue a validated edit (see server.commands); applied before the next frame."""
+        self._queue.put(edit)
+
+    def _drain(self) -> list[dict[str, Any]]:
+        applied = []
+        while True:
+            try:
+                edit = self._queue.get_nowait()
+            except queue.Empty:
+                return applied
+            self.apply(edit)
+            applied.append(edit)
+
+    def apply(self, edit: dict[str, Any]) -> None:
+        """Apply one validated edit now (between frames only)."""
+        c = self.control
+        if "wind" in edit:
+            w = edit["wind"]
+            if "velocity" in w:
+                c.wind_velocity = np.asarray(w["velocity"], dtype=np.float64)
+            if "turbulence" in w:
+                c.turbulence = float(w["turbulence"])
+        if "gravity" in edit:
+            c.gravity = np.asarray(edit["gravity"], dtype=np.float64)
+        if "base" in edit:
+            b = edit["base"]
+            if "position" in b:
+                c.base_pos = np.asarray(b["position"], dtype=np.float64)
+            if "orientation" in b:
+                q = np.asarray(b["orientation"], dtype=np.float64)
+                c.base_quat = q / np.linalg.norm(q)
+            c.base_scripted = bool(b.get("scripted", False))
+        if "pause" in edit:
+            c.paused = bool(edit["pause"])
+        if "integrator" in edit or "substeps" in edit or "dt" in edit:
+            changes = {k: edit[k] for k in ("integrator", "substeps", "dt") if k in edit}
+            self.spec = self.spec.with_simulation(**changes)
+            self._set_model(self.model)
+        if "hair" in edit:
+            self._apply_hair(edit["hair"])
+        if edit.get("reset"):
+            self.reset()
+
+    def _apply_hair(self, hair: dict[str, Any]) -> None:
+        old = self.spec.hair
+        self.spec = self.spec.with_hair(**hair)
+        props = self.base.properties
+        for key in (*PROPERTY_KEYS, "length"):
+            if key in hair and getattr(old, key) != 0:
+                props[key] = props[key] * (hair[key] / getattr(old, key))
+            elif key in hair:
+                props[key] = np.full_like(props[key], hair[key])
+        if "color" in hair:
+            props["color"] = np.tile(np.asarray(hair["color"], dtype=np.float64), (len(props["color"]), 1))
+        model = build_model(self.spec, self.base)
+        if any(k in hair for k in TOPOLOGY_KEYS):
+            self._set_model(model)
+            self.state = rest_state(model, self.state.base_pos, self.state.base_quat)
+        else:
+            self._set_model(model)
+
+    def reset(self) -> None:
+        """Every strand back to its rest pose at the current base pose, at rest."""
+        t = self.state.time
+        self.state = rest_state(self.model, self.state.base_pos, self.state.base_quat)
+        self.state.time = t
+
+    # -- stepping -----------------------------------------------------------------------
+    def _target_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        c = self.control
+        if c.base_scripted:
+            return base_motion_pose(self.spec.base.motion, t, self.base.initial_pos)
+        return c.base_pos, c.base_quat
+
+    def step_frame(self) -> Frame:
+        """Advance one frame (``substeps`` solver steps) unless paused; return the Frame."""
+        applied = self._drain()
+        self.last_applied = applied
+        if not self.control.paused:
+            self.advance(self.spec.simulation.substeps)
+            self.frame_index += 1
+        return self.frame()
+
+    def frame(self) -> Frame:
+        return Frame(
+            index=self.frame_index,
+            time=self.state.time,
+            positions=self.state.vertex_pos.copy(),
+            strand_count=self.model.strand_count,
+        )
+
+    def advance(self, steps: int) -> None:
+        """``steps`` solver steps of dt with collision, constraints and the guard."""
+        t0 = time.perf_counter()
+        m, st, c = self.model, self.state, self.control
+        h = self.spec.simulation.dt
+        sim = self.spec.simulation
+        amp = c.turbulence * max(float(np.linalg.norm(c.wind_velocity)), 1.0)
+        compute_air_velocity(
+            m.partition_vertex_offsets, st.vertex_pos, c.wind_velocity, amp,
+            self._modes, st.time, self.air_vel,
+        )  # fmt: skip
+        p0, q0 = st.base_pos.copy(), st.base_quat.copy()
+        p1, q1 = self._target_pose(st.time + h * steps)
+        inputs = StepInputs(c.gravity, self.air_vel, self.root_pos, self.root_frame)
+        collider = self.base.collider
+        project = sim.length_tolerance > 0
+        self.stats.max_push = 0.0
+        for k in range(steps):
+            u = (k + 1) / steps
+            if self.control.base_scripted:
+                bp, bq = self._target_pose(st.time + h)
+            else:
+                bp, bq = p0 + u * (p1 - p0), quat_slerp(q0, q1, u)
+            R = quat_to_matrix(bq)
+            place_roots(m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos, self.root_frame)
+            self.solver.step(st, inputs, h)
+            st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
+            if collider is not None or project:
+                self.pos_before[:] = st.vertex_pos
+                for _ in range(sim.collision_iterations if collider is not None else 1):
+                    if collider is not None:
+                        collider.collide(
+                            st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets, R,
+                            np.asarray(bp, dtype=np.float64), self._depth, self._count,
+                        )  # fmt: skip
+                        self.stats.collisions += int(self._count.sum())
+                        self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
+                    if project:
+                        constrain_lengths(
+                            m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
+                            sim.length_tolerance, st.vertex_pos,
+                        )  # fmt: skip
+                correct_velocities(
+                    m.partition_vertex_offsets, self.pos_before, st.vertex_pos, 1.0 / h,
+                    st.vertex_vel,
+                )  # fmt: skip
+            bad = find_nonfinite_strands(
+                m.strand_offsets, m.partition_strand_offsets, st.vertex_pos, st.vertex_vel,
+                self._bad,
+            )  # fmt: skip
+            if bad:
+                self._reset_strands(np.flatnonzero(self._bad), R, bp)
+            st.time += h
+            self.stats.steps += 1
+        self.stats.frames += 1
+        self.stats.solver_failures = getattr(self.solver, "failures", 0)
+        dt_wall = time.perf_counter() - t0
+        self.stats.step_seconds = dt_wall
+        self.stats.wall_seconds += dt_wall
+
+    def _reset_strands(self, strands: np.ndarray, R: np.ndarray, p: np.ndarray) -> None:
+        m, st = self.model, self.state
+        for s in strands:
+            a, b = m.strand_offsets[s], m.strand_offsets[s + 1]
+            st.vertex_pos[a:b] = m.vertex_rest_local[a:b] @ R.T + p
+            st.vertex_vel[a:b] = 0.0
+        self.stats.nonfinite_resets += len(strands)
+        log.warning("reset %d strand(s) with non-finite values", len(strands))
+
+    # -- measures -----------------------------------------------------------------------
+    def measure(self) -> dict[str, float]:
+        """max_stretch (largest |l/L - 1|), max_speed [m/s], max_penetration [m]."""
+        m, st = self.model, self.state
+        measure_strands(
+            m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
+            st.vertex_pos, st.vertex_vel, self._stretch, self._speed,
+        )  # fmt: skip
+        penetration = 0.0
+        if self.base.collider is not None:
+            probe = st.vertex_pos.copy()
+            R = quat_to_matrix(st.base_quat)
+            self.base.collider.collide(
+                probe, m.vertex_inv_mass, m.partition_vertex_offsets, R, st.base_pos,
+                self._depth, self._count,
+            )  # fmt: skip
+            penetration = float(self._depth.max())
+        return {
+            "max_stretch": float(self._stretch.max()),
+            "max_speed": float(self._speed.max()),
+            "max_penetration": penetration,
+        }

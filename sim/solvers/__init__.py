@@ -1,0 +1,25 @@
+"""Integrators behind one interface: Solver(model).step(state, inputs, dt)."""
+
+from __future__ import annotations
+
+from sim.model import Model
+from sim.solvers.base import Solver, StepInputs
+from sim.solvers.explicit import SolverExplicit
+from sim.solvers.implicit import SolverImplicit
+from sim.solvers.pbd import SolverPbd
+
+__all__ = ["SOLVERS", "Solver", "SolverExplicit", "SolverImplicit", "SolverPbd", "StepInputs", "make_solver"]
+
+SOLVERS: dict[str, type[Solver]] = {
+    "explicit": SolverExplicit,
+    "implicit": SolverImplicit,
+    "pbd": SolverPbd,
+}
+
+
+def make_solver(name: str, model: Model, *, iterations: int = 4) -> Solver:
+    if name not in SOLVERS:
+        raise ValueError(f"unknown integrator {name!r}; expected one of {', '.join(SOLVERS)}")
+    if name == "pbd":
+        return SolverPbd(model, iterations=iterations)
+    return SOLVERS[name](model)

@@ -1,0 +1,1 @@
+"""Slow NumPy twins of the kernels and analytic reference solutions."""
