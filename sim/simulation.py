@@ -334,6 +334,16 @@ class Simulation:
         self.stats.nonfinite_resets += len(strands)
         log.warning("reset %d strand(s) with non-finite values", len(strands))
 
+    def warm_up(self) -> float:
+        """Compile (or load from cache) every kernel this scene uses by taking one step
+        and undoing it; returns the seconds it took."""
+        t0 = time.perf_counter()
+        saved, stats = self.state.copy(), replace(self.stats, warnings=list(self.stats.warnings))
+        self.advance(1)
+        self.measure()
+        self.state, self.stats = saved, stats
+        return time.perf_counter() - t0
+
     # -- measures -----------------------------------------------------------------------
     def measure(self) -> dict[str, float]:
         """max_stretch (largest |l/L - 1|), max_speed [m/s], max_penetration [m]."""

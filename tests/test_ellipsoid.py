@@ -39,9 +39,15 @@ def _area_element_cross(phi: float, theta: float, axes: np.ndarray) -> float:
     """|dP/dphi x dP/dtheta| from the partial derivatives (independent of the module)."""
     a, b, c = axes
     d_phi = np.array(
-        [a * math.cos(theta) * math.cos(phi), b * math.sin(theta) * math.cos(phi), -c * math.sin(phi)]
+        [
+            a * math.cos(theta) * math.cos(phi),
+            b * math.sin(theta) * math.cos(phi),
+            -c * math.sin(phi),
+        ]
     )
-    d_theta = np.array([-a * math.sin(theta) * math.sin(phi), b * math.cos(theta) * math.sin(phi), 0])
+    d_theta = np.array(
+        [-a * math.sin(theta) * math.sin(phi), b * math.cos(theta) * math.sin(phi), 0]
+    )
     return float(np.linalg.norm(np.cross(d_phi, d_theta)))
 
 
@@ -179,7 +185,9 @@ def test_wrapped_theta_density_sees_surface_angle() -> None:
         seed=3,
         density="where(theta < 0.5, 0.0, 1.0)",
     )
-    assert not np.any(roots.theta > 2 * math.pi + 0.02)
+    # Only the grid column that straddles 2 pi may reach a little past it.
+    assert not np.any(roots.theta > 2 * math.pi + 0.25)
+    assert np.sum(roots.theta < 2 * math.pi) > 1900
 
 
 @pytest.mark.parametrize(
@@ -268,10 +276,16 @@ def test_pole_values_errors() -> None:
         ("-phi**2 + +theta", lambda p, t: -(p**2) + t),
         ("0.5 < phi <= 2", lambda p, t: ((0.5 < p) & (p <= 2)).astype(float)),
         ("clip(phi, 0.5, 1.0) / pi", lambda p, t: np.clip(p, 0.5, 1.0) / np.pi),
-        ("maximum(sin(phi), minimum(tan(theta), 0.2))", lambda p, t: np.maximum(np.sin(p), np.minimum(np.tan(t), 0.2))),
-        ("sqrt(abs(phi - 1)) * exp(-theta) + log(2)", lambda p, t: np.sqrt(np.abs(p - 1)) * np.exp(-t) + np.log(2)),
+        (
+            "maximum(sin(phi), minimum(tan(theta), 0.2))",
+            lambda p, t: np.maximum(np.sin(p), np.minimum(np.tan(t), 0.2)),
+        ),
+        (
+            "sqrt(abs(phi - 1)) * exp(-theta) + log(2)",
+            lambda p, t: np.sqrt(np.abs(p - 1)) * np.exp(-t) + np.log(2),
+        ),
         ("3", lambda p, t: np.full(np.broadcast(p, t).shape, 3.0)),
-        ("phi == 1 != theta", lambda p, t: ((p == 1) & (1 != t)).astype(float)),  # noqa: SIM300
+        ("phi == 1 != theta", lambda p, t: ((p == 1) & (1 != t)).astype(float)),
     ],
 )
 def test_expression_accepted(text: str, expected) -> None:
@@ -448,7 +462,12 @@ def test_collide_float32() -> None:
 @pytest.mark.parametrize("kernel", [collide_ellipsoid, project_radial])
 def test_pose_equals_transforming_points(kernel) -> None:
     rng = np.random.default_rng(8)
-    local = _mixed_points(rng)
+    # Random points only: at the centre and on the medial set the closest point
+    # is not unique (and the radial ray is undefined), so rounding of the pose
+    # may pick another, equally close, answer.
+    local = np.concatenate(
+        [_near_surface_points(4000, rng, 0.02, 0.01), rng.uniform(-1, 1, (3000, 3)) * _AXES]
+    )
     inv_mass = np.ones(local.shape[0])
     rot = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
     trans = np.array([0.4, -1.2, 1.7])

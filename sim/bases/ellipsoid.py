@@ -90,7 +90,9 @@ def ellipsoid_point(
     theta = np.asarray(theta, dtype=np.float64)
     sin_phi = np.sin(phi)
     return np.stack(
-        np.broadcast_arrays(a * np.cos(theta) * sin_phi, b * np.sin(theta) * sin_phi, c * np.cos(phi)),
+        np.broadcast_arrays(
+            a * np.cos(theta) * sin_phi, b * np.sin(theta) * sin_phi, c * np.cos(phi)
+        ),
         axis=-1,
     )
 
@@ -136,7 +138,9 @@ def _area_factor(phi: np.ndarray, theta: np.ndarray, a: float, b: float, c: floa
     )
 
 
-def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> tuple[float, float]:
+def _check_range(
+    name: str, value: tuple[float, float], low: float, high: float
+) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
@@ -283,7 +287,9 @@ def sample_ellipsoid_roots(
 
     if strand_count == 0:
         empty = np.zeros((0, 3))
-        return EllipsoidRoots(position=empty, normal=empty.copy(), phi=np.zeros(0), theta=np.zeros(0))
+        return EllipsoidRoots(
+            position=empty, normal=empty.copy(), phi=np.zeros(0), theta=np.zeros(0)
+        )
 
     counts = _largest_remainder(weight, strand_count)
     cell = np.repeat(np.arange(counts.size), counts)

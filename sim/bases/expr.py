@@ -43,7 +43,7 @@ _FUNCTIONS: dict[str, tuple[Callable[..., np.ndarray], tuple[int, ...]]] = {
     "clip": (np.clip, (3,)),
     "where": (np.where, (3,)),
 }
-_CONSTANTS = {"pi": float(np.pi)}
+_CONSTANTS = {"pi": np.float64(np.pi)}
 _BINARY = {
     ast.Add: operator.add,
     ast.Sub: operator.sub,
@@ -96,7 +96,7 @@ class _Compiler:
                 raise _reject(text, node, "literal")
             # Literals become float64 so that "10**10**10" overflows to inf
             # instead of running an unbounded Python integer power.
-            number = float(value)
+            number = np.float64(value)
             return lambda env: number
         if isinstance(node, ast.Name):
             name = node.id

@@ -158,8 +158,7 @@ def read_tfx(path: str | os.PathLike[str]) -> Groom:
     )
     if not (math.isfinite(version) and 4.0 <= version < 5.0):
         raise GroomError(
-            f"{name}: TressFX version at byte 0 is {version!r}; expected 4.x "
-            "(is this a .tfx file?)"
+            f"{name}: TressFX version at byte 0 is {version!r}; expected 4.x (is this a .tfx file?)"
         )
     if strand_count == 0:
         raise GroomError(f"{name}: strand count at byte 4 is 0")
@@ -237,6 +236,26 @@ def read_hair(path: str | os.PathLike[str]) -> Groom:
         raise GroomError(f"{name}: flags {flags:#x} at byte 12 have no points array (bit 1)")
     if strand_count == 0:
         raise GroomError(f"{name}: strand count at byte 4 is 0")
+    # Segment counts first: a header point count that disagrees with them is
+    # the more useful message than the file size that follows from it.
+    if flags & _HAIR_SEGMENTS:
+        if _HAIR_HEADER.size + 2 * strand_count > len(data):
+            raise GroomError(
+                f"{name}: file truncated: segments array needs bytes {_HAIR_HEADER.size}.."
+                f"{_HAIR_HEADER.size + 2 * strand_count} but the file has {len(data)} bytes"
+            )
+        segments = np.frombuffer(data, dtype="<u2", count=strand_count, offset=_HAIR_HEADER.size)
+        counts = segments.astype(np.int64) + 1
+    else:
+        counts = np.full(strand_count, int(default_segments) + 1, dtype=np.int64)
+    offsets = np.zeros(strand_count + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    if offsets[-1] != point_count:
+        where = "segments array" if flags & _HAIR_SEGMENTS else "default segment count at byte 16"
+        raise GroomError(
+            f"{name}: the {where} gives {offsets[-1]} points but the header at byte 8 says "
+            f"{point_count}"
+        )
     sizes = [
         ("segments", _HAIR_SEGMENTS, 2 * strand_count),
         ("points", _HAIR_POINTS, 12 * point_count),
@@ -259,19 +278,6 @@ def read_hair(path: str | os.PathLike[str]) -> Groom:
         raise GroomError(
             f"{name}: file has {len(data)} bytes but the header (flags {flags:#x}, "
             f"{strand_count} strands, {point_count} points) describes {cursor}"
-        )
-    if flags & _HAIR_SEGMENTS:
-        segments = np.frombuffer(data, dtype="<u2", count=strand_count, offset=starts["segments"])
-        counts = segments.astype(np.int64) + 1
-    else:
-        counts = np.full(strand_count, int(default_segments) + 1, dtype=np.int64)
-    offsets = np.zeros(strand_count + 1, dtype=np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    if offsets[-1] != point_count:
-        where = "segments array" if flags & _HAIR_SEGMENTS else "default segment count at byte 16"
-        raise GroomError(
-            f"{name}: the {where} gives {offsets[-1]} points but the header at byte 8 says "
-            f"{point_count}"
         )
     raw = np.frombuffer(data, dtype="<f4", count=3 * point_count, offset=starts["points"])
     raw = raw.reshape(point_count, 3)
@@ -381,7 +387,9 @@ def to_z_up(points: _T) -> _T:
     """
     if isinstance(points, Groom):
         return Groom(
-            points=to_z_up(points.points), strand_offsets=points.strand_offsets, colors=points.colors
+            points=to_z_up(points.points),
+            strand_offsets=points.strand_offsets,
+            colors=points.colors,
         )
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
@@ -403,7 +411,9 @@ def scale(points: _T, factor: float) -> _T:
         raise ValueError(f"scale factor must be finite and > 0, got {factor!r}")
     if isinstance(points, Groom):
         return Groom(
-            points=points.points * factor, strand_offsets=points.strand_offsets, colors=points.colors
+            points=points.points * factor,
+            strand_offsets=points.strand_offsets,
+            colors=points.colors,
         )
     return np.asarray(points, dtype=np.float64) * factor
 

@@ -19,11 +19,14 @@ root in (-a_min^2, 0] of
     F(t) = sum_i (a_i y_i / (a_i^2 + t))^2 - 1,
 
 which is convex and decreasing there. We solve it in u = t + a_min^2 (so the
-denominators (a_i^2 - a_min^2) + u carry no cancellation) by Newton steps from
-a guaranteed lower bound of the root, which converge monotonically (safe
-without a bracket) and in a few steps for points near the surface. When y has no component along the
-smallest axis (or axes) and F stays negative up to the pole, the closest point
-lies off the formula (Eberly's degenerate case) and is computed directly.
+denominators d_i + u, d_i = a_i^2 - a_min^2, carry no cancellation) as
+G(u) = S(u)^(-1/2) = 1 with S = F + 1. G is the power mean of exponent -2 of
+the affine functions (d_i + u) / (a_i |y_i|), so it is concave and increasing,
+and exactly linear for a sphere: Newton's method on G from a lower bound of the
+root rises monotonically to it without a bracket, in two or three steps for
+points near a head-like surface. When y has no component along the smallest
+axis (or axes) and F stays negative up to the pole, the closest point lies off
+the formula (Eberly's degenerate case) and is computed directly.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from numba import njit, prange
 __all__ = ["closest_point_on_ellipsoid", "collide_ellipsoid", "project_radial"]
 
 _NEWTON_MAX_ITER = 64
+_NEWTON_RTOL = 1e-9
 _TIE_RTOL = 1e-12  # semi-axes this close to the smallest count as equal to it
 
 
@@ -45,26 +49,36 @@ def _square(v):
 
 
 @njit(cache=True, inline="always")
-def _f_and_slope(u, z0, z1, z2, a0, a1, a2, d0, d1, d2):
-    """F(u) and dF/du; a term with y_i = 0 is 0 even where its denominator is."""
-    f = -1.0
-    df = 0.0
-    if z0 > 0.0:
-        e = d0 + u
-        r = a0 * z0 / e
-        f += r * r
-        df -= 2.0 * r * r / e
-    if z1 > 0.0:
-        e = d1 + u
-        r = a1 * z1 / e
-        f += r * r
-        df -= 2.0 * r * r / e
-    if z2 > 0.0:
-        e = d2 + u
-        r = a2 * z2 / e
-        f += r * r
-        df -= 2.0 * r * r / e
-    return f, df
+def _sum_and_slope(u, c0, c1, c2, d0, d1, d2):
+    """S(u) = sum (c_i / (d_i + u))^2 and dS/du, with c_i = a_i |y_i|.
+
+    A term with c_i = 0 is 0 even where its denominator is 0. One division per
+    term: divisions dominate the cost.
+    """
+    s = 0.0
+    ds = 0.0
+    if c0 > 0.0:
+        inv = 1.0 / (d0 + u)
+        r2 = _square(c0 * inv)
+        s += r2
+        ds -= 2.0 * r2 * inv
+    if c1 > 0.0:
+        inv = 1.0 / (d1 + u)
+        r2 = _square(c1 * inv)
+        s += r2
+        ds -= 2.0 * r2 * inv
+    if c2 > 0.0:
+        inv = 1.0 / (d2 + u)
+        r2 = _square(c2 * inv)
+        s += r2
+        ds -= 2.0 * r2 * inv
+    return s, ds
+
+
+@njit(cache=True, inline="always")
+def _newton_step(u, s, ds):
+    """Newton step for G(u) = S(u)^(-1/2) = 1 (see the module docstring)."""
+    return u - 2.0 * s * (math.sqrt(s) - 1.0) / ds
 
 
 @njit(cache=True)
@@ -128,30 +142,35 @@ def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
                 x0 = a0 * rest
             return s0 * x0, s1 * x1, s2 * x2
 
-    # Newton on F(u), u in [0, amin^2], from a point left of the root: F is
-    # convex and decreasing, so the iterates then rise monotonically to the
-    # root with no overshoot. Two lower bounds of the root:
-    # - one Newton step from u = amin^2 (t = 0, where F <= 0): a tangent of a
-    #   convex function stays below it, so the step lands left of the root;
-    # - each term of F is <= 1 at the root, so u >= a_i y_i - d_i and
+    # Newton on G(u) = 1 from a point left of the root; G is concave and
+    # increasing, so the iterates then rise monotonically to the root with no
+    # overshoot. Two lower bounds of the root:
+    # - one Newton step from u = amin^2 (t = 0, where G >= 1): a tangent of a
+    #   concave function stays above it, so the step lands left of the root;
+    # - each term of S is <= 1 at the root, so u >= a_i |y_i| - d_i and
     #   u >= amin |y_pole|; this one stays good near the degenerate case, where
     #   the root is tiny and the first bound is not.
-    f, df = _f_and_slope(amin2, z0, z1, z2, a0, a1, a2, d0, d1, d2)
-    u = amin2 - f / df if f < 0.0 else amin2
+    c0 = a0 * z0
+    c1 = a1 * z1
+    c2 = a2 * z2
+    s, ds = _sum_and_slope(amin2, c0, c1, c2, d0, d1, d2)
+    u = _newton_step(amin2, s, ds) if 0.0 < s < 1.0 else amin2
     u = max(u, amin * math.sqrt(pole))
-    u = max(u, a0 * z0 - d0)
-    u = max(u, a1 * z1 - d1)
-    u = max(u, a2 * z2 - d2)
+    u = max(u, c0 - d0)
+    u = max(u, c1 - d1)
+    u = max(u, c2 - d2)
     u = min(max(u, 0.0), amin2)
     for _ in range(_NEWTON_MAX_ITER):
-        f, df = _f_and_slope(u, z0, z1, z2, a0, a1, a2, d0, d1, d2)
-        if not f > 0.0:
+        s, ds = _sum_and_slope(u, c0, c1, c2, d0, d1, d2)
+        if not s > 1.0:
             break  # at the root, or past it by rounding
-        u_new = min(u - f / df, amin2)
-        if u_new - u <= 1e-15 * u_new:
-            u = u_new
-            break
+        u_new = min(_newton_step(u, s, ds), amin2)
+        # Quadratic convergence: a step of relative size 1e-9 leaves an error
+        # of order 1e-18, so it is the last one needed.
+        converged = u_new - u <= _NEWTON_RTOL * u_new
         u = u_new
+        if converged:
+            break
     x0 = a0 * a0 * z0 / (d0 + u) if z0 > 0.0 else 0.0
     x1 = a1 * a1 * z1 / (d1 + u) if z1 > 0.0 else 0.0
     x2 = a2 * a2 * z2 / (d2 + u) if z2 > 0.0 else 0.0
