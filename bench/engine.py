@@ -100,12 +100,12 @@ def main(*, quick: bool = False, as_json: bool = False) -> int:
 
     dtypes = ("float32",) if quick else ("float32", "float64")
     threads = (1, 2) if numba.config.NUMBA_NUM_THREADS >= 2 else (1,)
-    configs = [
-        (i, d, t) for i in ("explicit", "implicit", "pbd") for d in dtypes for t in threads
-    ]
+    configs = [(i, d, t) for i in ("explicit", "implicit", "pbd") for d in dtypes for t in threads]
     results: list[dict] = []
     for n, (integ, dtype, th) in enumerate(configs, 1):
-        print(f"[{n}/{len(configs)}] {integ} {dtype} {th} thread(s) ...", file=sys.stderr, flush=True)
+        print(
+            f"[{n}/{len(configs)}] {integ} {dtype} {th} thread(s) ...", file=sys.stderr, flush=True
+        )
         results.append(
             measure(integ, dtype, th, repeats=3 if quick else 5, seconds=1.5 if quick else 6.0)
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import sys
@@ -13,6 +14,11 @@ from typing import Any
 __all__ = ["main"]
 
 log = logging.getLogger("hairsim")
+
+
+# Modules that add subcommands: each defines register(subparsers) and raises CliError
+# (from this module) for user errors.
+COMMAND_MODULES: list[str] = []
 
 
 class CliError(Exception):
@@ -137,7 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     def scene_options(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("scene", nargs="?", default="head", help="scene file or name (default: head)")
+        sp.add_argument(
+            "scene", nargs="?", default="head", help="scene file or name (default: head)"
+        )
         sp.add_argument(
             "--integrator", choices=("explicit", "implicit", "pbd"), help="override the scene's"
         )
@@ -172,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="reduced set (under a minute)")
     bench.add_argument("--json", action="store_true", help="print a JSON list of results")
     bench.set_defaults(func=cmd_bench)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
     return p
 
 

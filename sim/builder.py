@@ -33,7 +33,7 @@ def _rest_curves(
     torsion (a helix; straight where curvature is 0), sampled at equal arc length."""
     S = len(frames)
     ds = lengths / segments
-    T, N, B = frames[:, 0].copy(), frames[:, 1].copy(), frames[:, 2].copy()
+    T, B = frames[:, 0].copy(), frames[:, 2].copy()
     out = np.zeros((S, segments + 1, 3))
     # The Darboux vector w = tau T + kappa B is constant in the moving frame, so the
     # frame turns rigidly by |w| ds per segment about w (exact for a helix).

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Control", "quat_to_matrix", "quat_slerp"]
+__all__ = ["Control", "quat_slerp", "quat_to_matrix"]
 
 
 @dataclass(eq=False)

@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from sim.bases import Base
 from sim.builder import build, build_model, rest_state
 from sim.control import Control, quat_slerp, quat_to_matrix
 from sim.frame import Frame
@@ -39,7 +38,6 @@ from sim.kernels.constraints import (
 from sim.model import Model
 from sim.scene import MotionSpec, SceneSpec
 from sim.solvers import Solver, StepInputs, make_solver
-from sim.state import State
 
 __all__ = ["Simulation", "StepStats", "base_motion_pose", "stable_dt"]
 
@@ -129,6 +127,7 @@ class Simulation:
         )
         self.stats = StepStats()
         self.frame_index = 0
+        self._pending_frames = 0  # frames to advance while paused ("step" commands)
         self._queue: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self._modes = gust_modes(spec.wind.seed, spec.wind.gust_length, spec.wind.gust_period)
         self._set_model(self.model)
@@ -208,6 +207,8 @@ class Simulation:
             c.base_scripted = bool(b.get("scripted", False))
         if "pause" in edit:
             c.paused = bool(edit["pause"])
+        if "step" in edit:
+            self._pending_frames += int(edit["step"])
         if "integrator" in edit or "substeps" in edit or "dt" in edit:
             changes = {k: edit[k] for k in ("integrator", "substeps", "dt") if k in edit}
             self.spec = self.spec.with_simulation(**changes)
@@ -227,7 +228,9 @@ class Simulation:
             elif key in hair:
                 props[key] = np.full_like(props[key], hair[key])
         if "color" in hair:
-            props["color"] = np.tile(np.asarray(hair["color"], dtype=np.float64), (len(props["color"]), 1))
+            props["color"] = np.tile(
+                np.asarray(hair["color"], dtype=np.float64), (len(props["color"]), 1)
+            )
         model = build_model(self.spec, self.base)
         if any(k in hair for k in TOPOLOGY_KEYS):
             self._set_model(model)
@@ -252,7 +255,9 @@ class Simulation:
         """Advance one frame (``substeps`` solver steps) unless paused; return the Frame."""
         applied = self._drain()
         self.last_applied = applied
-        if not self.control.paused:
+        if not self.control.paused or self._pending_frames > 0:
+            if self.control.paused:
+                self._pending_frames -= 1
             self.advance(self.spec.simulation.substeps)
             self.frame_index += 1
         return self.frame()
@@ -289,7 +294,9 @@ class Simulation:
             else:
                 bp, bq = p0 + u * (p1 - p0), quat_slerp(q0, q1, u)
             R = quat_to_matrix(bq)
-            place_roots(m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos, self.root_frame)
+            place_roots(
+                m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos, self.root_frame
+            )
             self.solver.step(st, inputs, h)
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
             if collider is not None or project:

@@ -33,13 +33,17 @@ def total_energy(sim: Simulation) -> float:
     e = 0.5 * np.sum(m.vertex_mass * np.sum(v * v, axis=1)) - np.sum(m.vertex_mass * (x @ g))
     for s in range(m.strand_count):
         a, b = m.strand_offsets[s], m.strand_offsets[s + 1]
-        e += ref.stretch_energy(x[a:b], m.segment_rest_length[a : b - 1], m.segment_stretch_k[a : b - 1])
+        e += ref.stretch_energy(
+            x[a:b], m.segment_rest_length[a : b - 1], m.segment_stretch_k[a : b - 1]
+        )
         root_dir = sim.root_frame[s, 0] if m.clamped else None
         e += ref.bend_energy(x[a:b], m.vertex_bend_k[a:b], np.zeros((b - a, 3)), root_dir)
     return float(e)
 
 
-@pytest.mark.parametrize(("integrator", "tol"), [("explicit", 2e-3), ("implicit", 2e-2), ("pbd", 2e-2)])
+@pytest.mark.parametrize(
+    ("integrator", "tol"), [("explicit", 2e-3), ("implicit", 2e-2), ("pbd", 2e-2)]
+)
 def test_mass_on_a_spring_has_the_analytic_frequency(integrator: str, tol: float) -> None:
     """One segment, pinned root: the tip (mass mu L / 2) oscillates at sqrt(k / m)."""
     L, EA, mu = 0.1, 0.05, 1e-3

@@ -118,9 +118,10 @@ def _ellipsoid_mesh(semi_axes: np.ndarray, rings: int = 48) -> tuple[np.ndarray,
     phi = np.linspace(0, np.pi, rings + 1)
     theta = np.linspace(0, 2 * np.pi, 2 * rings, endpoint=False)
     P, T = np.meshgrid(phi, theta, indexing="ij")
-    verts = np.stack(
-        [np.cos(T) * np.sin(P), np.sin(T) * np.sin(P), np.cos(P)], axis=-1
-    ).reshape(-1, 3) * semi_axes
+    verts = (
+        np.stack([np.cos(T) * np.sin(P), np.sin(T) * np.sin(P), np.cos(P)], axis=-1).reshape(-1, 3)
+        * semi_axes
+    )
     nt = len(theta)
     faces = []
     for i in range(rings):

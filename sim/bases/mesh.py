@@ -94,8 +94,9 @@ class MeshData:
     def face_normals(self) -> np.ndarray:
         """Unit face normals, shape (face_count, 3) (zero rows for degenerate faces)."""
         length = np.linalg.norm(self.face_cross, axis=1, keepdims=True)
-        return np.divide(self.face_cross, length, out=np.zeros_like(self.face_cross),
-                         where=length > 0)
+        return np.divide(
+            self.face_cross, length, out=np.zeros_like(self.face_cross), where=length > 0
+        )
 
     @cached_property
     def vertex_normals(self) -> np.ndarray:
@@ -216,8 +217,13 @@ def _load_obj(path: Path) -> tuple:
         data = read_obj(path)
     except ObjParseError as exc:
         raise MeshError(str(exc)) from None
-    return (data.vertices, data.faces, data.face_material, data.material_names,
-            data.material_colors)
+    return (
+        data.vertices,
+        data.faces,
+        data.face_material,
+        data.material_names,
+        data.material_colors,
+    )
 
 
 def _material_of(geometry, geometry_name: str) -> tuple[str, np.ndarray]:
@@ -263,8 +269,13 @@ def _load_trimesh(path: Path) -> tuple:
         offset += len(v)
     if not face_blocks:
         raise MeshError(f"{path}: mesh has no faces")
-    return (np.concatenate(vertex_blocks), np.concatenate(face_blocks),
-            np.concatenate(material_blocks), names, np.array(colors).reshape(-1, 3))
+    return (
+        np.concatenate(vertex_blocks),
+        np.concatenate(face_blocks),
+        np.concatenate(material_blocks),
+        names,
+        np.array(colors).reshape(-1, 3),
+    )
 
 
 def load_mesh(path: str | Path, *, scale: float = 1.0) -> MeshData:
@@ -301,8 +312,9 @@ def load_mesh(path: str | Path, *, scale: float = 1.0) -> MeshData:
         )
     if not (np.isfinite(scale) and scale > 0):
         raise MeshError(f"{path}: scale must be a positive number, got {scale!r}")
-    return _finish_mesh(np.asarray(vertices) * scale, faces, face_material, names, colors,
-                        str(path))
+    return _finish_mesh(
+        np.asarray(vertices) * scale, faces, face_material, names, colors, str(path)
+    )
 
 
 def mesh_from_arrays(
@@ -326,8 +338,9 @@ def mesh_from_arrays(
     if face_material is None:
         face_material = np.zeros(faces.shape[0], dtype=np.int64)
     names = list(material_names) if material_names is not None else ["default"]
-    return _finish_mesh(vertices, faces, face_material, names,
-                        np.full((len(names), 3), np.nan), source)
+    return _finish_mesh(
+        vertices, faces, face_material, names, np.full((len(names), 3), np.nan), source
+    )
 
 
 def sample_mesh_roots(
@@ -377,8 +390,7 @@ def sample_mesh_roots(
         for name, w in materials.items():
             if not (np.isfinite(w) and w >= 0):
                 raise MeshError(
-                    f"{mesh.source}: weight of material {name!r} must be finite and >= 0, "
-                    f"got {w!r}"
+                    f"{mesh.source}: weight of material {name!r} must be finite and >= 0, got {w!r}"
                 )
             weight[mesh._material_id(name)] = float(w)
         region = f"materials {', '.join(repr(n) for n in materials)}"

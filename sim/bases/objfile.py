@@ -127,8 +127,7 @@ def _resolve_index(token: str, vertex_count: int, path: Path, number: int) -> in
         raise ObjParseError(f"{path}:{number}: face index 0 is not valid in OBJ (1-based)")
     if index < 0 or index >= vertex_count:
         raise ObjParseError(
-            f"{path}:{number}: face index {k} out of range "
-            f"({vertex_count} vertices defined so far)"
+            f"{path}:{number}: face index {k} out of range ({vertex_count} vertices defined so far)"
         )
     return index
 

@@ -155,8 +155,12 @@ def _partition(
             ok = np.einsum("ij,ij->i", c, c) > min_area2  # drop slivers of zero area
             out_p.append(part[ok])
             out_id.append(sid[rows][ok])
-    return (np.concatenate(front_p), np.concatenate(front_id),
-            np.concatenate(back_p), np.concatenate(back_id))
+    return (
+        np.concatenate(front_p),
+        np.concatenate(front_id),
+        np.concatenate(back_p),
+        np.concatenate(back_id),
+    )
 
 
 def build_bsp_tree(
@@ -278,22 +282,32 @@ def build_bsp_tree(
 
 @njit(cache=True)
 def bsp_classify_point(
-    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
-    x: float, y: float, z: float,
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
+    x: float,
+    y: float,
+    z: float,
 ) -> bool:
     """Is the point (x, y, z) [m] inside the solid? Points within BSP_EPS of a plane go
     to its front (outside) side."""
     node = 0
     while node >= 0:
-        s = (node_plane[node, 0] * x + node_plane[node, 1] * y + node_plane[node, 2] * z
-             - node_plane[node, 3])
+        s = (
+            node_plane[node, 0] * x
+            + node_plane[node, 1] * y
+            + node_plane[node, 2] * z
+            - node_plane[node, 3]
+        )
         node = node_front[node] if s >= -BSP_EPS else node_back[node]
     return node == BSP_SOLID
 
 
 @njit(cache=True, parallel=True)
 def bsp_classify_points(
-    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
     points: np.ndarray,
     out_inside: np.ndarray,
 ) -> None:
@@ -307,8 +321,19 @@ def bsp_classify_points(
 
 @njit(cache=True)
 def _ray_exit(
-    node_plane, node_front, node_back, ox, oy, oz, dx, dy, dz, max_t,
-    stack_node, stack_t0, stack_t1,
+    node_plane,
+    node_front,
+    node_back,
+    ox,
+    oy,
+    oz,
+    dx,
+    dy,
+    dz,
+    max_t,
+    stack_node,
+    stack_t0,
+    stack_t1,
 ):
     """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses;
     returns the entry t of the first EMPTY leaf, or max_t if there is none. The three
@@ -352,8 +377,12 @@ def _ray_exit(
 
 @njit(cache=True)
 def bsp_ray_exit(
-    node_plane: np.ndarray, node_front: np.ndarray, node_back: np.ndarray,
-    origin: np.ndarray, direction: np.ndarray, max_t: float,
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
+    origin: np.ndarray,
+    direction: np.ndarray,
+    max_t: float,
 ) -> float:
     """Distance [m] along ``direction`` (unit, (3,)) from ``origin`` ((3,)) to the first
     solid-to-empty crossing; 0 if the origin is already outside, ``max_t`` if the ray
@@ -363,26 +392,57 @@ def bsp_ray_exit(
     stack_t0 = np.empty(BSP_MAX_DEPTH)
     stack_t1 = np.empty(BSP_MAX_DEPTH)
     return _ray_exit(
-        node_plane, node_front, node_back,
-        float(origin[0]), float(origin[1]), float(origin[2]),
-        float(direction[0]), float(direction[1]), float(direction[2]), max_t,
-        stack_node, stack_t0, stack_t1,
+        node_plane,
+        node_front,
+        node_back,
+        float(origin[0]),
+        float(origin[1]),
+        float(origin[2]),
+        float(direction[0]),
+        float(direction[1]),
+        float(direction[2]),
+        max_t,
+        stack_node,
+        stack_t0,
+        stack_t1,
     )
 
 
 @njit(cache=True)
 def _push_distance(
-    node_plane, node_front, node_back, x, y, z, dx, dy, dz, margin, max_t,
-    stack_node, stack_t0, stack_t1,
+    node_plane,
+    node_front,
+    node_back,
+    x,
+    y,
+    z,
+    dx,
+    dy,
+    dz,
+    margin,
+    max_t,
+    stack_node,
+    stack_t0,
+    stack_t1,
 ):
     """Distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
     exit and outside; >= max_t if that is not found before max_t."""
     start = 0.0
     for _ in range(_RECAST_COUNT):
         t = start + _ray_exit(
-            node_plane, node_front, node_back,
-            x + start * dx, y + start * dy, z + start * dz, dx, dy, dz, max_t - start,
-            stack_node, stack_t0, stack_t1,
+            node_plane,
+            node_front,
+            node_back,
+            x + start * dx,
+            y + start * dy,
+            z + start * dz,
+            dx,
+            dy,
+            dz,
+            max_t - start,
+            stack_node,
+            stack_t0,
+            stack_t1,
         )
         if t + margin >= max_t:
             return max_t
@@ -454,9 +514,20 @@ def collide_bsp(
             best_k = -1
             for k in range(direction_count):
                 t = _push_distance(
-                    node_plane, node_front, node_back, lx, ly, lz,
-                    directions[k, 0], directions[k, 1], directions[k, 2], margin, best,
-                    stack_node, stack_t0, stack_t1,
+                    node_plane,
+                    node_front,
+                    node_back,
+                    lx,
+                    ly,
+                    lz,
+                    directions[k, 0],
+                    directions[k, 1],
+                    directions[k, 2],
+                    margin,
+                    best,
+                    stack_node,
+                    stack_t0,
+                    stack_t1,
                 )
                 if t < best:
                     best = t
@@ -466,9 +537,15 @@ def collide_bsp(
             lx += best * directions[best_k, 0]
             ly += best * directions[best_k, 1]
             lz += best * directions[best_k, 2]
-            vertex_pos[v, 0] = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]  # outputs
-            vertex_pos[v, 1] = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]  # outputs
-            vertex_pos[v, 2] = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]  # outputs
+            vertex_pos[v, 0] = (
+                base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
+            )  # outputs
+            vertex_pos[v, 1] = (
+                base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
+            )  # outputs
+            vertex_pos[v, 2] = (
+                base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
+            )  # outputs
             depth = max(depth, best)
             count += 1
         out_depth[p] = depth  # outputs

@@ -108,9 +108,7 @@ def add_bend_forces(
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def add_external_forces(
-    vel, mass, damping, drag, air_vel, gravity, a, b, force
-):  # outputs: force
+def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force):  # outputs: force
     """Gravity m g, air drag -c_d (v - v_air) and damping -c_m v on every vertex."""
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
     for i in range(a, b):
@@ -206,7 +204,9 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def measure_bend_rest_all(rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest):
+def measure_bend_rest_all(
+    rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest
+):
     # outputs: tangent, length (scratch), bend_rest
     """measure_bend_rest over every strand of a rest shape (run once by the builder)."""
     for s in range(len(strand_offsets) - 1):

@@ -157,9 +157,7 @@ def _project_stretch(pos, inv_mass, rest_length, compliance, lam, j):  # outputs
 
 
 @njit(cache=True, inline="always", fastmath=True)
-def _project_bend(
-    pos, inv_mass, bend_target, root_dir, compliance, lam, a, i
-):  # outputs: pos, lam
+def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):  # outputs: pos, lam
     """XPBD vector constraint C = t_i - t_{i-1} - r_i (3 rows) at vertex i.
 
     Gradients: dC/dx_{i+1} = P_i / l_i = B, dC/dx_{i-1} = P_{i-1} / l_{i-1} = A,
@@ -280,7 +278,9 @@ def step_pbd(
                 for k in range(3):
                     pos_prev[i, k] = pos[i, k]
                     if i > a:
-                        vel[i, k] = (m * vel[i, k] + h * (m * gravity[k] + cd * air_vel[i, k])) / den
+                        vel[i, k] = (
+                            m * vel[i, k] + h * (m * gravity[k] + cd * air_vel[i, k])
+                        ) / den
                         pos[i, k] += h * vel[i, k]
                     else:
                         pos[i, k] = root_pos[s, k]
@@ -291,7 +291,9 @@ def step_pbd(
             first_bend = a if clamped else a + 1
             for _ in range(iterations):
                 for j in range(a, b - 1):
-                    _project_stretch(pos, inv_mass, rest_length, inv_h2 / stretch_k[j], lam_stretch, j)
+                    _project_stretch(
+                        pos, inv_mass, rest_length, inv_h2 / stretch_k[j], lam_stretch, j
+                    )
                     if j >= first_bend and bend_k[j] > 0.0:
                         _project_bend(
                             pos, inv_mass, bend_target, root_frame[s, 0], inv_h2 / bend_k[j],

@@ -8,7 +8,15 @@ from sim.solvers.explicit import SolverExplicit
 from sim.solvers.implicit import SolverImplicit
 from sim.solvers.pbd import SolverPbd
 
-__all__ = ["SOLVERS", "Solver", "SolverExplicit", "SolverImplicit", "SolverPbd", "StepInputs", "make_solver"]
+__all__ = [
+    "SOLVERS",
+    "Solver",
+    "SolverExplicit",
+    "SolverImplicit",
+    "SolverPbd",
+    "StepInputs",
+    "make_solver",
+]
 
 SOLVERS: dict[str, type[Solver]] = {
     "explicit": SolverExplicit,

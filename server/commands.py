@@ -1,0 +1,197 @@
+"""Control commands: JSON -> a validated edit for Simulation.submit, or a reason.
+
+A command is a JSON object with one or more of these keys (DESIGN §4):
+
+    {"wind": {"velocity": [5, 0, 0], "turbulence": 0.3}}
+    {"gravity": [0, 0, -9.81]}
+    {"hair": {"bend_stiffness": 1e-8, "damping": 0.5, "drag": 1e-4, "color": [0.3, 0.2, 0.1],
+              "stretch_stiffness": 13, "mass_per_length": 5e-6, "length": 0.3, "segments": 24}}
+    {"base": {"position": [0, 0, 0], "orientation": [1, 0, 0, 0]}}   (w, x, y, z)
+    {"base": {"scripted": true}}          hand the base back to the scene's motion script
+    {"pause": true}   {"resume": true}   {"reset": true}   {"step": 1}  (frames, while paused)
+    {"integrator": "pbd"}   {"substeps": 4}   {"dt": 0.002}
+    {"record": {"start": "name.mcap"}}   {"record": {"stop": true}}   (handled by the server)
+
+Everything else is refused with a reason that names the key. Numbers must be finite and
+in range; payloads are limited in size and nesting.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+__all__ = ["MAX_PAYLOAD_BYTES", "CommandError", "parse_command", "parse_payload"]
+
+MAX_PAYLOAD_BYTES = 16 * 1024
+MAX_DEPTH = 4
+
+# key -> (low, high) inclusive ranges of hair properties, SI
+HAIR_RANGES: dict[str, tuple[float, float]] = {
+    "bend_stiffness": (0.0, 1e-2),
+    "stretch_stiffness": (1e-6, 1e6),
+    "damping": (0.0, 1e4),
+    "drag": (0.0, 1e2),
+    "mass_per_length": (1e-9, 1e2),
+    "length": (1e-3, 10.0),
+}
+
+
+class CommandError(ValueError):
+    """A refused command; str() is the reason to send back."""
+
+
+def _depth(obj: Any, level: int = 0) -> int:
+    if level > MAX_DEPTH + 1:
+        return level
+    if isinstance(obj, dict):
+        return max([_depth(v, level + 1) for v in obj.values()] or [level + 1])
+    if isinstance(obj, list):
+        return max([_depth(v, level + 1) for v in obj] or [level + 1])
+    return level
+
+
+def _number(value: Any, key: str, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CommandError(f"{key}: expected a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise CommandError(f"{key}: must be finite, got {value!r}")
+    if not low <= v <= high:
+        raise CommandError(f"{key}: {v:g} is out of range [{low:g}, {high:g}]")
+    return v
+
+
+def _vector(value: Any, key: str, size: int, bound: float) -> list[float]:
+    if not isinstance(value, list) or len(value) != size:
+        raise CommandError(f"{key}: expected a list of {size} numbers")
+    return [_number(v, f"{key}[{i}]", -bound, bound) for i, v in enumerate(value)]
+
+
+def _integer(value: Any, key: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise CommandError(f"{key}: expected an integer, got {value!r}")
+    if not low <= value <= high:
+        raise CommandError(f"{key}: {value} is out of range [{low}, {high}]")
+    return value
+
+
+def _table(value: Any, key: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise CommandError(f"{key}: expected an object")
+    if not value:
+        raise CommandError(f"{key}: empty object")
+    for k in value:
+        if k not in allowed:
+            raise CommandError(f"{key}.{k}: unknown key; expected one of {', '.join(allowed)}")
+    return value
+
+
+def _flag(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise CommandError(f"{key}: expected true or false")
+    return value
+
+
+def parse_command(obj: Any) -> dict[str, Any]:
+    """Validate a decoded JSON command; returns the edit (same shape, checked values)."""
+    if not isinstance(obj, dict):
+        raise CommandError(f"a command is a JSON object, got {type(obj).__name__}")
+    if not obj:
+        raise CommandError("empty command")
+    if _depth(obj) > MAX_DEPTH:
+        raise CommandError(f"command nested deeper than {MAX_DEPTH} levels")
+    edit: dict[str, Any] = {}
+    for key, value in obj.items():
+        if key == "wind":
+            t = _table(value, "wind", ("velocity", "turbulence"))
+            w: dict[str, Any] = {}
+            if "velocity" in t:
+                w["velocity"] = _vector(t["velocity"], "wind.velocity", 3, 100.0)
+            if "turbulence" in t:
+                w["turbulence"] = _number(t["turbulence"], "wind.turbulence", 0.0, 1.0)
+            edit["wind"] = w
+        elif key == "gravity":
+            edit["gravity"] = _vector(value, "gravity", 3, 1000.0)
+        elif key == "hair":
+            t = _table(value, "hair", (*HAIR_RANGES, "color", "segments"))
+            h: dict[str, Any] = {}
+            for k, v in t.items():
+                if k == "color":
+                    rgb = _vector(v, "hair.color", 3, 1.0)
+                    if min(rgb) < 0:
+                        raise CommandError("hair.color: components must be in [0, 1]")
+                    h["color"] = rgb
+                elif k == "segments":
+                    h["segments"] = _integer(v, "hair.segments", 1, 256)
+                else:
+                    h[k] = _number(v, f"hair.{k}", *HAIR_RANGES[k])
+            edit["hair"] = h
+        elif key == "base":
+            t = _table(value, "base", ("position", "orientation", "scripted"))
+            b: dict[str, Any] = {}
+            if "position" in t:
+                b["position"] = _vector(t["position"], "base.position", 3, 1000.0)
+            if "orientation" in t:
+                q = _vector(t["orientation"], "base.orientation", 4, 1e6)
+                if math.sqrt(sum(c * c for c in q)) < 1e-9:
+                    raise CommandError("base.orientation: zero quaternion (w, x, y, z)")
+                b["orientation"] = q
+            if "scripted" in t:
+                b["scripted"] = _flag(t["scripted"], "base.scripted")
+            edit["base"] = b
+        elif key in ("pause", "resume", "reset"):
+            if not _flag(value, key):
+                raise CommandError(f"{key}: only true is meaningful")
+            if key == "reset":
+                edit["reset"] = True
+            else:
+                edit["pause"] = key == "pause"
+        elif key == "step":
+            edit["step"] = _integer(value, "step", 1, 1000)
+        elif key == "integrator":
+            if value not in ("explicit", "implicit", "pbd"):
+                raise CommandError(
+                    f"integrator: unknown {value!r}; expected 'explicit', 'implicit' or 'pbd'"
+                )
+            edit["integrator"] = value
+        elif key == "substeps":
+            edit["substeps"] = _integer(value, "substeps", 1, 1000)
+        elif key == "dt":
+            edit["dt"] = _number(value, "dt", 1e-7, 0.1)
+        elif key == "record":
+            t = _table(value, "record", ("start", "stop"))
+            if "start" in t:
+                name = t["start"]
+                if not isinstance(name, str) or not name:
+                    raise CommandError("record.start: expected a file name")
+                edit["record"] = {"start": name}
+            elif _flag(t["stop"], "record.stop"):
+                edit["record"] = {"stop": True}
+            else:
+                raise CommandError("record.stop: only true is meaningful")
+        else:
+            raise CommandError(
+                f"{key}: unknown command; expected wind, gravity, hair, base, pause, resume, "
+                "reset, step, integrator, substeps, dt or record"
+            )
+    return edit
+
+
+def parse_payload(payload: bytes | str) -> dict[str, Any]:
+    """Size check, JSON decode (no NaN/Infinity literals), then parse_command."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise CommandError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        text = payload.decode("utf-8") if isinstance(payload, bytes) else payload
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except UnicodeDecodeError as exc:
+        raise CommandError(f"payload is not UTF-8: {exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise CommandError(f"malformed JSON: {exc}") from exc
+    return parse_command(obj)
+
+
+def _reject_constant(name: str) -> Any:
+    raise CommandError(f"{name} is not a number JSON allows")
