@@ -9,14 +9,23 @@ Layout, little-endian (offsets in bytes)::
 
     0   4s   magic b"HSF1"
     4   u32  header length H (positions start at byte H)
-    8   u16  version (WIRE_VERSION = 1)
+    8   u16  version (WIRE_VERSION = 2)
     10  u16  dtype (1 float32, 2 float16, 3 uint16 quantised in a bounding box)
     12  u64  frame index
     20  f64  simulated time [s]
     28  u32  vertex count V
     32  u32  strand count S
-    36  f32 x3 bounding-box min [m], f32 x3 bounding-box max [m]  (dtype 3 only)
+    36  f32 x3 bounding-box min [m], f32 x3 bounding-box max [m]  (dtype 3; zero otherwise)
+    --- version 2 (H >= 128) ---
+    60  u32  flags: bit 0 base_pos, bit 1 base_quat, bit 2 control_seq present
+    64  f64 x3 base position [m] (world)
+    88  f64 x4 base orientation, unit quaternion (w, x, y, z), world-from-base
+    120 u64  control sequence number: the last control command applied before this frame
     H   V x 3 positions of the given dtype, row-major (x, y, z per vertex)
+
+A version-1 writer wrote H = 36 (float32, float16) or 60 (uint16); this
+module writes version 2 with H = 128 for every dtype and still decodes
+version 1 (the version-2 fields are then None).
 
 Versioning: a writer adding fields appends them to the header (before the
 positions) and raises both H and the version. A reader uses H to find the
@@ -37,6 +46,7 @@ __all__ = [
     "DTYPE_CODES",
     "HEADER_SIZE",
     "HEADER_SIZE_QUANTISED",
+    "HEADER_SIZE_V2",
     "WIRE_MAGIC",
     "WIRE_VERSION",
     "Frame",
@@ -48,16 +58,23 @@ __all__ = [
 
 WIRE_MAGIC = b"HSF1"
 """First four bytes of every frame."""
-WIRE_VERSION = 1
-"""Header version this module writes; it decodes this and every newer version."""
+WIRE_VERSION = 2
+"""Header version this module writes; it decodes versions 1, 2 and every newer version."""
 
 # magic, header length, version, dtype, index, time, vertex count, strand count
 _FIXED = struct.Struct("<4sIHHQdII")
 _BBOX = struct.Struct("<6f")
+# flags, base position (3 f64), base quaternion (4 f64), control sequence number
+_V2 = struct.Struct("<I3d4dQ")
 HEADER_SIZE = _FIXED.size  # 36
-"""Bytes of the fixed header fields (the header length written for float32/float16)."""
+"""Bytes of the fixed header fields: the smallest valid header (a version-1 float32/float16)."""
 HEADER_SIZE_QUANTISED = _FIXED.size + _BBOX.size  # 60
-"""Header length written for dtype uint16 (fixed fields + bounding box)."""
+"""Smallest header of a uint16 frame (fixed fields + bounding box)."""
+HEADER_SIZE_V2 = HEADER_SIZE_QUANTISED + _V2.size  # 128
+"""Header length this module writes (version 2, every dtype); positions start here."""
+_FLAG_BASE_POS = 1
+_FLAG_BASE_QUAT = 2
+_FLAG_CONTROL_SEQ = 4
 
 DTYPE_CODES: dict[str, int] = {"float32": 1, "float16": 2, "uint16": 3}
 """Wire dtype name -> code stored at byte 10."""
@@ -88,6 +105,15 @@ class Frame:
             decoded from `bytes`).
         strand_count: number of strands in `positions` (0 when the producer
             does not say).
+        base_pos: [m], shape (3,) float64, the base's world position at `time`,
+            or None when the producer does not say (wire version 1).
+        base_quat: shape (4,) float64, the base's world-from-base unit quaternion
+            (w, x, y, z) at `time`, or None.
+        control_seq: sequence number of the last control command applied before
+            this frame (the service numbers accepted commands 1, 2, ...; 0: none
+            yet), or None when the producer does not say. A client that sent a
+            command numbered n sees its effect in the first frame with
+            control_seq >= n.
 
     Frames compare by identity (`eq=False`): comparing arrays element-wise is
     the caller's choice (`np.array_equal(a.positions, b.positions)`).
@@ -97,6 +123,9 @@ class Frame:
     time: float  # [s] simulated
     positions: np.ndarray  # [m] (vertex_count, 3)
     strand_count: int = 0
+    base_pos: np.ndarray | None = None  # [m] (3,)
+    base_quat: np.ndarray | None = None  # (4,) w, x, y, z
+    control_seq: int | None = None
 
     def __post_init__(self) -> None:
         positions = self.positions
@@ -113,6 +142,16 @@ class Frame:
             raise ValueError(f"Frame.index must be in [0, 2**64), got {self.index}")
         if not 0 <= int(self.strand_count) <= _U32_MAX:
             raise ValueError(f"Frame.strand_count must be in [0, 2**32), got {self.strand_count}")
+        for name, size in (("base_pos", 3), ("base_quat", 4)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            array = np.asarray(value, dtype=np.float64)
+            if array.shape != (size,):
+                raise ValueError(f"Frame.{name} must have shape ({size},), got {array.shape}")
+            object.__setattr__(self, name, array)
+        if self.control_seq is not None and not 0 <= int(self.control_seq) <= _U64_MAX:
+            raise ValueError(f"Frame.control_seq must be in [0, 2**64), got {self.control_seq}")
 
     @property
     def vertex_count(self) -> int:
@@ -164,22 +203,25 @@ def encode_frame(
     vertex_count = positions.shape[0]
     if code == 3:
         payload, bbox = _quantise(positions)
-        header = _FIXED.pack(
-            WIRE_MAGIC,
-            HEADER_SIZE_QUANTISED,
-            WIRE_VERSION,
-            code,
-            int(frame.index),
-            float(frame.time),
-            vertex_count,
-            int(frame.strand_count),
-        ) + _BBOX.pack(*bbox)
     else:
         # No copy when the positions are already C-contiguous in the wire dtype.
         payload = np.ascontiguousarray(positions, dtype=_CODE_TO_NUMPY[code])
-        header = _FIXED.pack(
+        bbox = (0.0,) * 6
+    flags = 0
+    base_pos = (0.0, 0.0, 0.0)
+    base_quat = (1.0, 0.0, 0.0, 0.0)
+    if frame.base_pos is not None:
+        flags |= _FLAG_BASE_POS
+        base_pos = tuple(float(v) for v in frame.base_pos)
+    if frame.base_quat is not None:
+        flags |= _FLAG_BASE_QUAT
+        base_quat = tuple(float(v) for v in frame.base_quat)
+    if frame.control_seq is not None:
+        flags |= _FLAG_CONTROL_SEQ
+    header = (
+        _FIXED.pack(
             WIRE_MAGIC,
-            HEADER_SIZE,
+            HEADER_SIZE_V2,
             WIRE_VERSION,
             code,
             int(frame.index),
@@ -187,6 +229,9 @@ def encode_frame(
             vertex_count,
             int(frame.strand_count),
         )
+        + _BBOX.pack(*bbox)
+        + _V2.pack(flags, *base_pos, *base_quat, int(frame.control_seq or 0))
+    )
     # join copies the array's buffer straight into the result: one copy, no tobytes().
     # (reshape(-1) is a view of a contiguous array; memoryview cannot cast a 0-length 2-D one.)
     return b"".join((header, memoryview(payload.reshape(-1)).cast("B")))
@@ -229,7 +274,8 @@ def decode_frame(data: bytes | bytearray | memoryview) -> Frame:
     Raises:
         FrameDecodeError: data too short, bad magic, header length smaller than
             the fixed fields or larger than the data, version 0, unknown dtype,
-            or a payload whose size is not vertex_count * 3 * itemsize.
+            a version >= 2 header shorter than its fields (128 bytes), or a
+            payload whose size is not vertex_count * 3 * itemsize.
     """
     buf = memoryview(data).cast("B")
     size = buf.nbytes
@@ -261,6 +307,11 @@ def decode_frame(data: bytes | bytearray | memoryview) -> Frame:
             f"header length {header_length} too small for a uint16 frame, "
             f"whose bounding box needs {HEADER_SIZE_QUANTISED}"
         )
+    if version >= 2 and header_length < HEADER_SIZE_V2:
+        raise FrameDecodeError(
+            f"header length {header_length} too small for version {version}, "
+            f"whose fields need {HEADER_SIZE_V2}"
+        )
     payload = size - header_length
     expected = vertex_count * 3 * wire_dtype.itemsize
     if payload != expected:
@@ -279,4 +330,21 @@ def decode_frame(data: bytes | bytearray | memoryview) -> Frame:
         lo, hi = box[:3], box[3:]
         step = (hi - lo) / _QUANT_LEVELS
         positions = (raw * step + lo).astype(np.float32)
-    return Frame(index=index, time=time, positions=positions, strand_count=strand_count)
+    base_pos = base_quat = control_seq = None
+    if version >= 2:
+        flags, *rest = _V2.unpack_from(buf, HEADER_SIZE_QUANTISED)
+        if flags & _FLAG_BASE_POS:
+            base_pos = np.array(rest[0:3], dtype=np.float64)
+        if flags & _FLAG_BASE_QUAT:
+            base_quat = np.array(rest[3:7], dtype=np.float64)
+        if flags & _FLAG_CONTROL_SEQ:
+            control_seq = int(rest[7])
+    return Frame(
+        index=index,
+        time=time,
+        positions=positions,
+        strand_count=strand_count,
+        base_pos=base_pos,
+        base_quat=base_quat,
+        control_seq=control_seq,
+    )

@@ -268,7 +268,8 @@ class Simulation:
             time=self.state.time,
             positions=self.state.vertex_pos.copy(),
             strand_count=self.model.strand_count,
-        )
+            base_pos=self.state.base_pos.copy(), base_quat=self.state.base_quat.copy(),
+        )  # fmt: skip
 
     def advance(self, steps: int) -> None:
         """``steps`` solver steps of dt with collision, constraints and the guard."""

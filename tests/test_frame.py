@@ -15,6 +15,7 @@ from hypothesis.extra import numpy as hnp
 from sim.frame import (
     HEADER_SIZE,
     HEADER_SIZE_QUANTISED,
+    HEADER_SIZE_V2,
     WIRE_VERSION,
     Frame,
     FrameDecodeError,
@@ -58,6 +59,25 @@ def _with_extra_header(data: bytes, extra: bytes, *, version: int | None = None)
     return bytes(out)
 
 
+def _v1(frame: Frame, *, code: int = 1) -> bytes:
+    """A version-1 frame as the version-1 writer made it: H = 36, positions float32 (code 1)
+    or, with code=3, a header that claims uint16 but lacks the box (malformed)."""
+    header = struct.pack(
+        "<4sIHHQdII",
+        b"HSF1",
+        36,
+        1,
+        code,
+        frame.index,
+        frame.time,
+        frame.vertex_count,
+        frame.strand_count,
+    )
+    if code == 3:
+        return header + frame.positions.astype("<u2").tobytes()
+    return header + frame.positions.astype("<f4").tobytes()
+
+
 # --- round trips ---------------------------------------------------------------------------
 
 
@@ -88,7 +108,7 @@ def test_float32_encode_from_float64_rounds_to_float32() -> None:
 def test_float16_round_trip_within_float16_rounding() -> None:
     frame = _frame(200)
     data = encode_frame(frame, dtype="float16")
-    assert len(data) == HEADER_SIZE + 200 * 3 * 2
+    assert len(data) == HEADER_SIZE_V2 + 200 * 3 * 2
     decoded = decode_frame(data)
     assert decoded.positions.dtype == np.float32
     p = frame.positions.astype(np.float64)
@@ -99,7 +119,7 @@ def test_float16_round_trip_within_float16_rounding() -> None:
 def test_uint16_round_trip_within_quantisation_bound() -> None:
     frame = _frame(500)
     data = encode_frame(frame, dtype="uint16")
-    assert len(data) == HEADER_SIZE_QUANTISED + 500 * 3 * 2
+    assert len(data) == HEADER_SIZE_V2 + 500 * 3 * 2
     decoded = decode_frame(data)
     lo, hi = frame.positions.min(axis=0), frame.positions.max(axis=0)
     bound = quantisation_error_bound(lo, hi)
@@ -114,11 +134,11 @@ def test_uint16_header_carries_bounding_box() -> None:
     frame = _frame(50)
     data = encode_frame(frame, dtype="uint16")
     header = _minimal_header(data)
-    assert header["header_length"] == 60 and header["dtype"] == 3
+    assert header["header_length"] == 128 and header["dtype"] == 3
     box = struct.unpack_from("<6f", data, 36)
     np.testing.assert_array_equal(box[:3], frame.positions.min(axis=0))
     np.testing.assert_array_equal(box[3:], frame.positions.max(axis=0))
-    codes = np.frombuffer(data, dtype="<u2", offset=60).reshape(50, 3)
+    codes = np.frombuffer(data, dtype="<u2", offset=128).reshape(50, 3)
     assert codes.min() == 0 and codes.max() == 65535
 
 
@@ -178,7 +198,7 @@ def test_header_fields_at_documented_offsets() -> None:
     header = _minimal_header(data)
     assert header == {
         "magic": b"HSF1",
-        "header_length": 36,
+        "header_length": 128,
         "version": WIRE_VERSION,
         "dtype": 1,
         "index": 2**40 + 3,
@@ -186,10 +206,12 @@ def test_header_fields_at_documented_offsets() -> None:
         "vertex_count": 9,
         "strand_count": 4,
     }
-    assert WIRE_VERSION == 1
-    assert len(data) == 36 + 9 * 12
+    assert WIRE_VERSION == 2
+    assert len(data) == 128 + 9 * 12
+    assert struct.unpack_from("<6f", data, 36) == (0.0,) * 6  # no box for float32
+    assert struct.unpack_from("<I", data, 60)[0] == 0  # no base pose, no control_seq
     np.testing.assert_array_equal(
-        np.frombuffer(data, dtype="<f4", offset=36).reshape(9, 3), frame.positions
+        np.frombuffer(data, dtype="<f4", offset=128).reshape(9, 3), frame.positions
     )
     assert _minimal_header(encode_frame(frame, dtype="float16"))["dtype"] == 2
     assert _minimal_header(encode_frame(frame, dtype="uint16"))["dtype"] == 3
@@ -223,6 +245,71 @@ def test_documented_decoder_in_wire_md(dtype: str) -> None:
         assert (index, time, strands) == (frame.index, frame.time, frame.strand_count)
         assert positions.dtype == np.float32
         np.testing.assert_array_equal(positions, decode_frame(data).positions)
+    decode_base = namespace["decode_base"]
+    posed = Frame(1, 0.0, frame.positions, 1, base_pos=[1.0, 2.0, 3.0], control_seq=5)
+    assert decode_base(encode_frame(posed, dtype=dtype)) == ((1.0, 2.0, 3.0), None, 5)  # type: ignore[operator]
+    assert decode_base(_v1(frame)) == (None, None, None)  # type: ignore[operator]
+
+
+# --- version 2: base pose and control sequence number ----------------------------------------
+
+
+def test_base_pose_and_control_seq_round_trip() -> None:
+    positions = _frame(6).positions
+    frame = Frame(
+        index=3,
+        time=0.05,
+        positions=positions,
+        strand_count=2,
+        base_pos=np.array([0.1, -0.2, 1.5]),
+        base_quat=np.array([0.5, 0.5, -0.5, 0.5]),
+        control_seq=2**40 + 7,
+    )
+    for dtype in ("float32", "float16", "uint16"):
+        data = encode_frame(frame, dtype=dtype)
+        assert struct.unpack_from("<I", data, 4)[0] == HEADER_SIZE_V2
+        assert struct.unpack_from("<I", data, 60)[0] == 0b111
+        assert struct.unpack_from("<3d", data, 64) == (0.1, -0.2, 1.5)
+        assert struct.unpack_from("<4d", data, 88) == (0.5, 0.5, -0.5, 0.5)
+        assert struct.unpack_from("<Q", data, 120)[0] == 2**40 + 7
+        decoded = decode_frame(data)
+        assert decoded.base_pos is not None and decoded.base_quat is not None
+        assert decoded.base_pos.tolist() == [0.1, -0.2, 1.5]
+        assert decoded.base_quat.tolist() == [0.5, 0.5, -0.5, 0.5]
+        assert decoded.control_seq == 2**40 + 7
+
+
+def test_absent_version2_fields_decode_as_none() -> None:
+    decoded = decode_frame(encode_frame(_frame(3)))
+    assert decoded.base_pos is None and decoded.base_quat is None and decoded.control_seq is None
+    only_seq = Frame(0, 0.0, np.zeros((1, 3), np.float32), control_seq=0)
+    assert decode_frame(encode_frame(only_seq)).control_seq == 0
+
+
+def test_version1_frame_still_decodes() -> None:
+    frame = _frame(8)
+    decoded = decode_frame(_v1(frame))
+    assert (decoded.index, decoded.time, decoded.strand_count) == (42, 1.25, 3)
+    assert decoded.base_pos is None and decoded.control_seq is None
+    np.testing.assert_array_equal(decoded.positions, frame.positions)
+
+
+def test_version1_reader_decodes_version2_frame() -> None:
+    """A reader that knows only version 1 (fixed fields, positions at H) reads a v2 frame."""
+    frame = Frame(1, 0.5, _frame(5).positions, 1, base_pos=np.ones(3), control_seq=9)
+    data = encode_frame(frame)
+    header = _minimal_header(data)
+    positions = np.frombuffer(data, "<f4", header["vertex_count"] * 3, header["header_length"])
+    np.testing.assert_array_equal(positions.reshape(-1, 3), frame.positions)
+
+
+def test_frame_validates_base_pose_shapes() -> None:
+    with pytest.raises(ValueError, match=r"base_pos must have shape \(3,\)"):
+        Frame(0, 0.0, np.zeros((1, 3)), base_pos=np.zeros(4))
+    with pytest.raises(ValueError, match=r"base_quat must have shape \(4,\)"):
+        Frame(0, 0.0, np.zeros((1, 3)), base_quat=[1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="control_seq"):
+        Frame(0, 0.0, np.zeros((1, 3)), control_seq=-1)
 
 
 # --- errors ------------------------------------------------------------------------------------
@@ -247,13 +334,14 @@ def _patched(fmt: str, offset: int, value: int) -> bytes:
         (b"XXXX" + _good()[4:], r"bad magic b'XXXX'"),
         (b"HSF2" + _good()[4:], r"bad magic b'HSF2'"),
         (_patched("<I", 4, 20), r"header length 20 is smaller than the fixed fields \(36\)"),
-        (_patched("<I", 4, 10_000), r"header length 10000 exceeds the frame's 96 bytes"),
+        (_patched("<I", 4, 10_000), r"header length 10000 exceeds the frame's 188 bytes"),
         (_patched("<H", 8, 0), r"version 0 is not valid"),
         (_patched("<H", 10, 9), r"unknown dtype code 9"),
         (_good()[:-1], r"payload is 59 bytes, expected 60 \(5 vertices x 3 x 4 bytes\)"),
         (_good() + b"\0" * 4, r"payload is 64 bytes, expected 60"),
         (_patched("<I", 28, 6), r"payload is 60 bytes, expected 72 \(6 vertices"),
-        (_patched("<H", 10, 3), r"header length 36 too small for a uint16 frame"),
+        (_patched("<I", 4, 60), r"header length 60 too small for version 2, whose fields need 128"),
+        (_v1(_frame(5), code=3), r"header length 36 too small for a uint16 frame"),
     ],
 )
 def test_decode_errors_say_what_is_wrong(data: bytes, pattern: str) -> None:

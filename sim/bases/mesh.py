@@ -401,7 +401,7 @@ def sample_mesh_roots(
     if density is not None:
         if not (np.isfinite(density) and density > 0):
             raise MeshError(f"{mesh.source}: density must be > 0 [1/m^2], got {density!r}")
-        count = int(round(density * total))
+        count = round(density * total)
     else:
         count = int(strand_count)
         if count < 0:

@@ -167,7 +167,7 @@ def build_bsp_tree(
     vertices: np.ndarray,
     faces: np.ndarray,
     *,
-    free_split_above: int = 24,
+    free_split_above: int = 64,
     candidate_count: int = 12,
     split_weight: float = 3.0,
     seed: int = 0,
@@ -301,6 +301,24 @@ def bsp_classify_point(
         )
         node = node_front[node] if s >= -BSP_EPS else node_back[node]
     return node == BSP_SOLID
+
+
+@njit(cache=True)
+def _solid_leaf_parent(node_plane, node_front, node_back, x, y, z):
+    """Like bsp_classify_point, but returns the node whose SOLID child holds the point
+    (its plane is a face plane the point lies behind), or -1 if the point is outside."""
+    node = 0
+    parent = -1
+    while node >= 0:
+        s = (
+            node_plane[node, 0] * x
+            + node_plane[node, 1] * y
+            + node_plane[node, 2] * z
+            - node_plane[node, 3]
+        )
+        parent = node
+        node = node_front[node] if s >= -BSP_EPS else node_back[node]
+    return parent if node == BSP_SOLID else -1
 
 
 @njit(cache=True, parallel=True)
@@ -473,10 +491,13 @@ def collide_bsp(
     """Push vertices that are inside the BSP solid out to ``margin`` beyond its surface.
 
     Each free vertex (inv_mass > 0) is taken into the base frame,
-    local = base_rot.T @ (x - base_pos); if it is in a solid leaf, rays are cast along
-    each of the K ``directions`` and it moves along the one with the shortest exit,
-    to exit + margin; the result is taken back to world coordinates. A vertex for
-    which no direction finds an exit is left alone.
+    local = base_rot.T @ (x - base_pos). If it is in a solid leaf, rays are cast along
+    the normal of the face plane that bounds that leaf (often close to the shortest
+    way out; its exit also bounds the other rays) and along each of the K
+    ``directions``; the vertex moves along the ray with the shortest exit, to
+    exit + margin (if that lands in another solid part, the ray goes on to its next
+    exit). The result is taken back to world coordinates. A vertex for which no ray
+    finds an exit is left alone.
 
     Args:
         vertex_pos: [m], shape (V, 3), float32 or float64; updated in place.
@@ -492,7 +513,6 @@ def collide_bsp(
         out_count: shape (P,), int64: vertices pushed per partition.
     """
     partition_count = partition_vertex_offsets.shape[0] - 1
-    direction_count = directions.shape[0]
     for p in prange(partition_count):
         stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
         stack_t0 = np.empty(BSP_MAX_DEPTH)
@@ -508,44 +528,39 @@ def collide_bsp(
             lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
             ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
             lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-            if not bsp_classify_point(node_plane, node_front, node_back, lx, ly, lz):
+            leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, lx, ly, lz)
+            if leaf_parent < 0:
                 continue
-            best = _FAR
-            best_k = -1
-            for k in range(direction_count):
+            bx = node_plane[leaf_parent, 0]
+            by = node_plane[leaf_parent, 1]
+            bz = node_plane[leaf_parent, 2]
+            best = _push_distance(
+                node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR,
+                stack_node, stack_t0, stack_t1,
+            )  # fmt: skip
+            for k in range(directions.shape[0]):
+                dx = directions[k, 0]
+                dy = directions[k, 1]
+                dz = directions[k, 2]
                 t = _push_distance(
-                    node_plane,
-                    node_front,
-                    node_back,
-                    lx,
-                    ly,
-                    lz,
-                    directions[k, 0],
-                    directions[k, 1],
-                    directions[k, 2],
-                    margin,
-                    best,
-                    stack_node,
-                    stack_t0,
-                    stack_t1,
-                )
+                    node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
+                    stack_node, stack_t0, stack_t1,
+                )  # fmt: skip
                 if t < best:
                     best = t
-                    best_k = k
-            if best_k < 0:
+                    bx, by, bz = dx, dy, dz
+            if best >= _FAR:
                 continue
-            lx += best * directions[best_k, 0]
-            ly += best * directions[best_k, 1]
-            lz += best * directions[best_k, 2]
-            vertex_pos[v, 0] = (
-                base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
-            )  # outputs
-            vertex_pos[v, 1] = (
-                base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
-            )  # outputs
-            vertex_pos[v, 2] = (
-                base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
-            )  # outputs
+            lx += best * bx
+            ly += best * by
+            lz += best * bz
+            # Back to world coordinates: x = base_rot @ local + base_pos.
+            x = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
+            y = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
+            z = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
+            vertex_pos[v, 0] = x  # outputs
+            vertex_pos[v, 1] = y  # outputs
+            vertex_pos[v, 2] = z  # outputs
             depth = max(depth, best)
             count += 1
         out_depth[p] = depth  # outputs

@@ -60,52 +60,47 @@ def banded_cholesky_solve(band, rhs, n):  # outputs: band (factor), rhs (solutio
 
 
 @njit(cache=True)
-def _add_block(band, rhs, vt, a, p, q, B, scale):  # outputs: band, rhs
-    """Add scale * B to K[p, q] (and its transpose to K[q, p]) of one strand.
-
-    p >= q are global vertex indices; free vertices are a+1.., row 3 (i - a - 1). The
-    product -scale * K v~ goes to the right-hand side for every block; only free-free
-    blocks go into the matrix."""
-    for al in range(3):
-        for be in range(3):
-            v = scale * B[al, be]
-            rhs_p = 3 * (p - a - 1) + al
-            if p > a:
-                rhs[rhs_p] -= v * vt[q, be]
-            if p != q and q > a:
-                rhs[3 * (q - a - 1) + be] -= v * vt[p, al]
-            if p > a and q > a:
-                r = rhs_p
-                c = 3 * (q - a - 1) + be
-                if r >= c:
-                    band[r, r - c] += v
+def _band_add(bnd, a, p, q, B, scale):  # outputs: bnd
+    """Add scale * B (3, 3) to the free-free block A[p, q] (p >= q, global vertex indices;
+    free vertices are a+1.., row 3 (i - a - 1)); blocks touching the root are skipped."""
+    if q <= a:
+        return
+    rp = 3 * (p - a - 1)
+    if p == q:
+        for al in range(3):
+            for be in range(al + 1):
+                bnd[rp + al, al - be] += scale * B[al, be]
+    else:
+        off = rp - 3 * (q - a - 1)
+        for al in range(3):
+            for be in range(3):
+                bnd[rp + al, off + al - be] += scale * B[al, be]
 
 
 @njit(cache=True)
-def _stretch_block(t, l, rest, k, out):  # outputs: out (3, 3)
-    """k [t t^T + max(0, 1 - L/l) (I - t t^T)]: PSD stretch stiffness of one segment."""
-    g = 1.0 - rest / l if l > rest else 0.0
-    for al in range(3):
-        for be in range(3):
-            tt = t[al] * t[be]
-            out[al, be] = k * (tt + g * ((1.0 if al == be else 0.0) - tt))
+def _projector(t0, t1, t2, inv_l2, out):  # outputs: out = (I - t t^T) / l^2
+    out[0, 0] = (1.0 - t0 * t0) * inv_l2
+    out[1, 1] = (1.0 - t1 * t1) * inv_l2
+    out[2, 2] = (1.0 - t2 * t2) * inv_l2
+    out[0, 1] = out[1, 0] = -t0 * t1 * inv_l2
+    out[0, 2] = out[2, 0] = -t0 * t2 * inv_l2
+    out[1, 2] = out[2, 1] = -t1 * t2 * inv_l2
 
 
 @njit(cache=True)
-def _projector(t, inv_l, out):  # outputs: out (3, 3)
-    for al in range(3):
-        for be in range(3):
-            out[al, be] = ((1.0 if al == be else 0.0) - t[al] * t[be]) * inv_l
+def _project(t0, t1, t2, inv_l, x0, x1, x2):
+    """(I - t t^T) x / l."""
+    d = t0 * x0 + t1 * x1 + t2 * x2
+    return (x0 - d * t0) * inv_l, (x1 - d * t1) * inv_l, (x2 - d * t2) * inv_l
 
 
 @njit(cache=True)
-def _matmul3(X, Y, c, out):  # outputs: out = c X Y
-    for al in range(3):
-        for be in range(3):
-            s = 0.0
-            for g in range(3):
-                s += X[al, g] * Y[g, be]
-            out[al, be] = c * s
+def _rhs_sub(r, a, i, scale, y0, y1, y2):  # outputs: r
+    if i > a:
+        q = 3 * (i - a - 1)
+        r[q] -= scale * y0
+        r[q + 1] -= scale * y1
+        r[q + 2] -= scale * y2
 
 
 @njit(cache=True, parallel=True)
@@ -169,42 +164,103 @@ def step_implicit(
                 for k in range(3):
                     bnd[row + k, 0] += diag
                     r[row + k] = h * force[i, k]
-            # stretch: K[j,j] = K[j+1,j+1] = S, K[j+1,j] = -S
+            # stretch segment j: K[j,j] = K[j+1,j+1] = S, K[j+1,j] = -S with
+            # S = k [t t^T + g (I - t t^T)], g = max(0, 1 - L/l). The right-hand side
+            # takes -h^2 K v~ matrix-free.
+            S = J[0]
             for j in range(a, b - 1):
-                _stretch_block(tangent[j], length[j], rest_length[j], stretch_k[j], J[0])
-                _add_block(bnd, r, vel_tilde, a, j, j, J[0], h2)
-                _add_block(bnd, r, vel_tilde, a, j + 1, j + 1, J[0], h2)
-                _add_block(bnd, r, vel_tilde, a, j + 1, j, J[0], -h2)
-            # bending (Gauss-Newton): K[p,q] = c J_p J_q with J_{i-1} = P_{i-1}/l_{i-1},
-            # J_{i+1} = P_i/l_i, J_i = -(J_{i-1} + J_{i+1}); the clamp has no J_{i-1}.
+                t0, t1, t2 = tangent[j, 0], tangent[j, 1], tangent[j, 2]
+                l = length[j]
+                k = stretch_k[j]
+                g = 1.0 - rest_length[j] / l if l > rest_length[j] else 0.0
+                _projector(t0, t1, t2, k * g, S)  # k g (I - t t^T) ...
+                S[0, 0] += k * t0 * t0  # ... + k t t^T
+                S[1, 1] += k * t1 * t1
+                S[2, 2] += k * t2 * t2
+                S[0, 1] += k * t0 * t1
+                S[1, 0] += k * t0 * t1
+                S[0, 2] += k * t0 * t2
+                S[2, 0] += k * t0 * t2
+                S[1, 2] += k * t1 * t2
+                S[2, 1] += k * t1 * t2
+                _band_add(bnd, a, j, j, S, h2)
+                _band_add(bnd, a, j + 1, j + 1, S, h2)
+                _band_add(bnd, a, j + 1, j, S, -h2)
+                d0 = vel_tilde[j + 1, 0] - vel_tilde[j, 0]
+                d1 = vel_tilde[j + 1, 1] - vel_tilde[j, 1]
+                d2 = vel_tilde[j + 1, 2] - vel_tilde[j, 2]
+                td = t0 * d0 + t1 * d1 + t2 * d2
+                y0 = k * (td * t0 + g * (d0 - td * t0))
+                y1 = k * (td * t1 + g * (d1 - td * t1))
+                y2 = k * (td * t2 + g * (d2 - td * t2))
+                _rhs_sub(r, a, j + 1, h2, y0, y1, y2)
+                _rhs_sub(r, a, j, -h2, y0, y1, y2)
+            # bending at i (Gauss-Newton, c J^T J): J_{i-1} = A = P_{i-1}/l_{i-1},
+            # J_{i+1} = B = P_i/l_i, J_i = -(A + B); A A = P_{i-1}/l_{i-1}^2 (P is a
+            # projector), so the only product is A B. The clamp (i = a) has A = 0.
+            AA = J[1]
+            BB = J[2]
+            AB = J[3]
+            T = J[4]
             first = a if clamped else a + 1
             for i in range(first, b - 1):
                 c = bend_k[i]
                 if c == 0.0:
                     continue
-                _projector(tangent[i], 1.0 / max(length[i], 1e-30), J[1])  # J_{i+1}
+                ch2 = c * h2
+                tb0, tb1, tb2 = tangent[i, 0], tangent[i, 1], tangent[i, 2]
+                inv_lb = 1.0 / max(length[i], 1e-30)
+                _projector(tb0, tb1, tb2, inv_lb * inv_lb, BB)
+                # J v~ and its distribution
+                e0 = vel_tilde[i + 1, 0] - vel_tilde[i, 0]
+                e1 = vel_tilde[i + 1, 1] - vel_tilde[i, 1]
+                e2 = vel_tilde[i + 1, 2] - vel_tilde[i, 2]
+                w0, w1, w2 = _project(tb0, tb1, tb2, inv_lb, e0, e1, e2)
                 if i > a:
-                    _projector(tangent[i - 1], 1.0 / max(length[i - 1], 1e-30), J[2])
-                else:
+                    ta0, ta1, ta2 = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
+                    inv_la = 1.0 / max(length[i - 1], 1e-30)
+                    f0 = vel_tilde[i - 1, 0] - vel_tilde[i, 0]
+                    f1 = vel_tilde[i - 1, 1] - vel_tilde[i, 1]
+                    f2 = vel_tilde[i - 1, 2] - vel_tilde[i, 2]
+                    u0, u1, u2 = _project(ta0, ta1, ta2, inv_la, f0, f1, f2)
+                    w0 += u0
+                    w1 += u1
+                    w2 += u2
+                bw0, bw1, bw2 = _project(tb0, tb1, tb2, inv_lb, w0, w1, w2)
+                _rhs_sub(r, a, i + 1, ch2, bw0, bw1, bw2)
+                _rhs_sub(r, a, i, -ch2, bw0, bw1, bw2)
+                _band_add(bnd, a, i + 1, i + 1, BB, ch2)
+                if i > a:
+                    aw0, aw1, aw2 = _project(ta0, ta1, ta2, inv_la, w0, w1, w2)
+                    _rhs_sub(r, a, i - 1, ch2, aw0, aw1, aw2)
+                    _rhs_sub(r, a, i, -ch2, aw0, aw1, aw2)
+                    _projector(ta0, ta1, ta2, inv_la * inv_la, AA)
+                    lab = max(length[i - 1], 1e-30) * max(length[i], 1e-30)
+                    for al in range(3):  # A B = (AA)(BB) l_{i-1} l_i
+                        for be in range(3):
+                            acc = 0.0
+                            for gg in range(3):
+                                acc += AA[al, gg] * BB[gg, be]
+                            AB[al, be] = acc * lab
+                    # K[i+1,i] = -c (BA + BB); K[i,i] = c (AA + AB + BA + BB)
+                    # K[i+1,i-1] = c BA; K[i,i-1] = -c (AA + BA); K[i-1,i-1] = c AA
                     for al in range(3):
                         for be in range(3):
-                            J[2, al, be] = 0.0
-                for al in range(3):
-                    for be in range(3):
-                        J[3, al, be] = -(J[1, al, be] + J[2, al, be])  # J_i
-                _matmul3(J[1], J[1], c, J[4])
-                _add_block(bnd, r, vel_tilde, a, i + 1, i + 1, J[4], h2)
-                _matmul3(J[1], J[3], c, J[4])
-                _add_block(bnd, r, vel_tilde, a, i + 1, i, J[4], h2)
-                _matmul3(J[3], J[3], c, J[4])
-                _add_block(bnd, r, vel_tilde, a, i, i, J[4], h2)
-                if i > a:
-                    _matmul3(J[1], J[2], c, J[4])
-                    _add_block(bnd, r, vel_tilde, a, i + 1, i - 1, J[4], h2)
-                    _matmul3(J[3], J[2], c, J[4])
-                    _add_block(bnd, r, vel_tilde, a, i, i - 1, J[4], h2)
-                    _matmul3(J[2], J[2], c, J[4])
-                    _add_block(bnd, r, vel_tilde, a, i - 1, i - 1, J[4], h2)
+                            T[al, be] = AB[be, al] + BB[al, be]
+                    _band_add(bnd, a, i + 1, i, T, -ch2)
+                    for al in range(3):
+                        for be in range(3):
+                            T[al, be] = AA[al, be] + AB[al, be] + AB[be, al] + BB[al, be]
+                    _band_add(bnd, a, i, i, T, ch2)
+                    for al in range(3):
+                        for be in range(3):
+                            T[al, be] = AB[be, al]
+                    _band_add(bnd, a, i + 1, i - 1, T, ch2)
+                    for al in range(3):
+                        for be in range(3):
+                            T[al, be] = AA[al, be] + AB[be, al]
+                    _band_add(bnd, a, i, i - 1, T, -ch2)
+                    _band_add(bnd, a, i - 1, i - 1, AA, ch2)
             ok = banded_cholesky_solve(bnd, r, n)
             if not ok:
                 failures += 1

@@ -23,7 +23,7 @@ from sim.kernels.forces import (
 __all__ = ["step_explicit", "step_pbd", "strand_forces"]
 
 
-@njit(cache=True, inline="always", fastmath=True)
+@njit(cache=True, fastmath=True)
 def strand_forces(
     pos,
     vel,
@@ -105,7 +105,7 @@ def step_explicit(
                 pos[a, k] = root_pos[s, k]
 
 
-@njit(cache=True, inline="always", fastmath=True)
+@njit(cache=True, fastmath=True)
 def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     """Solve the symmetric 3x3 system S x = r by cofactors."""
     c00 = s11 * s22 - s12 * s12
@@ -124,7 +124,7 @@ def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     return x0, x1, x2
 
 
-@njit(cache=True, inline="always", fastmath=True)
+@njit(cache=True, fastmath=True)
 def _edge(pos, j):
     ex = pos[j + 1, 0] - pos[j, 0]
     ey = pos[j + 1, 1] - pos[j, 1]
@@ -134,7 +134,7 @@ def _edge(pos, j):
     return ex * inv, ey * inv, ez * inv, inv
 
 
-@njit(cache=True, inline="always", fastmath=True)
+@njit(cache=True, fastmath=True)
 def _project_stretch(pos, inv_mass, rest_length, compliance, lam, j):  # outputs: pos, lam
     """XPBD distance constraint C = l - L on segment j (Macklin et al. 2016, eq. 18)."""
     ex = pos[j + 1, 0] - pos[j, 0]
@@ -156,7 +156,7 @@ def _project_stretch(pos, inv_mass, rest_length, compliance, lam, j):  # outputs
     pos[j + 1, 2] += wb * s * ez
 
 
-@njit(cache=True, inline="always", fastmath=True)
+@njit(cache=True, fastmath=True)
 def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):  # outputs: pos, lam
     """XPBD vector constraint C = t_i - t_{i-1} - r_i (3 rows) at vertex i.
 

@@ -1,0 +1,1132 @@
+"""MCAP recording: an in-process recorder sink, `hairsim record`, and the serve hooks.
+
+A recording is an MCAP file (https://mcap.dev) with zstd-compressed chunks and these
+records (docs/RECORDING.md describes them for readers in other languages):
+
+    topic /hairsim/frame    schema "hairsim.Frame" (encoding "hairsim-wire", the layout as
+                            text), message encoding "hairsim-frame-v1": one frame in the
+                            wire format of docs/WIRE.md (sim.frame.encode_frame)
+    topic /hairsim/control  schema "hairsim.Control" (jsonschema), message encoding "json":
+                            {"frame": k, "time": t, "edits": [...]}, the edits that
+                            Simulation applied before computing frame k
+    topic /hairsim/stats    schema "hairsim.Stats" (jsonschema), message encoding "json"
+    topic /hairsim/points   (optional, --foxglove) schema "foxglove.PointCloud"
+                            (jsonschema), message encoding "json": the vertices as points
+                            coloured per strand, so the file opens in Foxglove
+    attachment scene.toml   the scene file's text
+    metadata "hairsim"      the info object (scene, strand_offsets, colors, wire_version,
+                            frame_dt, ...), each value JSON-encoded (MCAP metadata values
+                            are strings)
+    metadata "hairsim.end"  written by a clean finish: frames written and dropped, error
+
+Log time (and publish time) is the simulated time in ns. The chunk size is one second of
+frames (frame bytes x frame rate), and a chunk is also closed after a second of wall time
+without messages, so at most about one second of data is ever in an unfinished chunk:
+a recorder killed with SIGKILL loses that chunk and nothing before it (server.replay reads
+every complete chunk of such a file).
+
+`SinkMcap` never blocks the loop (a full queue drops frames and counts them) unless it is
+made with when_full="block" (headless `hairsim record`, which must be lossless). I/O
+errors (a full disk, no permission) are logged, stop the recording and never reach the
+caller: the simulation runs on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import collections
+import contextlib
+import json
+import logging
+import math
+import re
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import numpy as np
+
+from sim.frame import DTYPE_CODES, WIRE_VERSION, Frame, encode_frame
+
+__all__ = [
+    "ATTACHMENT_SCENE",
+    "FOXGLOVE_POINTCLOUD_SCHEMA",
+    "FRAME_MESSAGE_ENCODING",
+    "FRAME_SCHEMA_NAME",
+    "METADATA_END",
+    "METADATA_INFO",
+    "TOPIC_CONTROL",
+    "TOPIC_FOXGLOVE",
+    "TOPIC_FRAME",
+    "TOPIC_STATS",
+    "RecordControl",
+    "SinkMcap",
+    "build_info",
+    "decode_metadata",
+    "encode_metadata",
+    "foxglove_point_cloud",
+    "mcap_writer",
+    "register",
+    "start_recording",
+]
+
+log = logging.getLogger("hairsim.record")
+
+WireDtype = Literal["float32", "float16", "uint16"]
+
+TOPIC_FRAME = "/hairsim/frame"
+TOPIC_CONTROL = "/hairsim/control"
+TOPIC_STATS = "/hairsim/stats"
+TOPIC_FOXGLOVE = "/hairsim/points"
+FRAME_SCHEMA_NAME = "hairsim.Frame"
+FRAME_SCHEMA_ENCODING = "hairsim-wire"
+FRAME_MESSAGE_ENCODING = "hairsim-frame-v1"
+"""Message encoding of /hairsim/frame: the `HSF1` wire format, any header version."""
+ATTACHMENT_SCENE = "scene.toml"
+METADATA_INFO = "hairsim"
+METADATA_END = "hairsim.end"
+RECORDING_FORMAT = 1
+"""Version of this file layout (topics, metadata keys); stored in the info object."""
+
+_MESSAGE_OVERHEAD = 31  # bytes of an MCAP message record besides its data
+_IDLE_FLUSH_S = 1.0  # [s] wall time without messages after which an open chunk is closed
+
+FRAME_SCHEMA_TEXT = """hairsim.Frame: one frame in the hairsim wire format (docs/WIRE.md).
+Little-endian. 0 magic "HSF1"; 4 u32 header length H; 8 u16 version; 10 u16 dtype
+(1 float32, 2 float16, 3 uint16 quantised in the bounding box); 12 u64 frame index;
+20 f64 simulated time [s]; 28 u32 vertex count V; 32 u32 strand count S;
+36 f32x3 bbox min, 48 f32x3 bbox max (dtype 3 only); fields a reader does not know
+may follow; positions (V x 3, row-major, the given dtype) start at byte H [m].
+Strands: metadata "hairsim", key strand_offsets (S + 1 vertex offsets, root first).
+"""
+
+CONTROL_SCHEMA: dict[str, Any] = {
+    "title": "hairsim.Control",
+    "description": "Control edits applied by the simulation before computing frame `frame` "
+    "(see server/commands.py for the vocabulary).",
+    "type": "object",
+    "properties": {
+        "frame": {"type": "integer", "minimum": 0, "description": "frame index"},
+        "time": {"type": "number", "description": "simulated time of that frame [s]"},
+        "edits": {"type": "array", "items": {"type": "object"}},
+    },
+    "required": ["frame", "time", "edits"],
+}
+
+STATS_SCHEMA: dict[str, Any] = {
+    "title": "hairsim.Stats",
+    "description": "Loop statistics at a frame (SI units; wall_s [s], max_speed [m/s], ...).",
+    "type": "object",
+    "properties": {
+        "frame": {"type": "integer", "minimum": 0},
+        "time": {"type": "number", "description": "simulated time [s]"},
+    },
+    "required": ["frame", "time"],
+}
+
+_NUMERIC_FLOAT32 = 7  # foxglove.NumericType
+_NUMERIC_UINT8 = 1
+
+
+def _vector3_schema(title: str, keys: str) -> dict[str, Any]:
+    return {
+        "title": title,
+        "type": "object",
+        "properties": {k: {"type": "number"} for k in keys},
+    }
+
+
+# Foxglove's well-known schema "foxglove.PointCloud" in its JSON-schema form (the JSON
+# message encoding: bytes are base64 strings). Foxglove recognises the schema by its exact
+# name; the JSON encoding needs no protobuf dependency.
+FOXGLOVE_POINTCLOUD_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.PointCloud",
+    "description": "A collection of N-dimensional points, which may contain additional "
+    "fields with information like normals, intensity, etc.",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
+        },
+        "frame_id": {"type": "string"},
+        "pose": {
+            "title": "foxglove.Pose",
+            "type": "object",
+            "properties": {
+                "position": _vector3_schema("foxglove.Vector3", "xyz"),
+                "orientation": _vector3_schema("foxglove.Quaternion", "xyzw"),
+            },
+        },
+        "point_stride": {"type": "integer", "minimum": 0},
+        "fields": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.PackedElementField",
+                "type": "object",
+                "properties": {
+                    "name": {"type": "string"},
+                    "offset": {"type": "integer", "minimum": 0},
+                    "type": {
+                        "title": "foxglove.NumericType",
+                        "oneOf": [
+                            {"title": name, "const": code}
+                            for code, name in enumerate(
+                                (
+                                    "UNKNOWN",
+                                    "UINT8",
+                                    "INT8",
+                                    "UINT16",
+                                    "INT16",
+                                    "UINT32",
+                                    "INT32",
+                                    "FLOAT32",
+                                    "FLOAT64",
+                                )
+                            )
+                        ],
+                    },
+                },
+            },
+        },
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+
+_POINT_DTYPE = np.dtype([("xyz", "<f4", (3,)), ("rgba", "u1", (4,))])  # 16 bytes a point
+_POINT_FIELDS = [
+    {"name": "x", "offset": 0, "type": _NUMERIC_FLOAT32},
+    {"name": "y", "offset": 4, "type": _NUMERIC_FLOAT32},
+    {"name": "z", "offset": 8, "type": _NUMERIC_FLOAT32},
+    {"name": "red", "offset": 12, "type": _NUMERIC_UINT8},
+    {"name": "green", "offset": 13, "type": _NUMERIC_UINT8},
+    {"name": "blue", "offset": 14, "type": _NUMERIC_UINT8},
+    {"name": "alpha", "offset": 15, "type": _NUMERIC_UINT8},
+]
+
+
+def foxglove_point_cloud(frame: Frame, vertex_rgba: np.ndarray | None) -> bytes:
+    """A `foxglove.PointCloud` JSON message of a frame's vertices.
+
+    Args:
+        frame: positions [m], shape (vertex_count, 3).
+        vertex_rgba: uint8 colours, shape (vertex_count, 4); None (or a different vertex
+            count) draws every point in one hair colour.
+
+    Returns:
+        UTF-8 JSON: timestamp = simulated time, frame_id "world", identity pose,
+        point_stride 16 (x, y, z float32 then red, green, blue, alpha uint8), data base64.
+    """
+    n = frame.vertex_count
+    points = np.empty(n, dtype=_POINT_DTYPE)
+    points["xyz"] = frame.positions
+    if vertex_rgba is not None and vertex_rgba.shape == (n, 4):
+        points["rgba"] = vertex_rgba
+    else:
+        points["rgba"] = (89, 56, 31, 255)
+    ns = max(0, round(frame.time * 1e9))
+    message = {
+        "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+        "frame_id": "world",
+        "pose": {
+            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+        "point_stride": _POINT_DTYPE.itemsize,
+        "fields": _POINT_FIELDS,
+        "data": base64.b64encode(points.tobytes()).decode("ascii"),
+    }
+    return json.dumps(message, separators=(",", ":")).encode()
+
+
+def _vertex_rgba(info: dict[str, Any]) -> np.ndarray | None:
+    """Per-vertex uint8 RGBA from the info object's strand colours and offsets."""
+    try:
+        offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
+        colors = np.asarray(info["colors"], dtype=np.float64).reshape(-1, 3)
+        counts = np.diff(offsets)
+        if len(counts) != len(colors) or np.any(counts < 0):
+            return None
+        rgb = np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
+        rgba = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], axis=1)
+        return np.repeat(rgba, counts, axis=0)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+# -- metadata -------------------------------------------------------------------------
+
+
+def encode_metadata(info: dict[str, Any]) -> dict[str, str]:
+    """The info object as MCAP metadata: every value JSON-encoded (values must be strings)."""
+    return {str(k): json.dumps(v, separators=(",", ":")) for k, v in info.items()}
+
+
+def decode_metadata(data: dict[str, str]) -> dict[str, Any]:
+    """Inverse of `encode_metadata`; a value that is not JSON is kept as the string."""
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        try:
+            out[k] = json.loads(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    return out
+
+
+def build_info(
+    sim: Any, *, dtype: WireDtype = "float32", base: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The info object of a recording (the `info` queryable's object plus recording keys).
+
+    Args:
+        sim: a `sim.simulation.Simulation` (its spec, model and frame index are read).
+        dtype: the wire dtype the frames are recorded in.
+        base: the service's own info object (Loop.info()); its keys are kept unless
+            this function sets them.
+
+    Returns:
+        JSON-able dict with at least scene, strand_offsets (S + 1), colors (S x 3 linear
+        RGB 0..1), wire_version, plus frame_dt [s], frame_rate [Hz], vertex_count,
+        strand_count, dtype, simulation (the effective solver settings, which
+        `--verify` applies over the attached scene text), scene_source, start_frame,
+        recording_format and format (the frame message encoding).
+    """
+    spec, model = sim.spec, sim.model
+    s = spec.simulation
+    info = dict(base or {})
+    info.update(
+        {
+            "scene": spec.name,
+            "strand_offsets": [int(v) for v in model.strand_offsets],
+            "colors": np.round(np.asarray(model.strand_color, dtype=np.float64), 5).tolist(),
+            "wire_version": WIRE_VERSION,
+            "format": FRAME_MESSAGE_ENCODING,
+            "recording_format": RECORDING_FORMAT,
+            "dtype": dtype,
+            "frame_dt": float(sim.frame_dt),
+            "frame_rate": 1.0 / float(sim.frame_dt),
+            "vertex_count": int(model.vertex_count),
+            "strand_count": int(model.strand_count),
+            "simulation": {
+                "integrator": s.integrator,
+                "dt": s.dt,
+                "substeps": s.substeps,
+                "dtype": s.dtype,
+                "partitions": s.partitions,
+                "iterations": s.iterations,
+                "length_tolerance": s.length_tolerance,
+                "collision_iterations": s.collision_iterations,
+            },
+            "scene_source": str(spec.source) if spec.source is not None else None,
+            "start_frame": int(getattr(sim, "frame_index", 0)),
+        }
+    )
+    return info
+
+
+# -- the writer -----------------------------------------------------------------------
+
+
+class _Output:
+    """Unbuffered binary output with a position: each write reaches the OS at once.
+
+    The MCAP writer writes only when it closes a chunk (or adds an attachment or
+    metadata), so writing through at once costs a few system calls a second and
+    leaves every finished chunk on disk if the process is killed.
+    """
+
+    def __init__(self, raw: IO[bytes]) -> None:
+        self._raw = raw
+        self.position = 0  # [bytes] written so far
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data).cast("B")
+        while view.nbytes:
+            n = self._raw.write(view)
+            if n is None:  # a non-blocking raw stream that took nothing
+                n = 0
+            if n == 0:
+                time.sleep(0.001)
+            view = view[n:]
+            self.position += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        self._raw.flush()
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+@contextlib.contextmanager
+def mcap_writer(
+    output: Any, *, chunk_size: int, library: str = "hairsim"
+) -> Iterator[Any]:
+    """An `mcap.writer.Writer` that is always finished: `start()` on entry, `finish()` on
+    exit, also when the body raised (a second error from finish after a failed write is
+    logged, not raised over the first).
+
+    Args:
+        output: a binary stream with write() and tell().
+        chunk_size: [bytes] uncompressed size at which a chunk is closed.
+        library: the writer string in the MCAP header.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    writer = Writer(output, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+    writer.start(profile="", library=library)
+    try:
+        yield writer
+    except BaseException:
+        try:
+            writer.finish()
+        except Exception as exc:  # the stream that failed the body fails finish too
+            log.debug("finish after a failed recording: %s", exc)
+        raise
+    writer.finish()
+
+
+@dataclass
+class _Item:
+    kind: Literal["frame", "control", "stats", "stop"]
+    index: int = 0
+    time: float = 0.0  # [s] simulated
+    frame: Frame | None = None
+    payload: bytes | None = None
+    data: Any = None
+
+
+class SinkMcap:
+    """An in-process MCAP recorder: a sink with its own writer thread and a bounded queue.
+
+    `offer(frame, payload)` queues the frame and returns at once; the writer thread
+    encodes (when the payload is not in the recording's dtype), compresses and writes.
+    With when_full="drop" (the default, for the real-time loop) a full queue drops the
+    frame and counts it (`frames_dropped`); with "block" offer waits for room (headless
+    recording, lossless). Control edits and stats are never dropped.
+
+    An I/O error (ENOSPC, EACCES, ...) at open or while writing is logged and stored in
+    `error`; the recording stops (later offers are ignored) and nothing is raised.
+
+    Args:
+        output: the file path, or an open binary stream (write/flush/close; closed by
+            `close()`).
+        info: the info object (see `build_info`): needs strand_offsets and colors for the
+            Foxglove colours, vertex_count for the chunk size.
+        scene_text: the scene file's text (attachment scene.toml).
+        frame_dt: [s] simulated time between frames (sets the chunk size).
+        dtype: wire dtype of the recorded frames.
+        foxglove: add the /hairsim/points channel (foxglove.PointCloud, JSON).
+        foxglove_rate: [Hz] simulated-time rate of the Foxglove channel (at most one
+            point cloud per frame); 0 or less: every frame.
+        queue_frames: frames the queue holds before it drops (or blocks).
+        when_full: "drop" or "block".
+        controls_source: called in offer() (on the loop's thread) for the edits applied
+            in the frame being offered (e.g. `lambda: sim.last_applied`); alternatively
+            the producer calls `offer_control` before `offer`.
+        stats_source: called in offer() once per `stats_period` of simulated time for a
+            stats object (e.g. Loop.stats).
+        stats_period: [s] simulated time between stats messages.
+    """
+
+    def __init__(
+        self,
+        output: str | Path | IO[bytes],
+        *,
+        info: dict[str, Any],
+        scene_text: str,
+        frame_dt: float,
+        dtype: WireDtype = "float32",
+        foxglove: bool = False,
+        foxglove_rate: float = 10.0,
+        queue_frames: int = 120,
+        when_full: Literal["drop", "block"] = "drop",
+        controls_source: Callable[[], list[dict[str, Any]]] | None = None,
+        stats_source: Callable[[], dict[str, Any]] | None = None,
+        stats_period: float = 1.0,
+    ) -> None:
+        if dtype not in DTYPE_CODES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPE_CODES)}, got {dtype!r}")
+        if not frame_dt > 0:
+            raise ValueError(f"frame_dt must be > 0 s, got {frame_dt}")
+        if when_full not in ("drop", "block"):
+            raise ValueError(f"when_full must be 'drop' or 'block', got {when_full!r}")
+        self.path = None if hasattr(output, "write") else Path(output)  # type: ignore[arg-type]
+        self.info = dict(info, dtype=dtype)
+        self.dtype: WireDtype = dtype
+        self.frame_dt = float(frame_dt)
+        self.foxglove = foxglove
+        self.foxglove_rate = float(foxglove_rate)
+        self.queue_frames = max(1, int(queue_frames))
+        self.when_full = when_full
+        self.controls_source = controls_source
+        self.stats_source = stats_source
+        self.stats_period = float(stats_period)
+        self.error: str | None = None
+        self.frames_offered = 0
+        self.frames_written = 0
+        self.frames_dropped = 0
+        self.frames_repeated = 0  # same frame index offered again with no control: skipped
+        self.bytes_written = 0  # [bytes] in the file so far
+        self.chunks_written = 0
+        self.writer_cpu_s = 0.0  # [s] CPU time of the writer thread
+        self._scene_text = scene_text
+        self._items: collections.deque[_Item] = collections.deque()
+        self._pending_frames = 0
+        self._cond = threading.Condition()
+        self._closed = False
+        self._last_index: int | None = None
+        self._next_stats_time = -math.inf
+        self._next_foxglove_time = -math.inf
+        self._rgba = _vertex_rgba(self.info) if foxglove else None
+        self.chunk_size = self._chunk_size()
+        self._output: _Output | None = None
+        try:
+            raw = open(output, "wb", buffering=0) if self.path is not None else output  # noqa: SIM115
+            self._output = _Output(raw)  # type: ignore[arg-type]
+        except OSError as exc:
+            self._fail(f"cannot open {output}: {exc}")
+            self._thread: threading.Thread | None = None
+            return
+        self._thread = threading.Thread(target=self._run, name="hairsim-mcap", daemon=True)
+        self._thread.start()
+
+    # -- producer side (the loop's thread) ---------------------------------------------
+    def _chunk_size(self) -> int:
+        """[bytes] one second of messages: frame bytes x frame rate (plus Foxglove)."""
+        v = int(self.info.get("vertex_count", 0) or 0)
+        item = 2 if self.dtype != "float32" else 4
+        header = 60 if self.dtype == "uint16" else 36
+        per_frame = header + v * 3 * item + _MESSAGE_OVERHEAD
+        fps = 1.0 / self.frame_dt
+        if self.foxglove:
+            cloud = 4 * (v * 16 + 2) // 3 + 600
+            share = 1.0 if self.foxglove_rate <= 0 else min(1.0, self.foxglove_rate / fps)
+            per_frame += int(cloud * share)
+        frames = max(1.0, round(fps) - 0.5)  # close the chunk at the second's last frame
+        return max(4096, int(per_frame * frames))
+
+    @property
+    def running(self) -> bool:
+        """True while the recording accepts frames (not closed, no error)."""
+        return not self._closed and self.error is None
+
+    def offer(self, frame: Frame, payload: bytes | None = None) -> None:
+        """Queue a frame (and its wire bytes, if the caller has them); never raises.
+
+        A frame with the index of the last one and no control edits (a paused loop
+        offering the same instant again) is skipped: it would repeat the same data.
+        """
+        if not self.running:
+            return
+        try:
+            edits = self.controls_source() if self.controls_source is not None else []
+        except Exception as exc:
+            log.warning("recorder: controls_source failed: %s", exc)
+            edits = []
+        edits = [e for e in edits if "record" not in e]
+        if edits:
+            self.offer_control(frame.index, frame.time, edits)
+        self.frames_offered += 1
+        if frame.index == self._last_index and not edits:
+            self.frames_repeated += 1
+            return
+        self._last_index = frame.index
+        item = _Item("frame", index=frame.index, time=frame.time, frame=frame, payload=payload)
+        with self._cond:
+            while self._pending_frames >= self.queue_frames:
+                if self.when_full == "drop" or not self.running:
+                    self.frames_dropped += 1
+                    return
+                self._cond.wait(0.1)
+            self._items.append(item)
+            self._pending_frames += 1
+            self._cond.notify_all()
+        if self.stats_source is not None and frame.time >= self._next_stats_time:
+            self._next_stats_time = frame.time + self.stats_period
+            try:
+                self.offer_stats(frame.index, frame.time, self.stats_source())
+            except Exception as exc:
+                log.warning("recorder: stats_source failed: %s", exc)
+
+    def offer_control(self, index: int, time_s: float, edits: list[dict[str, Any]]) -> None:
+        """Record control edits applied before frame `index` (simulated time `time_s` [s])."""
+        edits = [e for e in edits if "record" not in e]
+        if edits and self.running:
+            self._put(_Item("control", index=index, time=time_s, data=list(edits)))
+
+    def offer_stats(self, index: int, time_s: float, stats: dict[str, Any]) -> None:
+        """Record a stats object at frame `index` (simulated time `time_s` [s])."""
+        if self.running:
+            self._put(_Item("stats", index=index, time=time_s, data=dict(stats)))
+
+    def _put(self, item: _Item) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify_all()
+
+    def close(self, timeout: float | None = 60.0) -> None:
+        """Write what is queued, finish the file (summary, indexes) and close it.
+
+        Idempotent. Waits at most `timeout` [s] for the writer thread.
+        """
+        with self._cond:
+            if not self._closed:
+                self._closed = True
+                self._items.append(_Item("stop"))
+                self._cond.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    def __enter__(self) -> SinkMcap:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def summary(self) -> dict[str, Any]:
+        """Counters: frames offered/written/dropped/repeated, bytes, chunks, error."""
+        return {
+            "path": str(self.path) if self.path is not None else None,
+            "dtype": self.dtype,
+            "frames_offered": self.frames_offered,
+            "frames_written": self.frames_written,
+            "frames_dropped": self.frames_dropped,
+            "frames_repeated": self.frames_repeated,
+            "bytes_written": self.bytes_written,
+            "chunks_written": self.chunks_written,
+            "chunk_size": self.chunk_size,
+            "writer_cpu_s": self.writer_cpu_s,
+            "error": self.error,
+        }
+
+    # -- writer thread ------------------------------------------------------------------
+    def _fail(self, message: str) -> None:
+        if self.error is None:
+            self.error = message
+            log.error("recording stopped: %s (the simulation runs on)", message)
+        with self._cond:
+            self._items.clear()
+            self._pending_frames = 0
+            self._cond.notify_all()
+
+    def _next_item(self) -> _Item | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(_IDLE_FLUSH_S)
+            if not self._items:
+                return None
+            item = self._items.popleft()
+            if item.kind == "frame":
+                self._pending_frames -= 1
+                self._cond.notify_all()
+            return item
+
+    def _run(self) -> None:
+        cpu0 = time.thread_time()
+        output = self._output
+        assert output is not None
+        try:
+            with mcap_writer(output, chunk_size=self.chunk_size, library="hairsim") as writer:
+                channels = self._start_file(writer)
+                self.bytes_written = output.position
+                chunk_open = False
+                seq: collections.Counter[str] = collections.Counter()
+                while True:
+                    item = self._next_item()
+                    if item is None:  # a second of wall time with nothing: close the chunk
+                        if chunk_open:
+                            writer.flush()
+                            chunk_open = False
+                            self._count_chunk(output)
+                        continue
+                    if item.kind == "stop":
+                        break
+                    if self.error is not None:
+                        break
+                    before = output.position
+                    self._write_item(writer, channels, item, seq)
+                    chunk_open = True
+                    if output.position != before:  # the writer closed a chunk
+                        self._count_chunk(output)
+                        chunk_open = False
+                    self.writer_cpu_s = time.thread_time() - cpu0
+                if self.error is None:
+                    writer.add_metadata(
+                        METADATA_END,
+                        encode_metadata(
+                            {
+                                "frames_written": self.frames_written,
+                                "frames_dropped": self.frames_dropped,
+                                "frames_repeated": self.frames_repeated,
+                            }
+                        ),
+                    )
+            self._count_chunk(output)
+        except OSError as exc:
+            self._fail(f"write failed after {output.position} bytes: {exc}")
+        except Exception as exc:  # never let the recorder take the loop down
+            log.exception("recorder crashed")
+            self._fail(f"recorder failed: {exc!r}")
+        finally:
+            self.writer_cpu_s = time.thread_time() - cpu0
+            self.bytes_written = output.position
+            try:
+                output.close()
+            except OSError as exc:
+                self._fail(f"close failed: {exc}")
+
+    def _count_chunk(self, output: _Output) -> None:
+        self.bytes_written = output.position
+        self.chunks_written += 1
+
+    def _start_file(self, writer: Any) -> dict[str, int]:
+        """Attachment, metadata, schemas and channels (written before any message)."""
+        writer.add_attachment(
+            create_time=time.time_ns(),
+            log_time=0,
+            name=ATTACHMENT_SCENE,
+            media_type="application/toml",
+            data=self._scene_text.encode("utf-8"),
+        )
+        writer.add_metadata(METADATA_INFO, encode_metadata(self.info))
+        frame_schema = writer.register_schema(
+            FRAME_SCHEMA_NAME, FRAME_SCHEMA_ENCODING, FRAME_SCHEMA_TEXT.encode()
+        )
+        control_schema = writer.register_schema(
+            "hairsim.Control", "jsonschema", json.dumps(CONTROL_SCHEMA).encode()
+        )
+        stats_schema = writer.register_schema(
+            "hairsim.Stats", "jsonschema", json.dumps(STATS_SCHEMA).encode()
+        )
+        channels = {
+            "frame": writer.register_channel(
+                TOPIC_FRAME,
+                FRAME_MESSAGE_ENCODING,
+                frame_schema,
+                {"dtype": self.dtype, "wire_version": str(WIRE_VERSION)},
+            ),
+            "control": writer.register_channel(TOPIC_CONTROL, "json", control_schema),
+            "stats": writer.register_channel(TOPIC_STATS, "json", stats_schema),
+        }
+        if self.foxglove:
+            fox_schema = writer.register_schema(
+                "foxglove.PointCloud",
+                "jsonschema",
+                json.dumps(FOXGLOVE_POINTCLOUD_SCHEMA).encode(),
+            )
+            channels["foxglove"] = writer.register_channel(TOPIC_FOXGLOVE, "json", fox_schema)
+        return channels
+
+    def _write_item(
+        self,
+        writer: Any,
+        channels: dict[str, int],
+        item: _Item,
+        seq: collections.Counter[str],
+    ) -> None:
+        t_ns = max(0, round(item.time * 1e9))
+        if item.kind == "frame":
+            frame = item.frame
+            assert frame is not None
+            payload = item.payload
+            if payload is None or len(payload) < 12 or payload[10] != DTYPE_CODES[self.dtype]:
+                payload = encode_frame(frame, dtype=self.dtype)
+            writer.add_message(
+                channels["frame"], t_ns, payload, t_ns, sequence=item.index & 0xFFFFFFFF
+            )
+            self.frames_written += 1
+            if self.foxglove and item.time >= self._next_foxglove_time:
+                if self.foxglove_rate > 0:
+                    # fixed grid of sim times, so the rate holds whatever the frame rate
+                    step = 1.0 / self.foxglove_rate
+                    self._next_foxglove_time = (math.floor(item.time / step + 1e-9) + 1) * step
+                cloud = foxglove_point_cloud(frame, self._rgba)
+                writer.add_message(
+                    channels["foxglove"], t_ns, cloud, t_ns, sequence=seq["foxglove"]
+                )
+                seq["foxglove"] += 1
+        else:
+            body = {"frame": int(item.index), "time": float(item.time)}
+            if item.kind == "control":
+                body["edits"] = item.data
+            else:
+                body.update(item.data)
+            writer.add_message(
+                channels[item.kind],
+                t_ns,
+                json.dumps(body, separators=(",", ":"), default=_json_default).encode(),
+                t_ns,
+                sequence=seq[item.kind],
+            )
+            seq[item.kind] += 1
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+# -- serve hooks ----------------------------------------------------------------------
+
+
+def _loop_simulation(loop: Any) -> Any:
+    for name in ("sim", "simulation"):
+        sim = getattr(loop, name, None)
+        if sim is not None:
+            return sim
+    return None
+
+
+def start_recording(
+    loop: Any,
+    path: str | Path,
+    *,
+    dtype: WireDtype = "float32",
+    foxglove: bool = False,
+    foxglove_rate: float = 10.0,
+) -> SinkMcap:
+    """Start recording a running `server.loop.Loop` to `path` (`hairsim serve --record`).
+
+    Adds a `SinkMcap` (when_full="drop": it never slows the loop) to `loop.sinks`. The
+    edits applied in each frame are read from the loop's simulation (`last_applied`) when
+    the frame is offered, and `loop.stats()` is recorded once per simulated second.
+
+    Returns:
+        The sink; `sink.error` is set (and logged) when the file cannot be opened, in
+        which case it was not added and the loop runs on unrecorded. Stop with
+        `stop_recording(loop, sink)` or `sink.close()` after removing it.
+    """
+    sim = _loop_simulation(loop)
+    base = dict(loop.info()) if callable(getattr(loop, "info", None)) else {}
+    spec = getattr(loop, "spec", None) or getattr(sim, "spec", None)
+    if sim is not None:
+        info = build_info(sim, dtype=dtype, base=base)
+    else:
+        info = dict(base, dtype=dtype, wire_version=WIRE_VERSION, format=FRAME_MESSAGE_ENCODING)
+    frame_dt = float(info.get("frame_dt") or (spec.simulation.frame_dt if spec else 1 / 60))
+    text = getattr(spec, "text", "") or ""
+
+    def controls() -> list[dict[str, Any]]:
+        return list(getattr(sim, "last_applied", None) or [])
+
+    stats = getattr(loop, "stats", None)
+    sink = SinkMcap(
+        path,
+        info=info,
+        scene_text=text,
+        frame_dt=frame_dt,
+        dtype=dtype,
+        foxglove=foxglove,
+        foxglove_rate=foxglove_rate,
+        when_full="drop",
+        controls_source=controls if sim is not None else None,
+        stats_source=stats if callable(stats) else None,
+    )
+    if sink.error is None:
+        _sinks_add(loop.sinks, sink)
+        log.info("recording to %s", path)
+    return sink
+
+
+def stop_recording(loop: Any, sink: SinkMcap) -> dict[str, Any]:
+    """Take `sink` off the loop's sinks and finish its file; returns `sink.summary()`."""
+    _sinks_remove(loop.sinks, sink)
+    sink.close()
+    return sink.summary()
+
+
+def _sinks_add(sinks: Any, sink: SinkMcap) -> None:
+    for name in ("add", "append", "attach"):
+        method = getattr(sinks, name, None)
+        if callable(method):
+            method(sink)
+            return
+    raise TypeError(f"{type(sinks).__name__} has no add(sink)")
+
+
+def _sinks_remove(sinks: Any, sink: SinkMcap) -> None:
+    for name in ("remove", "discard", "detach"):
+        method = getattr(sinks, name, None)
+        if callable(method):
+            with contextlib.suppress(KeyError, ValueError):
+                method(sink)
+            return
+
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
+
+
+class RecordControl:
+    """The Loop's recorder hook: `on_record(edit)` for `{"record": {...}}` commands.
+
+    `{"record": {"start": "name.mcap"}}` starts recording into `directory` (a bare file
+    name only: no path separators, no leading dot; ".mcap" is appended when missing; an
+    existing file is not overwritten), `{"record": {"stop": true}}` stops. Only one
+    recording at a time.
+
+    Args:
+        loop: the server.loop.Loop.
+        directory: where remote-started recordings go.
+        dtype, foxglove: as for `SinkMcap`.
+    """
+
+    def __init__(
+        self,
+        loop: Any,
+        *,
+        directory: str | Path = "recordings",
+        dtype: WireDtype = "float32",
+        foxglove: bool = False,
+    ) -> None:
+        self.loop = loop
+        self.directory = Path(directory)
+        self.dtype: WireDtype = dtype
+        self.foxglove = foxglove
+        self.sink: SinkMcap | None = None
+        self._lock = threading.Lock()
+
+    def start(self, path: str | Path) -> dict[str, Any]:
+        """Start recording to `path` (any path: for the operator's --record)."""
+        with self._lock:
+            if self.sink is not None and self.sink.running:
+                return {"ok": False, "error": f"already recording to {self.sink.path}"}
+            sink = start_recording(self.loop, path, dtype=self.dtype, foxglove=self.foxglove)
+            if sink.error is not None:
+                return {"ok": False, "error": f"record: {sink.error}"}
+            self.sink = sink
+            return {"ok": True, "recording": str(path)}
+
+    def stop(self) -> dict[str, Any]:
+        """Stop the recording in progress; its summary, or an error when none runs."""
+        with self._lock:
+            sink, self.sink = self.sink, None
+        if sink is None:
+            return {"ok": False, "error": "record.stop: not recording"}
+        summary = stop_recording(self.loop, sink)
+        reply: dict[str, Any] = {"ok": summary["error"] is None, "recorded": summary}
+        if summary["error"] is not None:
+            reply["error"] = f"record: {summary['error']}"
+        return reply
+
+    def on_record(self, edit: dict[str, Any]) -> dict[str, Any]:
+        """Handle a validated `{"record": {"start": NAME}}` or `{"record": {"stop": true}}`."""
+        body = edit.get("record", edit)
+        if body.get("stop"):
+            return self.stop()
+        name = body.get("start")
+        if not isinstance(name, str) or not _SAFE_NAME.match(name) or ".." in name:
+            return {
+                "ok": False,
+                "error": "record.start: expected a plain file name (letters, digits, '.', "
+                f"'_', '-'; no directories), got {name!r}",
+            }
+        if not name.endswith(".mcap"):
+            name += ".mcap"
+        path = self.directory / name
+        if path.exists():
+            return {"ok": False, "error": f"record.start: {path} exists; choose another name"}
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return {"ok": False, "error": f"record.start: cannot create {self.directory}: {exc}"}
+        return self.start(path)
+
+    def close(self) -> None:
+        """Stop any recording (at service shutdown)."""
+        if self.sink is not None:
+            self.stop()
+
+
+# -- hairsim record -------------------------------------------------------------------
+
+
+def _load_controls(path: str | None) -> list[tuple[float, dict[str, Any]]]:
+    """--controls FILE: a JSON list of {"time": seconds, "command": {...}}, validated."""
+    from server.cli import CliError
+    from server.commands import CommandError, parse_command
+
+    if not path:
+        return []
+    try:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise CliError(f"--controls: cannot read {path}: {exc}") from exc
+    if not isinstance(raw, list):
+        raise CliError(f"--controls: {path} must hold a JSON list of {{time, command}}")
+    out: list[tuple[float, dict[str, Any]]] = []
+    for i, entry in enumerate(raw):
+        if not isinstance(entry, dict) or set(entry) != {"time", "command"}:
+            raise CliError(f"--controls[{i}]: expected {{\"time\": s, \"command\": {{...}}}}")
+        t = entry["time"]
+        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
+            raise CliError(f"--controls[{i}].time: expected a time >= 0 s, got {t!r}")
+        try:
+            edit = parse_command(entry["command"])
+        except CommandError as exc:
+            raise CliError(f"--controls[{i}].command: {exc}") from exc
+        if "record" in edit:
+            raise CliError(f"--controls[{i}].command: record commands are for serve")
+        out.append((float(t), edit))
+    out.sort(key=lambda e: e[0])
+    return out
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """`hairsim record`: simulate SCENE headless for --seconds and record every frame."""
+    from server.cli import CliError, _load_spec
+    from sim.simulation import Simulation
+
+    if not args.seconds > 0:
+        raise CliError(f"--seconds: must be > 0, got {args.seconds}")
+    if args.foxglove_rate < 0:
+        raise CliError(f"--foxglove-rate: must be >= 0 Hz, got {args.foxglove_rate}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise CliError(f"--out: {out} is a directory; give a file name such as run.mcap")
+    controls = _load_controls(args.controls)
+    spec_args = argparse.Namespace(integrator=args.integrator, dt=args.dt, substeps=args.substeps)
+    spec = _load_spec(args.scene, spec_args)
+    sim = Simulation(spec)
+    sim.warm_up()
+    for w in sim.stats.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    frame_count = max(1, round(args.seconds / sim.frame_dt))
+    info = build_info(sim, dtype=args.wire_dtype)
+    sink = SinkMcap(
+        out,
+        info=info,
+        scene_text=spec.text,
+        frame_dt=sim.frame_dt,
+        dtype=args.wire_dtype,
+        foxglove=args.foxglove,
+        foxglove_rate=args.foxglove_rate,
+        when_full="block",
+    )
+    if sink.error is not None:
+        raise CliError(f"--out: {sink.error}")
+    t0 = time.perf_counter()
+    last_report = t0
+    pending = collections.deque(controls)
+    stats_every = max(1, round(1.0 / sim.frame_dt))  # once per simulated second
+    with sink:
+        first = sim.frame()
+        sink.offer(first, encode_frame(first, dtype=args.wire_dtype))
+        for i in range(frame_count):
+            # a control at time t applies before the first frame that ends after t
+            while pending and pending[0][0] <= sim.state.time + 1e-9:
+                sim.submit(pending.popleft()[1])
+            frame = sim.step_frame()
+            sink.offer_control(frame.index, frame.time, sim.last_applied)
+            sink.offer(frame, encode_frame(frame, dtype=args.wire_dtype))
+            now = time.perf_counter()
+            if i == 0 or (i + 1) % stats_every == 0:
+                sink.offer_stats(
+                    frame.index,
+                    frame.time,
+                    {
+                        "wall_s": now - t0,
+                        "real_time_factor": frame.time / (now - t0) if now > t0 else 0.0,
+                        "steps": sim.stats.steps,
+                        "step_ms": sim.stats.step_seconds * 1e3,
+                        "nonfinite_resets": sim.stats.nonfinite_resets,
+                        "frames_dropped": sink.frames_dropped,
+                        **sim.measure(),
+                    },
+                )
+            if sink.error is not None:
+                break
+            if not args.quiet and now - last_report > 2.0:
+                print(f"  {i + 1}/{frame_count} frames, t = {frame.time:.3f} s", file=sys.stderr)
+                last_report = now
+    summary = sink.summary()
+    summary.update(
+        {
+            "scene": spec.name,
+            "frames": frame_count + 1,
+            "sim_s": sim.state.time,
+            "wall_s": time.perf_counter() - t0,
+            "file_bytes": out.stat().st_size if out.exists() else 0,
+        }
+    )
+    if args.json:
+        print(json.dumps(summary))
+    elif not args.quiet:
+        print(
+            f"recorded {summary['frames_written']} frames ({summary['sim_s']:.3f} s simulated, "
+            f"{summary['dtype']}) to {out}: {summary['file_bytes']} bytes in "
+            f"{summary['chunks_written']} chunks",
+            file=sys.stderr,
+        )
+    if sink.error is not None:
+        print(f"hairsim record: error: recording stopped: {sink.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add `hairsim record` to the CLI."""
+    p = subparsers.add_parser(
+        "record",
+        help="simulate a scene headless and record it to an MCAP file",
+        description="Simulate SCENE headless for --seconds of simulated time as fast as the "
+        "machine allows and record every frame to --out (MCAP, zstd chunks of about one "
+        "second): /hairsim/frame (wire format, docs/WIRE.md), /hairsim/control (edits as "
+        "applied, with their frame index), /hairsim/stats (JSON, once per simulated second), "
+        "the scene text as attachment scene.toml and the info object as metadata 'hairsim'. "
+        "Log time is simulated time. See docs/RECORDING.md.",
+    )
+    p.add_argument("scene", nargs="?", default="head", help="scene file or name (default: head)")
+    p.add_argument("--seconds", type=float, default=5.0, help="simulated time [s] (default 5)")
+    p.add_argument("--out", required=True, help="the MCAP file to write")
+    p.add_argument(
+        "--dtype",
+        dest="wire_dtype",
+        choices=("float32", "float16", "uint16"),
+        default="float32",
+        help="frame positions on file: float32 (exact), float16 or uint16 quantised in each "
+        "frame's bounding box (half the size; errors in docs/RECORDING.md)",
+    )
+    p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="add /hairsim/points (foxglove.PointCloud, JSON) so Foxglove shows the hair",
+    )
+    p.add_argument(
+        "--foxglove-rate",
+        type=float,
+        default=10.0,
+        help="point clouds per simulated second on /hairsim/points (default 10; 0: every "
+        "frame)",
+    )
+    p.add_argument(
+        "--controls",
+        help='JSON file: a list of {"time": s, "command": {...}} applied at those simulated '
+        "times (commands as on the control queryable, e.g. {\"wind\": {\"velocity\": [5, 0, "
+        "0]}})",
+    )
+    p.add_argument(
+        "--integrator", choices=("explicit", "implicit", "pbd"), help="override the scene's"
+    )
+    p.add_argument("--dt", type=float, help="solver step [s] (overrides the scene)")
+    p.add_argument("--substeps", type=int, help="solver steps per frame (overrides the scene)")
+    p.add_argument("--json", action="store_true", help="print one JSON object of counters")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_record)

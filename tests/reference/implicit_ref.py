@@ -1,0 +1,48 @@
+"""Dense NumPy twin of one linearly implicit Euler step of a single strand."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tests.reference import forces_ref as ref
+
+
+def stiffness(x, rest, k, c, root_dir):
+    """K = -df/dx as used by the implicit solver: PSD stretch blocks and the bending
+    Gauss-Newton term c J^T J. Dense (3n, 3n) over every vertex, root included."""
+    n = len(x)
+    t, l = ref.tangents(x)
+    K = np.zeros((3 * n, 3 * n))
+    eye = np.eye(3)
+    for j in range(n - 1):
+        g = max(0.0, 1 - rest[j] / l[j])
+        S = k[j] * (np.outer(t[j], t[j]) + g * (eye - np.outer(t[j], t[j])))
+        for p, q, sign in ((j, j, 1), (j + 1, j + 1, 1), (j, j + 1, -1), (j + 1, j, -1)):
+            K[3 * p : 3 * p + 3, 3 * q : 3 * q + 3] += sign * S
+    for i in range(n - 1):
+        if c[i] == 0 or (i == 0 and root_dir is None):
+            continue
+        J = np.zeros((3, 3 * n))
+        B = (eye - np.outer(t[i], t[i])) / l[i]
+        J[:, 3 * (i + 1) : 3 * (i + 2)] += B
+        J[:, 3 * i : 3 * i + 3] -= B
+        if i > 0:
+            A = (eye - np.outer(t[i - 1], t[i - 1])) / l[i - 1]
+            J[:, 3 * (i - 1) : 3 * i] += A
+            J[:, 3 * i : 3 * i + 3] -= A
+        K += c[i] * J.T @ J
+    return K
+
+
+def implicit_step(x, v, v_root_next, mass, damp, force, K, h):
+    """(M + h C + h^2 K) dv = h f - h^2 K v~ over the free vertices 1..n-1."""
+    n = len(x)
+    vt = v.copy()
+    vt[0] = v_root_next
+    rhs = h * force.reshape(-1) - h * h * K @ vt.reshape(-1)
+    A = h * h * K + np.diag(np.repeat(mass + h * damp, 3))
+    free = slice(3, 3 * n)
+    dv = np.linalg.solve(A[free, free], rhs[free])
+    v_new = vt.copy()
+    v_new[1:] += dv.reshape(-1, 3)
+    return x + h * v_new, v_new

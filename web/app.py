@@ -1,0 +1,676 @@
+"""The browser view: a viser page that draws the base and the hair and holds the controls.
+
+`View` attaches to a *source* of frames and commands:
+
+- in-process, the service's `server.loop.Loop` (`hairsim serve` calls
+  `start_view`): the view is one more sink on the loop's fan-out, so a slow
+  page drops frames and never slows the loop;
+- over Zenoh, a `BusSource` (`hairsim view --connect EP --name NAME`): frames
+  from ``hairsim/<name>/frame`` through a ring channel of 2 (the newest wins),
+  ``info`` by a query, commands as gets on ``hairsim/<name>/control``.
+
+A source has ``info()``, ``stats()``, ``submit_command(obj)`` and ``sinks``
+(``add``/``remove``); ``settings()`` (the applied controls) and ``replayer``
+(a `server.replay.Replayer`, for the timeline) are optional.
+
+Frames arrive on the producer's thread through `_ViewSink.offer`, which only
+stores the newest one (never blocks); one draw thread turns the newest frame
+into spline segments (`web.draw`) and updates a few large line-segment nodes
+inside ``server.atomic()``. viser itself replaces an unsent older value of a
+property with the newer one, so a slow browser gets the latest frame, not a
+backlog (DESIGN §6). Colours are recomputed a few times per second.
+
+Everything binds to 127.0.0.1 unless asked otherwise; port 0 picks a free port
+(read the real one from `View.port`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import viser
+
+from sim.frame import Frame, decode_frame
+from web.controls import (
+    CommandSender,
+    Controls,
+    apply_edit_to_settings,
+    settings_from_simulation,
+)
+from web.draw import HairGeometry, Shading
+
+__all__ = ["BusSource", "View", "register", "start_view"]
+
+log = logging.getLogger("hairsim.web")
+
+DEFAULT_CAMERA_DIR = np.array([0.55, 0.75, 0.25])  # from the target towards the camera
+
+
+class _LatestFrame:
+    """A slot of one frame: `put` replaces, `take` waits for a frame newer than the last."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame: Frame | None = None
+        self.offered = 0
+        self.dropped = 0
+
+    def put(self, frame: Frame) -> None:
+        with self._cond:
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self.offered += 1
+            self._cond.notify()
+
+    def take(self, timeout: float) -> Frame | None:
+        with self._cond:
+            if self._frame is None:
+                self._cond.wait(timeout)
+            frame, self._frame = self._frame, None
+            return frame
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+
+class _ViewSink:
+    """The view's sink on the source's fan-out: `offer` stores the newest frame."""
+
+    def __init__(self, slot: _LatestFrame) -> None:
+        self._slot = slot
+        self.closed = False
+
+    def offer(self, frame: Frame, payload: bytes | None = None) -> None:
+        """Keep the newest frame (never blocks; an undrawn older one is dropped)."""
+        if not self.closed:
+            self._slot.put(frame)
+
+    def close(self) -> None:
+        self.closed = True
+        self._slot.wake()
+
+
+def _as_array(value: Any, dtype: Any, width: int) -> np.ndarray | None:
+    if value is None:
+        return None
+    a = np.asarray(value, dtype=dtype)
+    if a.size == 0:
+        return None
+    return a.reshape(-1, width)
+
+
+class View:
+    """A viser page showing one source's base and hair, with controls and stats.
+
+    Args:
+        source: a `server.loop.Loop`, a `BusSource`, or anything with the same methods.
+        host: address to bind (127.0.0.1 unless the user asks for more).
+        port: TCP port; 0 picks a free one (read `port`).
+        spline_factor: spline samples per simulated segment (>= 1).
+        label: title of the GUI panel.
+        shading: hair shading parameters.
+        shade_interval: seconds between colour updates while the hair moves.
+        thickness: hair line thickness [m] (world units; thinner with distance).
+
+    Attributes:
+        url: the page's address, ``http://host:port``.
+        port: the real port.
+        server: the viser server.
+        controls: the GUI panel.
+    """
+
+    def __init__(
+        self,
+        source: Any,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        spline_factor: int = 2,
+        label: str = "hairsim",
+        shading: Shading | None = None,
+        shade_interval: float = 0.25,
+        thickness: float = 0.0012,
+    ) -> None:
+        if spline_factor < 1:
+            raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
+        self.source = source
+        self.spline_factor = int(spline_factor)
+        self.shading = shading or Shading()
+        self.shade_interval = float(shade_interval)
+        self.thickness = float(thickness)
+        self._closed = threading.Event()
+        self._info_stale = threading.Event()
+        self._eye = DEFAULT_CAMERA_DIR / np.linalg.norm(DEFAULT_CAMERA_DIR)
+        self._eye_moved = False
+        self.updates = 0  # hair updates sent to viser
+        self.update_seconds = 0.0  # server-side wall time spent in them
+        self._ups_window: list[float] = []
+        self._draw_errors = 0
+        self._frames_carry_pose = False  # wire version 2 frames carry the base pose
+
+        info = source.info()
+        self.info = info
+        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        self.port = int(self.server.get_port())
+        self.host = host
+        self.url = f"http://{host}:{self.port}"
+        self.server.scene.set_up_direction("+z")
+        self.server.scene.world_axes.visible = False
+        self._settings = self._read_settings()
+        self._center = self._scene_center(info)
+        cam = self._center + 0.9 * self._eye * self._scene_radius(info)
+        self.server.initial_camera.position = tuple(float(v) for v in cam)
+        self.server.initial_camera.look_at = tuple(float(v) for v in self._center)
+        self.server.scene.add_light_directional(
+            "/light", color=(255, 255, 255), intensity=1.6,
+            wxyz=_look_quat(np.asarray(self.shading.light_dir, dtype=np.float64)),
+        )  # fmt: skip
+        self._base_frame = self.server.scene.add_frame("/base", show_axes=False)
+        self._base_nodes: list[Any] = []
+        self._add_base(info)
+        self._geometry: HairGeometry | None = None
+        self._hair_nodes: list[Any] = []
+        self._last_shade = -1e9
+        self._build_hair(info)
+
+        self.sender = CommandSender(self._submit, self._on_result)
+        base = self._settings.get("base", {})
+        self.controls = Controls(
+            self.server,
+            self.sender,
+            self._settings,
+            base_position=tuple(float(v) for v in base.get("position", self._center)),
+            gizmo_scale=max(0.1, 0.8 * self._scene_radius(info)),
+            density_supported=_command_accepted({"hair": {"density": 1.0}}),
+            record_supported=bool(getattr(source, "can_record", True)),
+        )
+        self.timeline = None
+        replayer = getattr(source, "replayer", None)
+        if replayer is not None:
+            from web.timeline import Timeline
+
+            self.timeline = Timeline(self.server, replayer)
+        self.server.on_client_connect(self._on_connect)
+
+        self._slot = _LatestFrame()
+        self._sink = _ViewSink(self._slot)
+        self._draw_thread = threading.Thread(target=self._draw_loop, name="hairsim-view-draw", daemon=True)
+        self._stats_thread = threading.Thread(target=self._stats_loop, name="hairsim-view-stats", daemon=True)
+        self._draw_thread.start()
+        self._stats_thread.start()
+        source.sinks.add(self._sink)
+
+    # -- set-up ------------------------------------------------------------------------
+    def _read_settings(self) -> dict[str, Any]:
+        src = self.source
+        try:
+            if callable(getattr(src, "settings", None)):
+                return dict(src.settings())
+            sim = getattr(src, "sim", None) or getattr(src, "simulation", None)
+            if sim is not None:
+                return settings_from_simulation(sim)
+            settings = self.info.get("settings")
+            if isinstance(settings, dict):
+                return dict(settings)
+        except Exception as exc:
+            log.warning("cannot read the applied settings: %s", exc)
+        return {}
+
+    @staticmethod
+    def _scene_center(info: dict[str, Any]) -> np.ndarray:
+        surface = info.get("surface") or {}
+        base = info.get("base") or {}
+        pos = np.asarray(base.get("position", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
+        verts = _as_array(surface.get("vertices"), np.float64, 3)
+        if verts is not None:
+            return pos + 0.5 * (verts.min(axis=0) + verts.max(axis=0))
+        return pos
+
+    @staticmethod
+    def _scene_radius(info: dict[str, Any]) -> float:
+        surface = info.get("surface") or {}
+        verts = _as_array(surface.get("vertices"), np.float64, 3)
+        extent = 0.3
+        if verts is not None:
+            extent = float(np.max(verts.max(axis=0) - verts.min(axis=0)))
+        return max(0.3, 2.5 * extent)
+
+    def _add_base(self, info: dict[str, Any]) -> None:
+        """The base surface (base frame), one mesh per distinct face colour."""
+        surface = info.get("surface") or {}
+        verts = _as_array(surface.get("vertices"), np.float32, 3)
+        faces = _as_array(surface.get("faces"), np.uint32, 3)
+        if verts is None or faces is None:
+            return
+        colors = _as_array(surface.get("colors"), np.float64, 3)
+        if colors is None or colors.shape[0] != faces.shape[0]:
+            colors = np.tile([0.85, 0.7, 0.6], (faces.shape[0], 1))
+        keys = np.round(colors * 255).astype(np.int64)
+        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+        if unique.shape[0] > 16:  # many colours: one mesh in the mean colour
+            unique, inverse = np.round(keys.mean(axis=0, keepdims=True)).astype(np.int64), np.zeros(
+                faces.shape[0], dtype=np.int64
+            )
+        for i, rgb in enumerate(unique):
+            sel = faces[inverse.reshape(-1) == i]
+            used, remap = np.unique(sel.reshape(-1), return_inverse=True)
+            self._base_nodes.append(
+                self.server.scene.add_mesh_simple(
+                    f"/base/surface_{i}", verts[used], remap.reshape(-1, 3).astype(np.uint32),
+                    color=tuple(int(c) for c in rgb), flat_shading=False, side="double",
+                )  # fmt: skip
+            )
+        base = self._settings.get("base", {})
+        if "position" in base:
+            self._base_frame.position = tuple(float(v) for v in base["position"])
+        if "orientation" in base:
+            self._base_frame.wxyz = tuple(float(v) for v in base["orientation"])
+
+    def _build_hair(self, info: dict[str, Any]) -> None:
+        """(Re)build the hair nodes for the strand layout in `info`."""
+        offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
+        strand_count = offsets.shape[0] - 1
+        colors = _as_array(info.get("colors"), np.float32, 3)
+        if colors is None or colors.shape[0] not in (1, strand_count):
+            colors = np.tile(np.float32([0.35, 0.22, 0.12]), (strand_count, 1))
+        geometry = HairGeometry(offsets, colors, spline_factor=self.spline_factor)
+        rest = self._rest_positions(info, geometry)
+        samples = geometry.sample(rest)
+        segments = geometry.segments(samples)
+        shade = geometry.shade(samples, shading=self.shading, eye_dir=self._eye)
+        with self.server.atomic():
+            for node in self._hair_nodes:
+                node.remove()
+            self._hair_nodes = [
+                self.server.scene.add_line_segments(
+                    f"/hair/part_{i}", segments[sl], shade[sl], thickness=self.thickness,
+                )  # fmt: skip
+                for i, sl in enumerate(geometry.node_slices)
+            ]
+        self._geometry = geometry
+        self._last_shade = time.monotonic()
+
+    @staticmethod
+    def _rest_positions(info: dict[str, Any], geometry: HairGeometry) -> np.ndarray:
+        pos = _as_array(info.get("positions"), np.float32, 3)
+        if pos is not None and pos.shape[0] == geometry.vertex_count:
+            return pos
+        # No positions yet: every vertex at the centre until the first frame.
+        return np.zeros((geometry.vertex_count, 3), dtype=np.float32)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        def moved(camera: Any) -> None:
+            d = np.asarray(camera.position, dtype=np.float64) - np.asarray(camera.look_at)
+            n = float(np.linalg.norm(d))
+            if n > 1e-9 and np.all(np.isfinite(d)):
+                self._eye = d / n
+                self._eye_moved = True
+
+        try:
+            client.camera.on_update(moved)
+        except Exception as exc:
+            log.debug("camera callback not attached: %s", exc)
+
+    # -- commands ----------------------------------------------------------------------
+    def _submit(self, command: dict[str, Any]) -> dict[str, Any]:
+        return self.source.submit_command(command)
+
+    def _on_result(
+        self, command: dict[str, Any], reply: dict[str, Any], client: viser.ClientHandle | None
+    ) -> None:
+        if reply.get("ok"):
+            apply_edit_to_settings(self._settings, command)
+            hair = command.get("hair")
+            if isinstance(hair, dict) and ("color" in hair or "length" in hair or "segments" in hair):
+                self._info_stale.set()
+        self.controls.on_result(command, reply, client)
+
+    # -- drawing -----------------------------------------------------------------------
+    def _draw_loop(self) -> None:
+        while not self._closed.is_set():
+            frame = self._slot.take(timeout=0.25)
+            if frame is None or self._closed.is_set():
+                continue
+            try:
+                self.draw(frame)
+            except Exception as exc:
+                self._draw_errors += 1
+                if self._draw_errors <= 3 or self._draw_errors % 100 == 0:
+                    log.warning("view: frame %d not drawn (%d so far): %s", frame.index, self._draw_errors, exc)
+
+    def draw(self, frame: Frame) -> None:
+        """Send one frame's hair (and base pose) to the page."""
+        t0 = time.perf_counter()
+        geometry = self._geometry
+        if self._info_stale.is_set() or geometry is None or frame.vertex_count != geometry.vertex_count:
+            self._info_stale.clear()
+            self.info = self.source.info()
+            self._build_hair(self.info)
+            geometry = self._geometry
+            assert geometry is not None
+            if frame.vertex_count != geometry.vertex_count:
+                return  # a frame from before a rebuild
+        samples = geometry.sample(frame.positions)
+        segments = geometry.segments(samples)
+        now = time.monotonic()
+        colors = None
+        if now - self._last_shade >= self.shade_interval or self._eye_moved:
+            self._eye_moved = False
+            colors = geometry.shade(samples, shading=self.shading, eye_dir=self._eye)
+            self._last_shade = now
+        pose = _frame_pose(frame)
+        with self.server.atomic():
+            for node, sl in zip(self._hair_nodes, geometry.node_slices, strict=True):
+                node.points = segments[sl]
+                if colors is not None:
+                    node.colors = colors[sl]
+            if pose is not None:
+                self._frames_carry_pose = True
+                self._base_frame.position, self._base_frame.wxyz = pose
+        self.server.flush()
+        self.updates += 1
+        self.update_seconds += time.perf_counter() - t0
+        self._ups_window.append(now)
+
+    def updates_per_second(self) -> float:
+        """Hair updates sent per second over the last 2 s."""
+        now = time.monotonic()
+        self._ups_window = [t for t in self._ups_window if now - t < 2.0]
+        return len(self._ups_window) / 2.0
+
+    def _stats_loop(self) -> None:
+        last_sync = 0.0
+        while not self._closed.wait(0.5):
+            try:
+                stats = dict(self.source.stats())
+                stats["view_ups"] = self.updates_per_second()
+                self.controls.set_stats(stats)
+                if time.monotonic() - last_sync > 0.5:
+                    last_sync = time.monotonic()
+                    fresh = self._read_settings()
+                    if fresh:
+                        self._settings.update(fresh)
+                    self.controls.sync(self._settings)
+                    base = self._settings.get("base", {})
+                    if not self._frames_carry_pose and "position" in base:
+                        self._base_frame.position = tuple(float(v) for v in base["position"])
+                        if "orientation" in base:
+                            self._base_frame.wxyz = tuple(float(v) for v in base["orientation"])
+                if self.timeline is not None:
+                    self.timeline.refresh()
+            except Exception as exc:
+                log.debug("view stats: %s", exc)
+
+    def close(self) -> None:
+        """Detach from the source, stop the threads and the viser server (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        try:
+            self.source.sinks.remove(self._sink)
+        except Exception as exc:
+            log.debug("view sink not removed: %s", exc)
+        self._sink.close()
+        self.sender.close()
+        self._draw_thread.join(timeout=5.0)
+        self._stats_thread.join(timeout=5.0)
+        self.server.stop()
+
+    def __enter__(self) -> View:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _frame_pose(frame: Frame) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """The base pose a frame carries (wire version 2), or None."""
+    p = getattr(frame, "base_pos", None)
+    q = getattr(frame, "base_quat", None)
+    if p is None or q is None:
+        return None
+    p = tuple(float(v) for v in np.asarray(p).reshape(3))
+    q = tuple(float(v) for v in np.asarray(q).reshape(4))
+    if not all(math.isfinite(v) for v in (*p, *q)):
+        return None
+    return p, q
+
+
+def _look_quat(direction: np.ndarray) -> tuple[float, float, float, float]:
+    """wxyz of a rotation taking +z to -direction (a directional light shines along -z...)."""
+    d = -direction / np.linalg.norm(direction)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, d)
+    s = float(np.linalg.norm(axis))
+    c = float(np.dot(z, d))
+    if s < 1e-9:
+        return (1.0, 0.0, 0.0, 0.0) if c > 0 else (0.0, 1.0, 0.0, 0.0)
+    angle = math.atan2(s, c)
+    axis /= s
+    h = math.sin(angle / 2)
+    return (math.cos(angle / 2), axis[0] * h, axis[1] * h, axis[2] * h)
+
+
+def _command_accepted(command: dict[str, Any]) -> bool:
+    """Whether the server's command vocabulary accepts a command (probe for optional keys)."""
+    from server.commands import CommandError, parse_command
+
+    try:
+        parse_command(command)
+    except CommandError:
+        return False
+    return True
+
+
+def start_view(loop: Any, *, host: str = "127.0.0.1", port: int = 8080, spline_factor: int = 2) -> View:
+    """Open the browser view on a running `server.loop.Loop` (called by `hairsim serve`)."""
+    return View(loop, host=host, port=port, spline_factor=spline_factor)
+
+
+# -- attach over Zenoh -------------------------------------------------------------------
+class _SinkList:
+    """add/remove, like the loop's fan-out; `offer` goes to each sink."""
+
+    def __init__(self) -> None:
+        self._sinks: list[Any] = []
+        self._lock = threading.Lock()
+
+    def add(self, sink: Any) -> None:
+        with self._lock:
+            self._sinks.append(sink)
+
+    def remove(self, sink: Any) -> None:
+        with self._lock:
+            if sink in self._sinks:
+                self._sinks.remove(sink)
+
+    def offer(self, frame: Frame, payload: bytes) -> None:
+        with self._lock:
+            sinks = list(self._sinks)
+        for s in sinks:
+            s.offer(frame, payload)
+
+
+class BusSource:
+    """A server (or replay) seen over Zenoh, with the methods `View` uses.
+
+    Args:
+        session: an open zenoh session (peer mode, loopback; see server.bus).
+        name: the server's name: keys are under ``hairsim/<name>/``.
+        timeout: seconds to wait for query replies.
+    """
+
+    def __init__(self, session: Any, name: str, *, timeout: float = 5.0) -> None:
+        import zenoh
+
+        self.session = session
+        self.name = name
+        self.prefix = f"hairsim/{name}"
+        self.timeout = float(timeout)
+        self.sinks = _SinkList()
+        self._stats: dict[str, Any] = {}
+        self._closed = threading.Event()
+        self.frames_received = 0
+        self.decode_errors = 0
+        self._info = self._query_json("info")
+        self._frame_sub = session.declare_subscriber(
+            f"{self.prefix}/frame", zenoh.handlers.RingChannel(2)
+        )
+        self._stats_sub = session.declare_subscriber(f"{self.prefix}/stats", self._on_stats)
+        self._thread = threading.Thread(target=self._recv_loop, name="hairsim-view-bus", daemon=True)
+        self._thread.start()
+
+    def _query_json(self, key: str, payload: bytes | None = None) -> dict[str, Any]:
+        replies = self.session.get(f"{self.prefix}/{key}", payload=payload, timeout=self.timeout)
+        for reply in replies:
+            if reply.ok is None:
+                err = reply.err.payload.to_bytes().decode("utf-8", "replace")
+                raise RuntimeError(f"{self.prefix}/{key}: error reply: {err}")
+            obj = json.loads(reply.ok.payload.to_bytes())
+            if not isinstance(obj, dict):
+                raise RuntimeError(f"{self.prefix}/{key}: reply is not a JSON object")
+            return obj
+        raise TimeoutError(f"no reply on {self.prefix}/{key} within {self.timeout:g} s")
+
+    def _on_stats(self, sample: Any) -> None:
+        try:
+            obj = json.loads(sample.payload.to_bytes())
+            if isinstance(obj, dict):
+                self._stats = obj
+        except (ValueError, UnicodeDecodeError):
+            pass
+
+    def _recv_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                sample = self._frame_sub.try_recv()
+            except Exception:
+                return  # undeclared
+            if sample is None:
+                time.sleep(0.002)
+                continue
+            payload = sample.payload.to_bytes()
+            try:
+                frame = decode_frame(payload)
+            except ValueError:
+                self.decode_errors += 1
+                continue
+            self.frames_received += 1
+            self.sinks.offer(frame, payload)
+
+    def info(self) -> dict[str, Any]:
+        """The server's info object (queried again: it changes on a rebuild)."""
+        try:
+            self._info = self._query_json("info")
+        except (TimeoutError, RuntimeError) as exc:
+            log.warning("info query failed, using the last one: %s", exc)
+        return self._info
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self._stats)
+
+    def settings(self) -> dict[str, Any]:
+        s = self._stats.get("settings") or self._info.get("settings")
+        return dict(s) if isinstance(s, dict) else {}
+
+    def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+        try:
+            return self._query_json("control", json.dumps(obj).encode())
+        except (TimeoutError, RuntimeError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+
+    def close(self) -> None:
+        self._closed.set()
+        for sub in (self._frame_sub, self._stats_sub):
+            try:
+                sub.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        self._thread.join(timeout=2.0)
+
+
+def open_bus_session(connect: list[str], listen: list[str]) -> Any:
+    """A Zenoh peer session on the given endpoints, multicast scouting and gossip off."""
+    try:
+        from server import bus  # the service's helper, when present
+
+        opener: Callable[..., Any] | None = getattr(bus, "open_session", None)
+    except ImportError:
+        opener = None
+    if opener is not None:
+        return opener(connect=connect, listen=listen)
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return zenoh.open(conf)
+
+
+# -- CLI ---------------------------------------------------------------------------------
+def cmd_view(args: argparse.Namespace) -> int:
+    """`hairsim view`: a page attached to a running server or replay over Zenoh."""
+    from server.cli import CliError
+
+    if not args.connect:
+        raise CliError("--connect ENDPOINT is required (e.g. tcp/127.0.0.1:7447)")
+    if not 0 <= args.port <= 65535:
+        raise CliError(f"--port: must be in [0, 65535], got {args.port}")
+    if args.spline_factor < 1:
+        raise CliError(f"--spline-factor: must be >= 1, got {args.spline_factor}")
+    try:
+        session = open_bus_session(list(args.connect), [])
+    except Exception as exc:
+        raise CliError(f"cannot open a Zenoh session on {args.connect}: {exc}") from exc
+    try:
+        try:
+            source = BusSource(session, args.name, timeout=args.timeout)
+        except (TimeoutError, RuntimeError, ValueError) as exc:
+            raise CliError(f"no hairsim server named {args.name!r} answers: {exc}") from exc
+        view = View(source, host=args.host, port=args.port, spline_factor=args.spline_factor)
+        print(f"hairsim view: {view.url}  (attached to hairsim/{args.name} over {', '.join(args.connect)})", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        finally:
+            view.close()
+            source.close()
+    finally:
+        session.close()
+
+
+def register(subparsers: Any) -> None:
+    """Add `hairsim view` to the CLI."""
+    p = subparsers.add_parser(
+        "view",
+        help="open a browser view attached to a running server or replay over Zenoh",
+        description="Attach a browser page to a running `hairsim serve` (or `hairsim replay`) "
+        "over Zenoh: frames from hairsim/NAME/frame (the newest wins), the info object by a "
+        "query, controls sent as queries to hairsim/NAME/control. Peer mode, multicast "
+        "scouting and gossip off: give the server's endpoint with --connect.",
+    )
+    p.add_argument(
+        "--connect", action="append", metavar="ENDPOINT",
+        help="Zenoh endpoint of the server or router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )  # fmt: skip
+    p.add_argument("--name", default="default", help="server name (keys hairsim/NAME/...; default: default)")
+    p.add_argument("--host", default="127.0.0.1", help="address the page binds (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="page port (default 8080; 0: any free port)")
+    p.add_argument(
+        "--spline-factor", type=int, default=2, help="spline samples per segment (default 2)"
+    )
+    p.add_argument("--timeout", type=float, default=5.0, help="query timeout [s] (default 5)")
+    p.set_defaults(func=cmd_view)

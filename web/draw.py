@@ -1,0 +1,223 @@
+"""Frame -> spline samples -> a few large line-segment nodes with Kajiya-Kay colours.
+
+The hair is drawn as the cubic splines through the simulated masses
+(`sim.kernels.spline`: the sampling matrix for a vertex count is built once and
+cached, so sampling is one batched matrix product per frame). The samples are
+joined into line segments and split into a few large viser nodes (never one
+node per strand: DESIGN §6, viser issue #314).
+
+Colour is per vertex, from a Kajiya-Kay-like hair model (Kajiya & Kay 1989,
+"Rendering fur with three dimensional textures", eq. for a thin cylinder):
+for a unit tangent T, light direction L, eye direction E and half vector
+H = normalize(L + E),
+
+    diffuse  = sin(T, L) = sqrt(1 - (T.L)^2)
+    specular = sin(T, H)^p = (1 - (T.H)^2)^(p/2)
+    colour   = occlusion(u) * (base * (ambient + kd * diffuse) + ks * specular)
+
+with u in [0, 1] from root to tip and a root darkening that fakes the
+self-shadowing of a dense groom. Colours are computed in linear RGB and
+written as sRGB bytes. They depend on the tangents, so they change as the
+hair moves, but slowly: the view recomputes them a few times per second and
+sends positions every frame (`HairGeometry.shade` is a handful of NumPy passes).
+
+Geometry depends only on the strand layout; a rebuild (length, segments)
+makes a new `HairGeometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.kernels.spline import sample_strands
+
+__all__ = ["HairGeometry", "Shading", "linear_to_srgb8"]
+
+
+@dataclass(frozen=True)
+class Shading:
+    """Parameters of the Kajiya-Kay-like hair shading (all unitless).
+
+    Attributes:
+        light_dir: direction towards the light, world frame (normalised on use).
+        ambient: constant term, fraction of the base colour.
+        diffuse: weight of sin(T, L).
+        specular: weight of the highlight (added, white).
+        shininess: highlight exponent p.
+        root_occlusion: brightness at the root (1 at the tip), faking self-shadowing.
+    """
+
+    light_dir: tuple[float, float, float] = (0.35, 0.55, 0.75)
+    ambient: float = 0.30
+    diffuse: float = 0.80
+    specular: float = 0.30
+    shininess: float = 48.0
+    root_occlusion: float = 0.45
+
+
+def linear_to_srgb8(rgb: np.ndarray) -> np.ndarray:
+    """Linear RGB in [0, 1] (any shape, last axis 3) -> sRGB uint8 (gamma 1/2.2)."""
+    c = np.clip(np.asarray(rgb, dtype=np.float32), 0.0, 1.0)
+    return (np.power(c, 1.0 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _unit(v: np.ndarray | tuple[float, ...]) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float32).reshape(3)
+    n = float(np.linalg.norm(a))
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"direction must be a finite non-zero 3-vector, got {v!r}")
+    return a / n
+
+
+class HairGeometry:
+    """Precomputed indices for one strand layout; turns positions into drawable segments.
+
+    Args:
+        strand_offsets: shape (strand_count + 1,), the model's vertex offsets.
+        strand_color: linear RGB in [0, 1], shape (strand_count, 3).
+        spline_factor: spline samples per simulated segment, >= 1 (1 draws the
+            masses joined by straight lines).
+        max_segments_per_node: segments per viser node at most; strands are never
+            split between nodes.
+
+    Attributes:
+        sample_count: spline samples per frame.
+        segment_count: line segments per frame, shape of `segments` is (segment_count, 2, 3).
+        node_slices: one slice into the segments per viser node.
+    """
+
+    def __init__(
+        self,
+        strand_offsets: np.ndarray,
+        strand_color: np.ndarray,
+        *,
+        spline_factor: int = 2,
+        max_segments_per_node: int = 40_000,
+    ) -> None:
+        if spline_factor < 1:
+            raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
+        offsets = np.asarray(strand_offsets, dtype=np.int64).reshape(-1)
+        if offsets.shape[0] < 1 or offsets[0] != 0 or np.any(np.diff(offsets) < 0):
+            raise ValueError("strand_offsets must rise from 0, shape (strand_count + 1,)")
+        strand_count = offsets.shape[0] - 1
+        colors = np.asarray(strand_color, dtype=np.float32).reshape(-1, 3)
+        if colors.shape[0] == 1 and strand_count != 1:
+            colors = np.repeat(colors, strand_count, axis=0)
+        if colors.shape[0] != strand_count:
+            raise ValueError(
+                f"strand_color must have shape ({strand_count}, 3), got {colors.shape}"
+            )
+        self.strand_offsets = offsets
+        self.strand_count = strand_count
+        self.vertex_count = int(offsets[-1])
+        self.spline_factor = int(spline_factor)
+        counts = np.diff(offsets)
+        sample_counts = np.where(counts > 0, (counts - 1) * spline_factor + 1, 0)
+        so = np.zeros(strand_count + 1, dtype=np.int64)
+        np.cumsum(sample_counts, out=so[1:])
+        self.sample_offsets = so
+        self.sample_count = int(so[-1])
+        m = self.sample_count
+        strand_of_sample = np.repeat(np.arange(strand_count), sample_counts)
+        start = so[:-1][strand_of_sample]
+        end = so[1:][strand_of_sample] - 1  # last sample of the strand
+        idx = np.arange(m)
+        # Neighbours for central-difference tangents, one-sided at the ends.
+        self._prev = np.maximum(idx - 1, start)
+        self._next = np.minimum(idx + 1, end)
+        span = np.maximum(end - start, 1)
+        self._u = ((idx - start) / span).astype(np.float32)  # 0 root .. 1 tip
+        self._base_color = colors[strand_of_sample]  # (m, 3) linear
+        # A segment starts at every sample but each strand's last one.
+        is_start = np.ones(m, dtype=bool)
+        is_start[end[sample_counts[strand_of_sample] > 0]] = False
+        self._first = np.flatnonzero(is_start)
+        self.segment_count = int(self._first.shape[0])
+        # Segments per strand, then node slices on strand boundaries.
+        seg_per_strand = np.maximum(sample_counts - 1, 0)
+        seg_offsets = np.zeros(strand_count + 1, dtype=np.int64)
+        np.cumsum(seg_per_strand, out=seg_offsets[1:])
+        self.node_slices = _node_slices(seg_offsets, max_segments_per_node)
+
+    # -- per frame ----------------------------------------------------------------------
+    def sample(self, positions: np.ndarray) -> np.ndarray:
+        """Spline samples [m], shape (sample_count, 3), float32, of vertex positions (V, 3)."""
+        pos = np.asarray(positions, dtype=np.float32)
+        if pos.shape != (self.vertex_count, 3):
+            raise ValueError(
+                f"positions must have shape ({self.vertex_count}, 3) for this layout, "
+                f"got {pos.shape}"
+            )
+        samples, _ = sample_strands(pos, self.strand_offsets, self.spline_factor)
+        return samples
+
+    def segments(self, samples: np.ndarray) -> np.ndarray:
+        """Line segments [m], shape (segment_count, 2, 3), float32, C-contiguous."""
+        out = np.empty((self.segment_count, 2, 3), dtype=np.float32)
+        np.take(samples, self._first, axis=0, out=out[:, 0])
+        np.take(samples, self._first + 1, axis=0, out=out[:, 1])
+        return out
+
+    def shade(
+        self,
+        samples: np.ndarray,
+        *,
+        shading: Shading | None = None,
+        eye_dir: np.ndarray | tuple[float, float, float] = (0.6, 0.8, 0.2),
+    ) -> np.ndarray:
+        """Per-vertex sRGB colours, shape (segment_count, 2, 3), uint8.
+
+        Args:
+            samples: from `sample`, shape (sample_count, 3).
+            shading: parameters (default `Shading()`).
+            eye_dir: direction towards the eye (the camera), world frame.
+        """
+        sh = shading or Shading()
+        L = _unit(sh.light_dir)
+        H = L + _unit(eye_dir)
+        nh = float(np.linalg.norm(H))
+        H = H / nh if nh > 1e-6 else L
+        T = samples[self._next] - samples[self._prev]
+        norm = np.sqrt(np.einsum("ij,ij->i", T, T))
+        np.maximum(norm, 1e-12, out=norm)
+        T /= norm[:, None]
+        tl = T @ L
+        th = T @ H
+        diffuse = np.sqrt(np.clip(1.0 - tl * tl, 0.0, 1.0))
+        spec = np.power(np.clip(1.0 - th * th, 0.0, 1.0), sh.shininess * 0.5)
+        occ = sh.root_occlusion + (1.0 - sh.root_occlusion) * np.sqrt(self._u)
+        lit = self._base_color * (sh.ambient + sh.diffuse * diffuse)[:, None]
+        lit += (sh.specular * spec)[:, None]
+        lit *= occ[:, None]
+        rgb = linear_to_srgb8(lit)
+        out = np.empty((self.segment_count, 2, 3), dtype=np.uint8)
+        np.take(rgb, self._first, axis=0, out=out[:, 0])
+        np.take(rgb, self._first + 1, axis=0, out=out[:, 1])
+        return out
+
+    def flat_colors(self) -> np.ndarray:
+        """Unshaded per-vertex sRGB colours, shape (segment_count, 2, 3), uint8."""
+        rgb = linear_to_srgb8(self._base_color)
+        return np.stack([rgb[self._first], rgb[self._first + 1]], axis=1)
+
+
+def _node_slices(seg_offsets: np.ndarray, max_segments: int) -> list[slice]:
+    """Split segments into runs of whole strands with at most max_segments each
+    (a single longer strand gets a node of its own)."""
+    total = int(seg_offsets[-1])
+    if total == 0:
+        return []
+    slices: list[slice] = []
+    start = 0
+    while start < total:
+        # Last strand boundary not past start + max_segments, and past start.
+        limit = start + max(1, max_segments)
+        j = int(np.searchsorted(seg_offsets, limit, side="right")) - 1
+        stop = int(seg_offsets[j])
+        if stop <= start:  # one strand longer than the limit
+            stop = int(seg_offsets[np.searchsorted(seg_offsets, start, side="right")])
+        slices.append(slice(start, min(stop, total)))
+        start = stop
+    return slices
