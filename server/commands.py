@@ -11,6 +11,8 @@ A command is a JSON object with one or more of these keys (DESIGN §4):
     {"pause": true}   {"resume": true}   {"reset": true}   {"step": 1}  (frames, while paused)
     {"integrator": "pbd"}   {"substeps": 4}   {"dt": 0.002}
     {"record": {"start": "name.mcap"}}   {"record": {"stop": true}}   (handled by the server)
+    {"ping": true}    changes nothing; numbered and acknowledged like any command, so that the
+                      frame carrying its sequence number measures control-to-frame latency
 
 Everything else is refused with a reason that names the key. Numbers must be finite and
 in range; payloads are limited in size and nesting.
@@ -148,6 +150,10 @@ def parse_command(obj: Any) -> dict[str, Any]:
                 edit["reset"] = True
             else:
                 edit["pause"] = key == "pause"
+        elif key == "ping":
+            if not _flag(value, "ping"):
+                raise CommandError("ping: only true is meaningful")
+            edit["ping"] = True
         elif key == "step":
             edit["step"] = _integer(value, "step", 1, 1000)
         elif key == "integrator":
@@ -174,7 +180,7 @@ def parse_command(obj: Any) -> dict[str, Any]:
         else:
             raise CommandError(
                 f"{key}: unknown command; expected wind, gravity, hair, base, pause, resume, "
-                "reset, step, integrator, substeps, dt or record"
+                "reset, step, integrator, substeps, dt, record or ping"
             )
     return edit
 

@@ -51,7 +51,7 @@ __all__ = ["BusSource", "View", "register", "start_view"]
 
 log = logging.getLogger("hairsim.web")
 
-DEFAULT_CAMERA_DIR = np.array([0.55, 0.75, 0.25])  # from the target towards the camera
+DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the camera
 
 
 class _LatestFrame:
@@ -139,7 +139,7 @@ class View:
         label: str = "hairsim",
         shading: Shading | None = None,
         shade_interval: float = 0.25,
-        thickness: float = 0.0012,
+        thickness: float = 0.002,
     ) -> None:
         if spline_factor < 1:
             raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
@@ -190,7 +190,7 @@ class View:
             self.sender,
             self._settings,
             base_position=tuple(float(v) for v in base.get("position", self._center)),
-            gizmo_scale=max(0.1, 0.8 * self._scene_radius(info)),
+            gizmo_scale=self._gizmo_scale(info),
             density_supported=_command_accepted({"hair": {"density": 1.0}}),
             record_supported=bool(getattr(source, "can_record", True)),
         )
@@ -244,6 +244,14 @@ class View:
         if verts is not None:
             extent = float(np.max(verts.max(axis=0) - verts.min(axis=0)))
         return max(0.3, 2.5 * extent)
+
+    @staticmethod
+    def _gizmo_scale(info: dict[str, Any]) -> float:
+        surface = info.get("surface") or {}
+        verts = _as_array(surface.get("vertices"), np.float64, 3)
+        if verts is None:
+            return 0.15
+        return max(0.05, 0.6 * float(np.max(verts.max(axis=0) - verts.min(axis=0))))
 
     def _add_base(self, info: dict[str, Any]) -> None:
         """The base surface (base frame), one mesh per distinct face colour."""

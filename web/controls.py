@@ -355,7 +355,7 @@ class Controls:
             ei = float(hair.get("bend_stiffness", 4e-9))
             self.stiffness = gui.add_slider(
                 "Stiffness log₁₀ EI [N m²]", -11.0, -3.0, 0.05,
-                _fit(math.log10(ei) if ei > 0 else -11.0, RANGES["stiffness"]),
+                _fit(round(math.log10(ei), 2) if ei > 0 else -11.0, RANGES["stiffness"]),
                 hint="Bending stiffness EI of a strand (log10): a human hair is ~4e-9 (-8.4)",
             )  # fmt: skip
             self.damping = gui.add_slider(
@@ -603,7 +603,10 @@ class Controls:
             if "pause" in command or "resume" in command:
                 self._show_paused(bool(self.settings.get("paused")))
             if "record" in command:
-                rec = self.settings.get("recording")
+                rec = reply.get("recording") or self.settings.get("recording")
+                if command["record"].get("stop"):
+                    rec = None
+                self.settings["recording"] = rec
                 self.record_status.content = f"Recording to `{rec}`" if rec else "Not recording"
         else:
             err = str(reply.get("error", "refused"))

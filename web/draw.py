@@ -16,8 +16,9 @@ H = normalize(L + E),
     colour   = occlusion(u) * (base * (ambient + kd * diffuse) + ks * specular)
 
 with u in [0, 1] from root to tip and a root darkening that fakes the
-self-shadowing of a dense groom. Colours are computed in linear RGB and
-written as sRGB bytes. They depend on the tangents, so they change as the
+self-shadowing of a dense groom. Colours are computed in linear RGB and sent
+as linear bytes: the page (three.js) treats vertex colours as linear and
+encodes its output to sRGB, so sending sRGB bytes would brighten them twice. They depend on the tangents, so they change as the
 hair moves, but slowly: the view recomputes them a few times per second and
 sends positions every frame (`HairGeometry.shade` is a handful of NumPy passes).
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from sim.kernels.spline import sample_strands
 
-__all__ = ["HairGeometry", "Shading", "linear_to_srgb8"]
+__all__ = ["HairGeometry", "Shading", "linear_to_bytes"]
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,10 @@ class Shading:
     root_occlusion: float = 0.45
 
 
-def linear_to_srgb8(rgb: np.ndarray) -> np.ndarray:
-    """Linear RGB in [0, 1] (any shape, last axis 3) -> sRGB uint8 (gamma 1/2.2)."""
+def linear_to_bytes(rgb: np.ndarray) -> np.ndarray:
+    """Linear RGB in [0, 1] (any shape) -> uint8 0..255, still linear (vertex colours)."""
     c = np.clip(np.asarray(rgb, dtype=np.float32), 0.0, 1.0)
-    return (np.power(c, 1.0 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+    return (c * 255.0 + 0.5).astype(np.uint8)
 
 
 def _unit(v: np.ndarray | tuple[float, ...]) -> np.ndarray:
@@ -167,7 +168,7 @@ class HairGeometry:
         shading: Shading | None = None,
         eye_dir: np.ndarray | tuple[float, float, float] = (0.6, 0.8, 0.2),
     ) -> np.ndarray:
-        """Per-vertex sRGB colours, shape (segment_count, 2, 3), uint8.
+        """Per-vertex colours (linear bytes), shape (segment_count, 2, 3), uint8.
 
         Args:
             samples: from `sample`, shape (sample_count, 3).
@@ -191,15 +192,15 @@ class HairGeometry:
         lit = self._base_color * (sh.ambient + sh.diffuse * diffuse)[:, None]
         lit += (sh.specular * spec)[:, None]
         lit *= occ[:, None]
-        rgb = linear_to_srgb8(lit)
+        rgb = linear_to_bytes(lit)
         out = np.empty((self.segment_count, 2, 3), dtype=np.uint8)
         np.take(rgb, self._first, axis=0, out=out[:, 0])
         np.take(rgb, self._first + 1, axis=0, out=out[:, 1])
         return out
 
     def flat_colors(self) -> np.ndarray:
-        """Unshaded per-vertex sRGB colours, shape (segment_count, 2, 3), uint8."""
-        rgb = linear_to_srgb8(self._base_color)
+        """Unshaded per-vertex colours (linear bytes), shape (segment_count, 2, 3), uint8."""
+        rgb = linear_to_bytes(self._base_color)
         return np.stack([rgb[self._first], rgb[self._first + 1]], axis=1)
 
 

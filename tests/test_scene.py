@@ -1,0 +1,103 @@
+"""Scene files: validation errors name the key; presets and shipped scenes load."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from sim.scene import HAIR_PRESETS, SCENES_DIR, SceneError, load_scene, parse_scene
+
+BASE = {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]}
+
+
+def parse(**tables):
+    doc = {"base": BASE, **tables}
+    return parse_scene(doc)
+
+
+@pytest.mark.parametrize(
+    ("doc", "key"),
+    [
+        ({"hair": {"lenght": 0.3}}, "hair.lenght"),  # misspelt
+        ({"hair": {"bend_stiffness": -1e-9}}, "hair.bend_stiffness"),
+        ({"hair": {"segments": 0}}, "hair.segments"),
+        ({"hair": {"segments": 2.5}}, "hair.segments"),
+        ({"simulation": {"integrator": "rk4"}}, "simulation.integrator"),
+        ({"simulation": {"dt": 0}}, "simulation.dt"),
+        ({"simulation": {"gravity": [0, 0]}}, "simulation.gravity"),
+        ({"wind": {"turbulence": 2.0}}, "wind.turbulence"),
+        ({"wind": {"velocity": [1, "x", 0]}}, "wind.velocity"),
+        ({"hair": {"root": "glued"}}, "hair.root"),
+        ({"hair": {"preset": "yak"}}, "hair.preset"),
+        ({"hair": {"stretch_stiffness": 0}}, "hair.stretch_stiffness"),
+        ({"simulaton": {}}, "simulaton"),
+    ],
+)
+def test_bad_values_name_the_key(doc: dict, key: str) -> None:
+    with pytest.raises(SceneError) as err:
+        parse(**doc)
+    assert str(err.value).startswith(key)
+
+
+def test_missing_base_and_missing_roots() -> None:
+    with pytest.raises(SceneError, match=r"^base: missing"):
+        parse_scene({"hair": {}})
+    with pytest.raises(SceneError, match=r"^base\.roots: missing"):
+        parse_scene({"base": {"kind": "explicit"}})
+    with pytest.raises(SceneError, match=r"^base\.kind: missing"):
+        parse_scene({"base": {"roots": [[0, 0, 0]]}})
+    with pytest.raises(SceneError, match=r"^base\.directions"):
+        parse_scene({"base": {**BASE, "roots": [[0, 0, 0], [1, 0, 0]], "directions": [[1, 0, 0]] * 3}})
+
+
+def test_unknown_keys_are_kept_as_warnings() -> None:
+    spec = parse_scene({"base": BASE, "hair": {"shine": 0.5}, "view": {"camera": [1, 2, 3]}})
+    assert any("hair.shine" in w for w in spec.warnings)
+
+
+def test_presets_and_overrides() -> None:
+    spec = parse(hair={"preset": "human", "length": 0.25})
+    assert spec.hair.bend_stiffness == HAIR_PRESETS["human"]["bend_stiffness"] == 4e-9
+    assert spec.hair.stretch_stiffness == 13.0 and spec.hair.mass_per_length == 5e-6
+    assert spec.hair.length == 0.25
+    wisp = parse(hair={"preset": "wisp", "damping": 0.1})
+    assert wisp.hair.damping == 0.1 and wisp.hair.bend_stiffness > spec.hair.bend_stiffness
+
+
+def test_frame_rate_substeps_and_dt() -> None:
+    s = parse(simulation={"dt": 0.004})
+    assert s.simulation.substeps == 4 and s.simulation.frame_dt == pytest.approx(1 / 62.5)
+    s = parse(simulation={"frame_rate": 30, "substeps": 3})
+    assert s.simulation.dt == pytest.approx(1 / 90)
+    with pytest.raises(SceneError, match="frame_rate"):
+        parse(simulation={"frame_rate": 60, "substeps": 2, "dt": 0.001})
+
+
+def test_bad_toml_and_missing_file(tmp_path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[hair\nlength = 1")
+    with pytest.raises(SceneError, match="not valid TOML"):
+        load_scene(bad)
+    with pytest.raises(SceneError, match="not found"):
+        load_scene(tmp_path / "nope.toml")
+    with pytest.raises(SceneError, match="shipped scenes"):
+        load_scene("no_such_scene")
+
+
+@pytest.mark.parametrize("path", sorted(SCENES_DIR.glob("*.toml")), ids=lambda p: p.stem)
+def test_shipped_scenes_validate(path) -> None:
+    spec = load_scene(path.stem)
+    assert spec.name == path.stem and spec.text
+
+
+def test_import_sim_is_light() -> None:
+    """`import sim` and the engine modules pull in no server, browser or recording code."""
+    code = (
+        "import sys, sim.simulation, sim.builder, sim.frame; "
+        "bad = [m for m in ('zenoh', 'viser', 'mcap', 'server', 'web') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
