@@ -18,7 +18,7 @@ log = logging.getLogger("hairsim")
 
 # Modules that add subcommands: each defines register(subparsers) and raises CliError
 # (from this module) for user errors.
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = ["server.record", "server.replay", "server.service", "web.app"]
 
 
 class CliError(Exception):

@@ -283,35 +283,51 @@ def decode_metadata(data: dict[str, str]) -> dict[str, Any]:
 
 
 def build_info(
-    sim: Any, *, dtype: WireDtype = "float32", base: dict[str, Any] | None = None
+    sim: Any,
+    *,
+    dtype: WireDtype = "float32",
+    base: dict[str, Any] | None = None,
+    name: str | None = None,
 ) -> dict[str, Any]:
-    """The info object of a recording (the `info` queryable's object plus recording keys).
+    """The info object of a recording: the service's `info` object plus recording keys.
 
     Args:
         sim: a `sim.simulation.Simulation` (its spec, model and frame index are read).
         dtype: the wire dtype the frames are recorded in.
-        base: the service's own info object (Loop.info()); its keys are kept unless
-            this function sets them.
+        base: the service's info object (Loop.info()); when None it is made with
+            `server.loop.info_json` (the same object a live service serves), so a
+            replay's `info` queryable looks like a live one.
+        name: the service name for a made info object (default: the scene's name).
 
     Returns:
-        JSON-able dict with at least scene, strand_offsets (S + 1), colors (S x 3 linear
-        RGB 0..1), wire_version, plus frame_dt [s], frame_rate [Hz], vertex_count,
-        strand_count, dtype, simulation (the effective solver settings, which
+        JSON-able dict with at least scene_name, strand_offsets (S + 1), colors (S x 3
+        linear RGB 0..1), wire_version (and the service's keys, such as "scene", the
+        parsed scene), plus dtype (= wire_dtype), frame_dt [s], frame_rate [Hz],
+        vertex_count, strand_count, simulation (the effective solver settings, which
         `--verify` applies over the attached scene text), scene_source, start_frame,
         recording_format and format (the frame message encoding).
     """
     spec, model = sim.spec, sim.model
     s = spec.simulation
-    info = dict(base or {})
+    if base is None:
+        try:
+            from server.loop import info_json
+        except ImportError:  # the service module is optional for recording
+            base = {}
+        else:
+            base = info_json(sim, name=name or spec.name, wire_dtype=dtype)
+    info = dict(base)
+    info.setdefault("scene", spec.name)
     info.update(
         {
-            "scene": spec.name,
+            "scene_name": spec.name,
             "strand_offsets": [int(v) for v in model.strand_offsets],
             "colors": np.round(np.asarray(model.strand_color, dtype=np.float64), 5).tolist(),
             "wire_version": WIRE_VERSION,
+            "wire_dtype": dtype,
+            "dtype": dtype,
             "format": FRAME_MESSAGE_ENCODING,
             "recording_format": RECORDING_FORMAT,
-            "dtype": dtype,
             "frame_dt": float(sim.frame_dt),
             "frame_rate": 1.0 / float(sim.frame_dt),
             "vertex_count": int(model.vertex_count),
@@ -371,9 +387,7 @@ class _Output:
 
 
 @contextlib.contextmanager
-def mcap_writer(
-    output: Any, *, chunk_size: int, library: str = "hairsim"
-) -> Iterator[Any]:
+def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> Iterator[Any]:
     """An `mcap.writer.Writer` that is always finished: `start()` on entry, `finish()` on
     exit, also when the body raised (a second error from finish after a failed write is
     logged, not raised over the first).
@@ -488,13 +502,14 @@ class SinkMcap:
         self._cond = threading.Condition()
         self._closed = False
         self._last_index: int | None = None
+        self._controlled = False  # offer_control was called since the last offer
         self._next_stats_time = -math.inf
         self._next_foxglove_time = -math.inf
         self._rgba = _vertex_rgba(self.info) if foxglove else None
         self.chunk_size = self._chunk_size()
         self._output: _Output | None = None
         try:
-            raw = open(output, "wb", buffering=0) if self.path is not None else output  # noqa: SIM115
+            raw = open(output, "wb", buffering=0) if self.path is not None else output
             self._output = _Output(raw)  # type: ignore[arg-type]
         except OSError as exc:
             self._fail(f"cannot open {output}: {exc}")
@@ -508,7 +523,8 @@ class SinkMcap:
         """[bytes] one second of messages: frame bytes x frame rate (plus Foxglove)."""
         v = int(self.info.get("vertex_count", 0) or 0)
         item = 2 if self.dtype != "float32" else 4
-        header = 60 if self.dtype == "uint16" else 36
+        empty = Frame(index=0, time=0.0, positions=np.zeros((0, 3), np.float32))
+        header = len(encode_frame(empty, dtype=self.dtype))  # this wire version's header
         per_frame = header + v * 3 * item + _MESSAGE_OVERHEAD
         fps = 1.0 / self.frame_dt
         if self.foxglove:
@@ -517,6 +533,18 @@ class SinkMcap:
             per_frame += int(cloud * share)
         frames = max(1.0, round(fps) - 0.5)  # close the chunk at the second's last frame
         return max(4096, int(per_frame * frames))
+
+    name = "mcap"
+
+    @property
+    def offered(self) -> int:
+        """Frames offered (FanOut.describe)."""
+        return self.frames_offered
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because the queue was full (FanOut.dropped)."""
+        return self.frames_dropped
 
     @property
     def running(self) -> bool:
@@ -540,7 +568,8 @@ class SinkMcap:
         if edits:
             self.offer_control(frame.index, frame.time, edits)
         self.frames_offered += 1
-        if frame.index == self._last_index and not edits:
+        controlled, self._controlled = self._controlled, False
+        if frame.index == self._last_index and not edits and not controlled:
             self.frames_repeated += 1
             return
         self._last_index = frame.index
@@ -565,6 +594,7 @@ class SinkMcap:
         """Record control edits applied before frame `index` (simulated time `time_s` [s])."""
         edits = [e for e in edits if "record" not in e]
         if edits and self.running:
+            self._controlled = True  # the next offer records its frame even if repeated
             self._put(_Item("control", index=index, time=time_s, data=list(edits)))
 
     def offer_stats(self, index: int, time_s: float, stats: dict[str, Any]) -> None:
@@ -949,6 +979,10 @@ class RecordControl:
             return {"ok": False, "error": f"record.start: cannot create {self.directory}: {exc}"}
         return self.start(path)
 
+    def __call__(self, edit: dict[str, Any]) -> dict[str, Any]:
+        """`Loop.recorder` is called with the record edit: same as `on_record`."""
+        return self.on_record(edit)
+
     def close(self) -> None:
         """Stop any recording (at service shutdown)."""
         if self.sink is not None:
@@ -974,7 +1008,7 @@ def _load_controls(path: str | None) -> list[tuple[float, dict[str, Any]]]:
     out: list[tuple[float, dict[str, Any]]] = []
     for i, entry in enumerate(raw):
         if not isinstance(entry, dict) or set(entry) != {"time", "command"}:
-            raise CliError(f"--controls[{i}]: expected {{\"time\": s, \"command\": {{...}}}}")
+            raise CliError(f'--controls[{i}]: expected {{"time": s, "command": {{...}}}}')
         t = entry["time"]
         if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
             raise CliError(f"--controls[{i}].time: expected a time >= 0 s, got {t!r}")
@@ -1030,8 +1064,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         first = sim.frame()
         sink.offer(first, encode_frame(first, dtype=args.wire_dtype))
         for i in range(frame_count):
-            # a control at time t applies before the first frame that ends after t
-            while pending and pending[0][0] <= sim.state.time + 1e-9:
+            # a control at time t applies before step round(t / frame_dt): the run's clock
+            # counts steps, so it keeps going while the simulation is paused
+            while pending and pending[0][0] <= i * sim.frame_dt + 1e-9:
                 sim.submit(pending.popleft()[1])
             frame = sim.step_frame()
             sink.offer_control(frame.index, frame.time, sim.last_applied)
@@ -1113,14 +1148,13 @@ def register(subparsers: Any) -> None:
         "--foxglove-rate",
         type=float,
         default=10.0,
-        help="point clouds per simulated second on /hairsim/points (default 10; 0: every "
-        "frame)",
+        help="point clouds per simulated second on /hairsim/points (default 10; 0: every frame)",
     )
     p.add_argument(
         "--controls",
-        help='JSON file: a list of {"time": s, "command": {...}} applied at those simulated '
-        "times (commands as on the control queryable, e.g. {\"wind\": {\"velocity\": [5, 0, "
-        "0]}})",
+        help='JSON file: a list of {"time": s, "command": {...}}; each command (as on the '
+        'control queryable, e.g. {"wind": {"velocity": [5, 0, 0]}}) is applied before step '
+        "round(time / frame period), so times count on while paused",
     )
     p.add_argument(
         "--integrator", choices=("explicit", "implicit", "pbd"), help="override the scene's"

@@ -27,7 +27,7 @@ log = logging.getLogger("hairsim.sinks")
 
 T = TypeVar("T")
 
-SLOW_OFFER_S = 0.002
+SLOW_OFFER_S = 0.010
 """[s] An ``offer`` slower than this is a bug in that sink (it must not block): logged."""
 
 

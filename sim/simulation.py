@@ -127,6 +127,7 @@ class Simulation:
         )
         self.stats = StepStats()
         self.frame_index = 0
+        self._last_reset_log = -1e9
         self._pending_frames = 0  # frames to advance while paused ("step" commands)
         self._queue: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self._modes = gust_modes(spec.wind.seed, spec.wind.gust_length, spec.wind.gust_period)
@@ -243,6 +244,7 @@ class Simulation:
         t = self.state.time
         self.state = rest_state(self.model, self.state.base_pos, self.state.base_quat)
         self.state.time = t
+        self.solver.reset()
 
     # -- stepping -----------------------------------------------------------------------
     def _target_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -340,7 +342,14 @@ class Simulation:
             st.vertex_pos[a:b] = m.vertex_rest_local[a:b] @ R.T + p
             st.vertex_vel[a:b] = 0.0
         self.stats.nonfinite_resets += len(strands)
-        log.warning("reset %d strand(s) with non-finite values", len(strands))
+        self.solver.reset()
+        now = time.monotonic()
+        if now - self._last_reset_log > 5.0:  # rate-limited: a blow-up must not flood the log
+            log.warning(
+                "reset %d strand(s) with non-finite values (%d so far)",
+                len(strands), self.stats.nonfinite_resets,
+            )  # fmt: skip
+            self._last_reset_log = now
 
     def warm_up(self) -> float:
         """Compile (or load from cache) every kernel this scene uses by taking one step

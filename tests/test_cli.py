@@ -46,9 +46,15 @@ def test_run_overrides(tmp_path) -> None:
 @pytest.mark.parametrize(
     ("body", "needle"),
     [
-        ("[base]\nkind='explicit'\nroots=[[0,0,0]]\n[hair]\nbend_stiffness=-1\n", "hair.bend_stiffness"),
+        (
+            "[base]\nkind='explicit'\nroots=[[0,0,0]]\n[hair]\nbend_stiffness=-1\n",
+            "hair.bend_stiffness",
+        ),
         ("[base]\nkind='explicit'\nroots=[[0,0,0]]\n[hair]\nsegments=0\n", "hair.segments"),
-        ("[base]\nkind='explicit'\nroots=[[0,0,0]]\n[simulation]\nintegrator='euler'\n", "simulation.integrator"),
+        (
+            "[base]\nkind='explicit'\nroots=[[0,0,0]]\n[simulation]\nintegrator='euler'\n",
+            "simulation.integrator",
+        ),
         ("[base]\nkind='explicit'\n[hair]\nlength=0.1\n", "base.roots"),
         ("[base]\nkind='explicit'\nroots=[[0,0,0]]\n[hair]\nsegmnets=3\n", "hair.segmnets"),
     ],

@@ -13,8 +13,6 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from sim.frame import (
-    HEADER_SIZE,
-    HEADER_SIZE_QUANTISED,
     HEADER_SIZE_V2,
     WIRE_VERSION,
     Frame,

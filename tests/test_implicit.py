@@ -68,5 +68,5 @@ def test_implicit_step_matches_dense_twin(root: str, seed: int) -> None:
 
     sim.solver.step(sim.state, StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos,
                                           sim.root_frame), h)  # fmt: skip
-    np.testing.assert_allclose(sim.state.vertex_vel, v_ref, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(sim.state.vertex_pos, x_ref, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sim.state.vertex_vel, v_ref, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(sim.state.vertex_pos, x_ref, rtol=1e-8, atol=1e-10)

@@ -49,7 +49,9 @@ def test_missing_base_and_missing_roots() -> None:
     with pytest.raises(SceneError, match=r"^base\.kind: missing"):
         parse_scene({"base": {"roots": [[0, 0, 0]]}})
     with pytest.raises(SceneError, match=r"^base\.directions"):
-        parse_scene({"base": {**BASE, "roots": [[0, 0, 0], [1, 0, 0]], "directions": [[1, 0, 0]] * 3}})
+        parse_scene(
+            {"base": {**BASE, "roots": [[0, 0, 0], [1, 0, 0]], "directions": [[1, 0, 0]] * 3}}
+        )
 
 
 def test_unknown_keys_are_kept_as_warnings() -> None:

@@ -32,7 +32,6 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -46,6 +45,7 @@ from web.controls import (
     settings_from_simulation,
 )
 from web.draw import HairGeometry, Shading
+from web.timeline import BusPlayer, ReplayerPlayer, Timeline
 
 __all__ = ["BusSource", "View", "register", "start_view"]
 
@@ -55,36 +55,43 @@ DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the 
 
 
 class _LatestFrame:
-    """A slot of one frame: `put` replaces, `take` waits for a frame newer than the last."""
+    """A slot of one frame: `put` replaces (no lock taken: one attribute store and an
+    event), `take` waits for a frame newer than the last one taken."""
 
     def __init__(self) -> None:
-        self._cond = threading.Condition()
+        self._event = threading.Event()
         self._frame: Frame | None = None
         self.offered = 0
-        self.dropped = 0
+        self.taken = 0
 
     def put(self, frame: Frame) -> None:
-        with self._cond:
-            if self._frame is not None:
-                self.dropped += 1
-            self._frame = frame
-            self.offered += 1
-            self._cond.notify()
+        self._frame = frame  # atomic under the GIL; a newer frame replaces an undrawn one
+        self.offered += 1
+        if not self._event.is_set():
+            self._event.set()
 
     def take(self, timeout: float) -> Frame | None:
-        with self._cond:
-            if self._frame is None:
-                self._cond.wait(timeout)
-            frame, self._frame = self._frame, None
-            return frame
+        if not self._event.wait(timeout):
+            return None
+        self._event.clear()
+        frame, self._frame = self._frame, None
+        if frame is not None:
+            self.taken += 1
+        return frame
+
+    @property
+    def dropped(self) -> int:
+        """Frames replaced before the draw thread took them."""
+        return max(0, self.offered - self.taken - (self._frame is not None))
 
     def wake(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
+        self._event.set()
 
 
 class _ViewSink:
     """The view's sink on the source's fan-out: `offer` stores the newest frame."""
+
+    name = "view"
 
     def __init__(self, slot: _LatestFrame) -> None:
         self._slot = slot
@@ -94,6 +101,14 @@ class _ViewSink:
         """Keep the newest frame (never blocks; an undrawn older one is dropped)."""
         if not self.closed:
             self._slot.put(frame)
+
+    @property
+    def offered(self) -> int:
+        return self._slot.offered
+
+    @property
+    def dropped(self) -> int:
+        return self._slot.dropped
 
     def close(self) -> None:
         self.closed = True
@@ -138,7 +153,7 @@ class View:
         spline_factor: int = 2,
         label: str = "hairsim",
         shading: Shading | None = None,
-        shade_interval: float = 0.25,
+        shade_interval: float = 0.5,
         thickness: float = 0.002,
     ) -> None:
         if spline_factor < 1:
@@ -168,13 +183,17 @@ class View:
         self.server.scene.world_axes.visible = False
         self._settings = self._read_settings()
         self._center = self._scene_center(info)
-        cam = self._center + 0.9 * self._eye * self._scene_radius(info)
+        hair_length = float(self._settings.get("hair", {}).get("length", 0.0) or 0.0)
+        target = self._center - np.array([0.0, 0.0, 0.35 * hair_length])
+        cam = target + self._eye * (self._scene_radius(info) + 2.0 * hair_length)
         self.server.initial_camera.position = tuple(float(v) for v in cam)
-        self.server.initial_camera.look_at = tuple(float(v) for v in self._center)
+        self.server.initial_camera.look_at = tuple(float(v) for v in target)
         self.server.scene.add_light_directional(
-            "/light", color=(255, 255, 255), intensity=1.6,
+            "/light",
+            color=(255, 255, 255),
+            intensity=1.6,
             wxyz=_look_quat(np.asarray(self.shading.light_dir, dtype=np.float64)),
-        )  # fmt: skip
+        )
         self._base_frame = self.server.scene.add_frame("/base", show_axes=False)
         self._base_nodes: list[Any] = []
         self._add_base(info)
@@ -183,6 +202,7 @@ class View:
         self._last_shade = -1e9
         self._build_hair(info)
 
+        self.replay = bool(info.get("replay")) or getattr(source, "replayer", None) is not None
         self.sender = CommandSender(self._submit, self._on_result)
         base = self._settings.get("base", {})
         self.controls = Controls(
@@ -192,36 +212,47 @@ class View:
             base_position=tuple(float(v) for v in base.get("position", self._center)),
             gizmo_scale=self._gizmo_scale(info),
             density_supported=_command_accepted({"hair": {"density": 1.0}}),
-            record_supported=bool(getattr(source, "can_record", True)),
+            record_supported=_can_record(source),
+            live=not self.replay,
         )
-        self.timeline = None
-        replayer = getattr(source, "replayer", None)
-        if replayer is not None:
-            from web.timeline import Timeline
-
-            self.timeline = Timeline(self.server, replayer)
+        self.timeline: Timeline | None = None
+        if self.replay:
+            replayer = getattr(source, "replayer", None)
+            player: Any = (
+                ReplayerPlayer(replayer)
+                if replayer is not None
+                else BusPlayer(source.submit_command, info)
+            )
+            self.timeline = Timeline(self.server, player)
+        self._info_seq = info.get("info_seq")
         self.server.on_client_connect(self._on_connect)
 
         self._slot = _LatestFrame()
         self._sink = _ViewSink(self._slot)
-        self._draw_thread = threading.Thread(target=self._draw_loop, name="hairsim-view-draw", daemon=True)
-        self._stats_thread = threading.Thread(target=self._stats_loop, name="hairsim-view-stats", daemon=True)
+        self._draw_thread = threading.Thread(
+            target=self._draw_loop, name="hairsim-view-draw", daemon=True
+        )
+        self._stats_thread = threading.Thread(
+            target=self._stats_loop, name="hairsim-view-stats", daemon=True
+        )
         self._draw_thread.start()
         self._stats_thread.start()
         source.sinks.add(self._sink)
 
     # -- set-up ------------------------------------------------------------------------
     def _read_settings(self) -> dict[str, Any]:
+        """The applied settings: from the simulation in-process, else from the source's
+        `settings()`, else from the scene in `info` and the loop's stats."""
         src = self.source
         try:
-            if callable(getattr(src, "settings", None)):
-                return dict(src.settings())
-            sim = getattr(src, "sim", None) or getattr(src, "simulation", None)
-            if sim is not None:
+            sim = getattr(src, "sim", None)
+            if sim is not None and getattr(sim, "control", None) is not None:
                 return settings_from_simulation(sim)
-            settings = self.info.get("settings")
-            if isinstance(settings, dict):
-                return dict(settings)
+            if callable(getattr(src, "settings", None)):
+                settings = dict(src.settings())
+                if settings:
+                    return settings
+            return settings_from_info(self.info, src.stats())
         except Exception as exc:
             log.warning("cannot read the applied settings: %s", exc)
         return {}
@@ -243,7 +274,7 @@ class View:
         extent = 0.3
         if verts is not None:
             extent = float(np.max(verts.max(axis=0) - verts.min(axis=0)))
-        return max(0.3, 2.5 * extent)
+        return max(0.2, 2.0 * extent)
 
     @staticmethod
     def _gizmo_scale(info: dict[str, Any]) -> float:
@@ -266,17 +297,22 @@ class View:
         keys = np.round(colors * 255).astype(np.int64)
         unique, inverse = np.unique(keys, axis=0, return_inverse=True)
         if unique.shape[0] > 16:  # many colours: one mesh in the mean colour
-            unique, inverse = np.round(keys.mean(axis=0, keepdims=True)).astype(np.int64), np.zeros(
-                faces.shape[0], dtype=np.int64
+            unique, inverse = (
+                np.round(keys.mean(axis=0, keepdims=True)).astype(np.int64),
+                np.zeros(faces.shape[0], dtype=np.int64),
             )
         for i, rgb in enumerate(unique):
             sel = faces[inverse.reshape(-1) == i]
             used, remap = np.unique(sel.reshape(-1), return_inverse=True)
             self._base_nodes.append(
                 self.server.scene.add_mesh_simple(
-                    f"/base/surface_{i}", verts[used], remap.reshape(-1, 3).astype(np.uint32),
-                    color=tuple(int(c) for c in rgb), flat_shading=False, side="double",
-                )  # fmt: skip
+                    f"/base/surface_{i}",
+                    verts[used],
+                    remap.reshape(-1, 3).astype(np.uint32),
+                    color=tuple(int(c) for c in rgb),
+                    flat_shading=False,
+                    side="double",
+                )
             )
         base = self._settings.get("base", {})
         if "position" in base:
@@ -301,8 +337,11 @@ class View:
                 node.remove()
             self._hair_nodes = [
                 self.server.scene.add_line_segments(
-                    f"/hair/part_{i}", segments[sl], shade[sl], thickness=self.thickness,
-                )  # fmt: skip
+                    f"/hair/part_{i}",
+                    segments[sl],
+                    shade[sl],
+                    thickness=self.thickness,
+                )
                 for i, sl in enumerate(geometry.node_slices)
             ]
         self._geometry = geometry
@@ -339,7 +378,9 @@ class View:
         if reply.get("ok"):
             apply_edit_to_settings(self._settings, command)
             hair = command.get("hair")
-            if isinstance(hair, dict) and ("color" in hair or "length" in hair or "segments" in hair):
+            if isinstance(hair, dict) and (
+                "color" in hair or "length" in hair or "segments" in hair
+            ):
                 self._info_stale.set()
         self.controls.on_result(command, reply, client)
 
@@ -354,13 +395,22 @@ class View:
             except Exception as exc:
                 self._draw_errors += 1
                 if self._draw_errors <= 3 or self._draw_errors % 100 == 0:
-                    log.warning("view: frame %d not drawn (%d so far): %s", frame.index, self._draw_errors, exc)
+                    log.warning(
+                        "view: frame %d not drawn (%d so far): %s",
+                        frame.index,
+                        self._draw_errors,
+                        exc,
+                    )
 
     def draw(self, frame: Frame) -> None:
         """Send one frame's hair (and base pose) to the page."""
         t0 = time.perf_counter()
         geometry = self._geometry
-        if self._info_stale.is_set() or geometry is None or frame.vertex_count != geometry.vertex_count:
+        if (
+            self._info_stale.is_set()
+            or geometry is None
+            or frame.vertex_count != geometry.vertex_count
+        ):
             self._info_stale.clear()
             self.info = self.source.info()
             self._build_hair(self.info)
@@ -377,6 +427,8 @@ class View:
             colors = geometry.shade(samples, shading=self.shading, eye_dir=self._eye)
             self._last_shade = now
         pose = _frame_pose(frame)
+        if self.timeline is not None:
+            self.timeline.on_frame(frame)
         with self.server.atomic():
             for node, sl in zip(self._hair_nodes, geometry.node_slices, strict=True):
                 node.points = segments[sl]
@@ -401,6 +453,10 @@ class View:
         while not self._closed.wait(0.5):
             try:
                 stats = dict(self.source.stats())
+                seq = stats.get("info_seq")
+                if seq is not None and seq != self._info_seq:
+                    self._info_seq = seq
+                    self._info_stale.set()  # colours or layout changed (any client)
                 stats["view_ups"] = self.updates_per_second()
                 self.controls.set_stats(stats)
                 if time.monotonic() - last_sync > 0.5:
@@ -430,6 +486,8 @@ class View:
             log.debug("view sink not removed: %s", exc)
         self._sink.close()
         self.sender.close()
+        if self.timeline is not None:
+            self.timeline.close()
         self._draw_thread.join(timeout=5.0)
         self._stats_thread.join(timeout=5.0)
         self.server.stop()
@@ -469,6 +527,52 @@ def _look_quat(direction: np.ndarray) -> tuple[float, float, float, float]:
     return (math.cos(angle / 2), axis[0] * h, axis[1] * h, axis[2] * h)
 
 
+def _can_record(source: Any) -> bool:
+    """Whether `record` commands can work: a loop with a recorder, or a remote service."""
+    if hasattr(source, "can_record"):
+        return bool(source.can_record)
+    if hasattr(source, "recorder"):
+        return source.recorder is not None
+    return True
+
+
+def settings_from_info(info: dict[str, Any], stats: dict[str, Any]) -> dict[str, Any]:
+    """Settings of a remote service: the scene it runs (its text, parsed as a scene, so
+    presets are resolved) and what its stats say (integrator, substeps, dt, paused)."""
+    settings: dict[str, Any] = {}
+    text = info.get("scene_text")
+    if isinstance(text, str) and text:
+        import tomllib
+
+        from sim.scene import SceneError, parse_scene
+
+        try:
+            spec = parse_scene(tomllib.loads(text), name=str(info.get("scene_name", "scene")))
+        except (tomllib.TOMLDecodeError, SceneError, OSError, ValueError) as exc:
+            log.debug("scene text not parsed: %s", exc)
+        else:
+            h = spec.hair
+            settings = {
+                "wind": {"velocity": list(spec.wind.velocity), "turbulence": spec.wind.turbulence},
+                "gravity": list(spec.simulation.gravity),
+                "hair": {
+                    "bend_stiffness": h.bend_stiffness,
+                    "damping": h.damping,
+                    "drag": h.drag,
+                    "color": list(h.color),
+                    "length": h.length,
+                    "segments": h.segments,
+                },
+                "integrator": spec.simulation.integrator,
+                "substeps": spec.simulation.substeps,
+                "scripted_motion": spec.base.motion.kind != "none",
+            }
+    for key in ("integrator", "substeps", "dt", "paused"):
+        if key in stats:
+            settings[key] = stats[key]
+    return settings
+
+
 def _command_accepted(command: dict[str, Any]) -> bool:
     """Whether the server's command vocabulary accepts a command (probe for optional keys)."""
     from server.commands import CommandError, parse_command
@@ -480,14 +584,16 @@ def _command_accepted(command: dict[str, Any]) -> bool:
     return True
 
 
-def start_view(loop: Any, *, host: str = "127.0.0.1", port: int = 8080, spline_factor: int = 2) -> View:
+def start_view(
+    loop: Any, *, host: str = "127.0.0.1", port: int = 8080, spline_factor: int = 2
+) -> View:
     """Open the browser view on a running `server.loop.Loop` (called by `hairsim serve`)."""
     return View(loop, host=host, port=port, spline_factor=spline_factor)
 
 
 # -- attach over Zenoh -------------------------------------------------------------------
 class _SinkList:
-    """add/remove, like the loop's fan-out; `offer` goes to each sink."""
+    """add/remove, like the loop's fan-out; `offer` passes a frame to each sink."""
 
     def __init__(self) -> None:
         self._sinks: list[Any] = []
@@ -495,77 +601,78 @@ class _SinkList:
 
     def add(self, sink: Any) -> None:
         with self._lock:
-            self._sinks.append(sink)
+            self._sinks = [*self._sinks, sink]
 
     def remove(self, sink: Any) -> None:
         with self._lock:
-            if sink in self._sinks:
-                self._sinks.remove(sink)
+            self._sinks = [s for s in self._sinks if s is not sink]
 
     def offer(self, frame: Frame, payload: bytes) -> None:
-        with self._lock:
-            sinks = list(self._sinks)
-        for s in sinks:
+        for s in self._sinks:
             s.offer(frame, payload)
 
 
 class BusSource:
     """A server (or replay) seen over Zenoh, with the methods `View` uses.
 
+    Frames come from ``hairsim/<name>/frame`` through a ring channel of 2 (a slow
+    reader gets the newest frames, never a backlog), stats from ``hairsim/<name>/stats``;
+    ``info`` and commands are queries (`server.bus.query_json`).
+
     Args:
-        session: an open zenoh session (peer mode, loopback; see server.bus).
-        name: the server's name: keys are under ``hairsim/<name>/``.
-        timeout: seconds to wait for query replies.
+        session: an open Zenoh session (`server.bus.open_session`); the caller closes it.
+        name: the service's name (keys under ``hairsim/<name>/``).
+        timeout: [s] to wait for a query's reply.
+
+    Raises:
+        server.bus.BusError: no service answers the info query.
     """
 
     def __init__(self, session: Any, name: str, *, timeout: float = 5.0) -> None:
-        import zenoh
+        from server.bus import Keys, RingSubscriber
 
         self.session = session
+        self.keys = Keys(name)
         self.name = name
-        self.prefix = f"hairsim/{name}"
         self.timeout = float(timeout)
         self.sinks = _SinkList()
         self._stats: dict[str, Any] = {}
         self._closed = threading.Event()
         self.frames_received = 0
         self.decode_errors = 0
-        self._info = self._query_json("info")
-        self._frame_sub = session.declare_subscriber(
-            f"{self.prefix}/frame", zenoh.handlers.RingChannel(2)
+        self._info = self._query(self.keys.info)
+        self.can_record = not self._info.get("replay", False)
+        self._frames = RingSubscriber(session, self.keys.frame, capacity=2)
+        self._stats_sub = session.declare_subscriber(self.keys.stats, self._on_stats)
+        self._thread = threading.Thread(
+            target=self._recv_loop, name="hairsim-view-bus", daemon=True
         )
-        self._stats_sub = session.declare_subscriber(f"{self.prefix}/stats", self._on_stats)
-        self._thread = threading.Thread(target=self._recv_loop, name="hairsim-view-bus", daemon=True)
         self._thread.start()
 
-    def _query_json(self, key: str, payload: bytes | None = None) -> dict[str, Any]:
-        replies = self.session.get(f"{self.prefix}/{key}", payload=payload, timeout=self.timeout)
-        for reply in replies:
-            if reply.ok is None:
-                err = reply.err.payload.to_bytes().decode("utf-8", "replace")
-                raise RuntimeError(f"{self.prefix}/{key}: error reply: {err}")
-            obj = json.loads(reply.ok.payload.to_bytes())
-            if not isinstance(obj, dict):
-                raise RuntimeError(f"{self.prefix}/{key}: reply is not a JSON object")
-            return obj
-        raise TimeoutError(f"no reply on {self.prefix}/{key} within {self.timeout:g} s")
+    def _query(self, key: str, payload: bytes | None = None) -> dict[str, Any]:
+        from server.bus import BusError, query_json
+
+        obj = query_json(self.session, key, payload, timeout=self.timeout)
+        if not isinstance(obj, dict):
+            raise BusError(f"{key}: the reply is not a JSON object")
+        return obj
 
     def _on_stats(self, sample: Any) -> None:
         try:
             obj = json.loads(sample.payload.to_bytes())
-            if isinstance(obj, dict):
-                self._stats = obj
         except (ValueError, UnicodeDecodeError):
-            pass
+            return
+        if isinstance(obj, dict):
+            self._stats = obj
 
     def _recv_loop(self) -> None:
         while not self._closed.is_set():
             try:
-                sample = self._frame_sub.try_recv()
-            except Exception:
-                return  # undeclared
+                sample = self._frames.recv(0.25)
+            except Exception as exc:  # the session closed under us
+                log.debug("frame subscriber ended: %s", exc)
+                return
             if sample is None:
-                time.sleep(0.002)
                 continue
             payload = sample.payload.to_bytes()
             try:
@@ -577,60 +684,43 @@ class BusSource:
             self.sinks.offer(frame, payload)
 
     def info(self) -> dict[str, Any]:
-        """The server's info object (queried again: it changes on a rebuild)."""
+        """The service's info object, queried again (it changes after a rebuild)."""
+        from server.bus import BusError
+
         try:
-            self._info = self._query_json("info")
-        except (TimeoutError, RuntimeError) as exc:
-            log.warning("info query failed, using the last one: %s", exc)
+            self._info = self._query(self.keys.info)
+        except BusError as exc:
+            log.warning("info query failed, keeping the last one: %s", exc)
         return self._info
 
     def stats(self) -> dict[str, Any]:
+        """The last stats the service published (empty before the first)."""
         return dict(self._stats)
 
-    def settings(self) -> dict[str, Any]:
-        s = self._stats.get("settings") or self._info.get("settings")
-        return dict(s) if isinstance(s, dict) else {}
-
     def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+        """Send a command as a query on ``control``; the service's reply."""
+        from server.bus import BusError
+
         try:
-            return self._query_json("control", json.dumps(obj).encode())
-        except (TimeoutError, RuntimeError, ValueError) as exc:
+            return self._query(self.keys.control, json.dumps(obj).encode())
+        except BusError as exc:
             return {"ok": False, "error": str(exc)}
 
     def close(self) -> None:
+        """Stop receiving (the session stays open)."""
         self._closed.set()
-        for sub in (self._frame_sub, self._stats_sub):
-            try:
-                sub.undeclare()
-            except Exception as exc:
-                log.debug("undeclare: %s", exc)
         self._thread.join(timeout=2.0)
-
-
-def open_bus_session(connect: list[str], listen: list[str]) -> Any:
-    """A Zenoh peer session on the given endpoints, multicast scouting and gossip off."""
-    try:
-        from server import bus  # the service's helper, when present
-
-        opener: Callable[..., Any] | None = getattr(bus, "open_session", None)
-    except ImportError:
-        opener = None
-    if opener is not None:
-        return opener(connect=connect, listen=listen)
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    return zenoh.open(conf)
+        self._frames.close()
+        try:
+            self._stats_sub.undeclare()
+        except Exception as exc:
+            log.debug("undeclare: %s", exc)
 
 
 # -- CLI ---------------------------------------------------------------------------------
 def cmd_view(args: argparse.Namespace) -> int:
     """`hairsim view`: a page attached to a running server or replay over Zenoh."""
+    from server import bus
     from server.cli import CliError
 
     if not args.connect:
@@ -639,17 +729,32 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise CliError(f"--port: must be in [0, 65535], got {args.port}")
     if args.spline_factor < 1:
         raise CliError(f"--spline-factor: must be >= 1, got {args.spline_factor}")
+    if not args.timeout > 0:
+        raise CliError(f"--timeout: must be > 0, got {args.timeout}")
     try:
-        session = open_bus_session(list(args.connect), [])
-    except Exception as exc:
-        raise CliError(f"cannot open a Zenoh session on {args.connect}: {exc}") from exc
+        bus.check_name(args.name)
+        for ep in args.connect:
+            bus.check_endpoint(ep)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    try:
+        session = bus.open_session(mode="auto", connect=args.connect)
+    except (bus.BusError, ValueError) as exc:
+        raise CliError(f"cannot open a Zenoh session to {', '.join(args.connect)}: {exc}") from exc
     try:
         try:
             source = BusSource(session, args.name, timeout=args.timeout)
-        except (TimeoutError, RuntimeError, ValueError) as exc:
-            raise CliError(f"no hairsim server named {args.name!r} answers: {exc}") from exc
-        view = View(source, host=args.host, port=args.port, spline_factor=args.spline_factor)
-        print(f"hairsim view: {view.url}  (attached to hairsim/{args.name} over {', '.join(args.connect)})", flush=True)
+        except bus.BusError as exc:
+            raise CliError(f"no hairsim service named {args.name!r} answers: {exc}") from exc
+        try:
+            view = View(source, host=args.host, port=args.port, spline_factor=args.spline_factor)
+        except OSError as exc:
+            source.close()
+            raise CliError(f"cannot serve the page on {args.host}:{args.port}: {exc}") from exc
+        print(
+            f"hairsim view: {view.url}  (hairsim/{args.name} over {', '.join(args.connect)})",
+            flush=True,
+        )
         try:
             while True:
                 time.sleep(1.0)
@@ -660,25 +765,48 @@ def cmd_view(args: argparse.Namespace) -> int:
         session.close()
 
 
+def _default_name() -> str:
+    try:
+        from server import bus
+
+        return str(getattr(bus, "DEFAULT_NAME", "head"))
+    except ImportError:
+        return "head"
+
+
 def register(subparsers: Any) -> None:
     """Add `hairsim view` to the CLI."""
     p = subparsers.add_parser(
         "view",
         help="open a browser view attached to a running server or replay over Zenoh",
-        description="Attach a browser page to a running `hairsim serve` (or `hairsim replay`) "
-        "over Zenoh: frames from hairsim/NAME/frame (the newest wins), the info object by a "
-        "query, controls sent as queries to hairsim/NAME/control. Peer mode, multicast "
-        "scouting and gossip off: give the server's endpoint with --connect.",
+        description="Attach a browser page to a running `hairsim serve` or `hairsim replay` "
+        "over Zenoh: frames from hairsim/NAME/frame (a ring channel: the newest wins), the "
+        "info object by a query, controls sent as queries on hairsim/NAME/control. During a "
+        "replay the page shows a timeline (play, pause, scrub, speed). Multicast scouting "
+        "and gossip are off: give the service's endpoint with --connect. The page binds "
+        "127.0.0.1 unless --host says otherwise.",
     )
     p.add_argument(
-        "--connect", action="append", metavar="ENDPOINT",
-        help="Zenoh endpoint of the server or router, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )  # fmt: skip
-    p.add_argument("--name", default="default", help="server name (keys hairsim/NAME/...; default: default)")
-    p.add_argument("--host", default="127.0.0.1", help="address the page binds (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="page port (default 8080; 0: any free port)")
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the service or router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
     p.add_argument(
-        "--spline-factor", type=int, default=2, help="spline samples per segment (default 2)"
+        "--name",
+        default=_default_name(),
+        help="service name: keys hairsim/NAME/... (default: %(default)s)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address the page binds (default 127.0.0.1)")
+    p.add_argument(
+        "--port", type=int, default=8080, help="page port (default 8080; 0: a free port)"
+    )
+    p.add_argument(
+        "--spline-factor",
+        type=int,
+        default=2,
+        help="spline samples per simulated segment (default 2)",
     )
     p.add_argument("--timeout", type=float, default=5.0, help="query timeout [s] (default 5)")
     p.set_defaults(func=cmd_view)

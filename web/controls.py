@@ -86,7 +86,7 @@ def srgb_to_linear(rgb255: Any) -> list[float]:
 
 def linear_to_srgb255(rgb: Any) -> tuple[int, int, int]:
     """Linear RGB in [0, 1] -> sRGB bytes."""
-    r, g, b = (int(round(max(0.0, min(1.0, float(c))) ** (1 / 2.2) * 255)) for c in rgb)
+    r, g, b = (round(max(0.0, min(1.0, float(c))) ** (1 / 2.2) * 255) for c in rgb)
     return r, g, b
 
 
@@ -283,10 +283,11 @@ class Controls:
         server: the viser server (GUI handles on it are shared by every tab).
         sender: queue through which every command leaves.
         settings: the applied settings to start from (`settings_from_simulation` shape).
-        strand_count: for the stats panel before the first stats arrive.
-        on_base_drag: called with (position, wxyz) while the gizmo moves, so the
-            view can move the drawn base at once (may be None).
+        base_position: where the gizmo starts when the settings do not say [m].
+        gizmo_scale: size of the base gizmo [m].
         density_supported: whether the command vocabulary has a density command.
+        record_supported: whether the source can record (the Record folder is disabled if not).
+        live: False for a replay (only the status and stats are shown).
     """
 
     def __init__(
@@ -299,8 +300,10 @@ class Controls:
         gizmo_scale: float = 0.2,
         density_supported: bool = False,
         record_supported: bool = True,
+        live: bool = True,
     ) -> None:
         self.server = server
+        self.live = live
         self.sender = sender
         self.settings: dict[str, Any] = {}
         self._touched: dict[str, float] = {}
@@ -311,26 +314,45 @@ class Controls:
         hair = s.get("hair", {})
 
         self.status = gui.add_markdown("**Status:** starting", order=0)
+        if not live:  # a replay: no simulation to control, only the stats
+            with gui.add_folder("Stats", order=8):
+                self.stats_md = gui.add_markdown("*waiting for the first frame*")
+            return
 
         # ---- Wind
         with gui.add_folder("Wind", order=1):
             self.wind_speed = gui.add_slider(
-                "Wind speed [m/s]", 0.0, 30.0, 0.1, _fit(speed, RANGES["wind_speed"]),
+                "Wind speed [m/s]",
+                0.0,
+                30.0,
+                0.1,
+                _fit(speed, RANGES["wind_speed"]),
                 hint="Air speed of the wind; drag acts on hair moving relative to the air",
-            )  # fmt: skip
+            )
             self.wind_azimuth = gui.add_slider(
-                "Wind direction [°]", 0.0, 360.0, 1.0, round(az, 1),
+                "Wind direction [°]",
+                0.0,
+                360.0,
+                1.0,
+                round(az, 1),
                 hint="Azimuth the wind blows towards: 0 = +x, 90 = +y (counter-clockwise from above)",
-            )  # fmt: skip
+            )
             self.wind_elevation = gui.add_slider(
-                "Wind elevation [°]", -90.0, 90.0, 1.0, round(el, 1),
+                "Wind elevation [°]",
+                -90.0,
+                90.0,
+                1.0,
+                round(el, 1),
                 hint="Angle above the horizontal the wind blows towards",
-            )  # fmt: skip
+            )
             self.turbulence = gui.add_slider(
-                "Turbulence", 0.0, 1.0, 0.01,
+                "Turbulence",
+                0.0,
+                1.0,
+                0.01,
                 _fit(float(s.get("wind", {}).get("turbulence", 0.0)), RANGES["turbulence"]),
                 hint="Gust strength, relative to the wind speed (at least 1 m/s)",
-            )  # fmt: skip
+            )
         for h in (self.wind_speed, self.wind_azimuth, self.wind_elevation, self.turbulence):
             h.on_update(self._user(self._send_wind))
 
@@ -338,61 +360,89 @@ class Controls:
         with gui.add_folder("Gravity", order=2):
             g = tuple(float(v) for v in s.get("gravity", (0.0, 0.0, -9.81)))
             self.gravity = gui.add_vector3(
-                "Gravity [m/s²]", _fit3(g, RANGES["gravity"]), step=0.01,
-                min=(-100.0,) * 3, max=(100.0,) * 3,
+                "Gravity [m/s²]",
+                _fit3(g, RANGES["gravity"]),
+                step=0.01,
+                min=(-100.0,) * 3,
+                max=(100.0,) * 3,
                 hint="Gravitational acceleration, world frame (z is up)",
-            )  # fmt: skip
+            )
             self.gravity_off = gui.add_button("Zero gravity", hint="Set gravity to 0")
-            self.gravity_earth = gui.add_button("Earth gravity", hint="Set gravity to 9.81 m/s² down")
+            self.gravity_earth = gui.add_button(
+                "Earth gravity", hint="Set gravity to 9.81 m/s² down"
+            )
         self.gravity.on_update(self._user(self._send_gravity))
         self.gravity_off.on_click(self._user(lambda ev: self._set_gravity(ev, (0.0, 0.0, 0.0))))
-        self.gravity_earth.on_click(
-            self._user(lambda ev: self._set_gravity(ev, (0.0, 0.0, -9.81)))
-        )
+        self.gravity_earth.on_click(self._user(lambda ev: self._set_gravity(ev, (0.0, 0.0, -9.81))))
 
         # ---- Hair
         with gui.add_folder("Hair", order=3):
             ei = float(hair.get("bend_stiffness", 4e-9))
             self.stiffness = gui.add_slider(
-                "Stiffness log₁₀ EI [N m²]", -11.0, -3.0, 0.05,
+                "Stiffness log₁₀ EI [N m²]",
+                -11.0,
+                -3.0,
+                0.05,
                 _fit(round(math.log10(ei), 2) if ei > 0 else -11.0, RANGES["stiffness"]),
                 hint="Bending stiffness EI of a strand (log10): a human hair is ~4e-9 (-8.4)",
-            )  # fmt: skip
+            )
             self.damping = gui.add_slider(
-                "Damping [1/s]", 0.0, 50.0, 0.05,
+                "Damping [1/s]",
+                0.0,
+                50.0,
+                0.05,
                 _fit(float(hair.get("damping", 0.0)), RANGES["damping"]),
                 hint="Velocity damping: force = -damping x mass x velocity",
-            )  # fmt: skip
+            )
             self.drag = gui.add_slider(
-                "Drag [N s/m²]", 0.0, 0.05, 0.0001,
+                "Drag [N s/m²]",
+                0.0,
+                0.05,
+                0.0001,
                 _fit(float(hair.get("drag", 1e-4)), RANGES["drag"]),
                 hint="Air resistance per metre of hair, relative to the moving air",
-            )  # fmt: skip
+            )
             self.color = gui.add_rgb(
-                "Colour", linear_to_srgb255(hair.get("color", (0.35, 0.22, 0.12))),
+                "Colour",
+                linear_to_srgb255(hair.get("color", (0.35, 0.22, 0.12))),
                 hint="Hair colour of every strand",
-            )  # fmt: skip
+            )
             gui.add_markdown("*Rebuild the hair (strands restart at rest):*")
             self.length = gui.add_slider(
-                "Length [m]", 0.02, 1.5, 0.01,
+                "Length [m]",
+                0.02,
+                1.5,
+                0.01,
                 _fit(float(hair.get("length", 0.3)), RANGES["length"]),
                 hint="Default strand length; per-root variation is kept in proportion",
-            )  # fmt: skip
+            )
             self.segments = gui.add_slider(
-                "Segments", 2, 64, 1, int(_fit(float(hair.get("segments", 16)), RANGES["segments"])),
+                "Segments",
+                2,
+                64,
+                1,
+                int(_fit(float(hair.get("segments", 16)), RANGES["segments"])),
                 hint="Simulated segments per strand",
-            )  # fmt: skip
+            )
             self.density = gui.add_slider(
-                "Density", 0.1, 2.0, 0.1, 1.0,
+                "Density",
+                0.1,
+                2.0,
+                0.1,
+                1.0,
                 disabled=not density_supported,
                 hint="Strands per area relative to the scene's"
                 + ("" if density_supported else " (not in the server's command vocabulary yet)"),
-            )  # fmt: skip
+            )
         self.stiffness.on_update(self._user(self._send_stiffness))
-        self.damping.on_update(self._user(lambda ev: self._send_hair(ev, "damping", RANGES["damping"])))
+        self.damping.on_update(
+            self._user(lambda ev: self._send_hair(ev, "damping", RANGES["damping"]))
+        )
         self.drag.on_update(self._user(lambda ev: self._send_hair(ev, "drag", RANGES["drag"])))
         self.color.on_update(self._user(self._send_color))
-        self.length.on_update(self._user(lambda ev: self._send_hair(ev, "length", RANGES["length"])))
+        self.length.on_update(
+            self._user(lambda ev: self._send_hair(ev, "length", RANGES["length"]))
+        )
         self.segments.on_update(
             self._user(lambda ev: self._send_hair(ev, "segments", RANGES["segments"], integer=True))
         )
@@ -402,15 +452,20 @@ class Controls:
         # ---- Integrator
         with gui.add_folder("Integrator", order=4):
             self.integrator = gui.add_dropdown(
-                "Integrator", ("implicit", "explicit", "pbd"),
+                "Integrator",
+                ("implicit", "explicit", "pbd"),
                 initial_value=str(s.get("integrator", "implicit")),
                 hint="implicit: backward Euler, banded solve; explicit: symplectic Euler "
                 "(needs a tiny step for stiff hair); pbd: position-based",
-            )  # fmt: skip
+            )
             self.substeps = gui.add_slider(
-                "Substeps", 1, 64, 1, int(_fit(float(s.get("substeps", 1)), RANGES["substeps"])),
+                "Substeps",
+                1,
+                64,
+                1,
+                int(_fit(float(s.get("substeps", 1)), RANGES["substeps"])),
                 hint="Solver steps per frame",
-            )  # fmt: skip
+            )
         self.integrator.on_update(self._user(self._send_integrator))
         self.substeps.on_update(
             self._user(lambda ev: self._send_int(ev, "substeps", RANGES["substeps"]))
@@ -423,9 +478,11 @@ class Controls:
                 "Step", icon=viser.Icon.PLAYER_TRACK_NEXT, hint="One frame, while paused"
             )
             self.reset = gui.add_button(
-                "Reset", icon=viser.Icon.REFRESH, color="red",
+                "Reset",
+                icon=viser.Icon.REFRESH,
+                color="red",
                 hint="Every strand back to its rest pose",
-            )  # fmt: skip
+            )
         self.pause.on_click(self._user(self._toggle_pause))
         self.step.on_click(self._user(lambda ev: self._send(ev, {"step": 1})))
         self.reset.on_click(self._user(lambda ev: self._send(ev, {"reset": True})))
@@ -436,15 +493,19 @@ class Controls:
             gui.add_markdown("Drag the gizmo in the scene to move and turn the base.")
             self.base_home = gui.add_button("Home pose", hint="Back to the scene's pose")
             self.base_script = gui.add_button(
-                "Scripted motion", disabled=not s.get("scripted_motion", False),
+                "Scripted motion",
+                disabled=not s.get("scripted_motion", False),
                 hint="Hand the base back to the scene's motion script",
-            )  # fmt: skip
+            )
         self._home = tuple(float(v) for v in base.get("position", base_position))
         self.gizmo = server.scene.add_transform_controls(
-            "/base_gizmo", scale=gizmo_scale, depth_test=False, opacity=0.8,
+            "/base_gizmo",
+            scale=gizmo_scale,
+            depth_test=False,
+            opacity=0.8,
             position=tuple(float(v) for v in base.get("position", base_position)),
             wxyz=tuple(float(v) for v in base.get("orientation", (1.0, 0.0, 0.0, 0.0))),
-        )  # fmt: skip
+        )
         self.gizmo.on_update(self._user(self._send_base))
         self.base_home.on_click(self._user(self._send_home))
         self.base_script.on_click(
@@ -454,21 +515,23 @@ class Controls:
         # ---- Record
         with gui.add_folder("Record", order=7, expand_by_default=False):
             self.record_name = gui.add_text(
-                "File", time.strftime("hairsim-%Y%m%d-%H%M%S.mcap"),
-                hint="MCAP file the server writes", disabled=not record_supported,
-            )  # fmt: skip
-            self.record_start = gui.add_button(
-                "Start recording", icon=viser.Icon.PLAYER_RECORD, color="red",
+                "File",
+                time.strftime("hairsim-%Y%m%d-%H%M%S.mcap"),
+                hint="MCAP file the server writes",
                 disabled=not record_supported,
-            )  # fmt: skip
+            )
+            self.record_start = gui.add_button(
+                "Start recording",
+                icon=viser.Icon.PLAYER_RECORD,
+                color="red",
+                disabled=not record_supported,
+            )
             self.record_stop = gui.add_button(
                 "Stop recording", icon=viser.Icon.PLAYER_STOP, disabled=not record_supported
             )
             self.record_status = gui.add_markdown("Not recording")
         self.record_start.on_click(self._user(self._send_record_start))
-        self.record_stop.on_click(
-            self._user(lambda ev: self._send(ev, {"record": {"stop": True}}))
-        )
+        self.record_stop.on_click(self._user(lambda ev: self._send(ev, {"record": {"stop": True}})))
 
         # ---- Stats
         with gui.add_folder("Stats", order=8):
@@ -503,15 +566,20 @@ class Controls:
         if changed:
             handle.value = type(handle.value)(v)
             self.notify(
-                event, f"{rng.label} clamped",
+                event,
+                f"{rng.label} clamped",
                 f"{value:g} is out of range [{rng.low:g}, {rng.high:g}]: using {v:g}",
                 color="yellow",
-            )  # fmt: skip
+            )
         return v
 
     def _send_wind(self, event: Any) -> None:
-        speed = self._clamped(event, self.wind_speed, float(self.wind_speed.value), RANGES["wind_speed"])
-        turb = self._clamped(event, self.turbulence, float(self.turbulence.value), RANGES["turbulence"])
+        speed = self._clamped(
+            event, self.wind_speed, float(self.wind_speed.value), RANGES["wind_speed"]
+        )
+        turb = self._clamped(
+            event, self.turbulence, float(self.turbulence.value), RANGES["turbulence"]
+        )
         az = float(self.wind_azimuth.value) % 360.0
         el = max(-90.0, min(90.0, float(self.wind_elevation.value)))
         vel = [round(c, 6) for c in wind_from_polar(speed, az, el)]
@@ -523,7 +591,12 @@ class Controls:
         out = [rng.clamp(v)[0] for v in raw]
         if out != raw:
             self.gravity.value = tuple(out)
-            self.notify(event, "Gravity clamped", f"components are limited to [{rng.low:g}, {rng.high:g}] m/s²", color="yellow")
+            self.notify(
+                event,
+                "Gravity clamped",
+                f"components are limited to [{rng.low:g}, {rng.high:g}] m/s²",
+                color="yellow",
+            )
         self._send(event, {"gravity": out}, key="gravity")
 
     def _set_gravity(self, event: Any, g: tuple[float, float, float]) -> None:
@@ -532,17 +605,21 @@ class Controls:
 
     def _send_stiffness(self, event: Any) -> None:
         lg = self._clamped(event, self.stiffness, float(self.stiffness.value), RANGES["stiffness"])
-        self._send(event, {"hair": {"bend_stiffness": float(f"{10.0**lg:.4g}")}}, key="hair.bend_stiffness")
+        self._send(
+            event, {"hair": {"bend_stiffness": float(f"{10.0**lg:.4g}")}}, key="hair.bend_stiffness"
+        )
 
-    def _send_hair(self, event: Any, name: str, rng: ControlRange, *, integer: bool = False) -> None:
+    def _send_hair(
+        self, event: Any, name: str, rng: ControlRange, *, integer: bool = False
+    ) -> None:
         handle = event.target
         v = self._clamped(event, handle, float(handle.value), rng)
-        value: float | int = int(round(v)) if integer else v
+        value: float | int = round(v) if integer else v
         self._send(event, {"hair": {name: value}}, key=f"hair.{name}")
 
     def _send_int(self, event: Any, name: str, rng: ControlRange) -> None:
         handle = event.target
-        v = int(round(self._clamped(event, handle, float(handle.value), rng)))
+        v = round(self._clamped(event, handle, float(handle.value), rng))
         self._send(event, {name: v}, key=name)
 
     def _send_color(self, event: Any) -> None:
@@ -567,7 +644,9 @@ class Controls:
         pos = list(self._home)
         self.gizmo.position = tuple(pos)
         self.gizmo.wxyz = (1.0, 0.0, 0.0, 0.0)
-        self._send(event, {"base": {"position": pos, "orientation": [1.0, 0.0, 0.0, 0.0]}}, key="base")
+        self._send(
+            event, {"base": {"position": pos, "orientation": [1.0, 0.0, 0.0, 0.0]}}, key="base"
+        )
 
     def _send_record_start(self, event: Any) -> None:
         name = str(self.record_name.value).strip()
@@ -626,6 +705,8 @@ class Controls:
 
     def sync(self, settings: dict[str, Any], *, force: bool = False) -> None:
         """Show applied settings in the controls (not ones a person touched just now)."""
+        if not self.live:
+            return
         now = time.monotonic()
         merged = {**self.settings}
         for k, v in settings.items():
@@ -681,6 +762,7 @@ class Controls:
 
     def set_stats(self, stats: dict[str, Any]) -> None:
         """Fill the stats panel (frame rate, ms per step, real-time factor, ...)."""
+
         def num(key: str, fmt: str) -> str:
             v = stats.get(key)
             if isinstance(v, bool) or not isinstance(v, int | float):

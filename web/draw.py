@@ -51,9 +51,9 @@ class Shading:
     """
 
     light_dir: tuple[float, float, float] = (0.35, 0.55, 0.75)
-    ambient: float = 0.30
-    diffuse: float = 0.80
-    specular: float = 0.30
+    ambient: float = 0.25
+    diffuse: float = 0.70
+    specular: float = 0.15
     shininess: float = 48.0
     root_occlusion: float = 0.45
 
@@ -129,8 +129,12 @@ class HairGeometry:
         self._prev = np.maximum(idx - 1, start)
         self._next = np.minimum(idx + 1, end)
         span = np.maximum(end - start, 1)
-        self._u = ((idx - start) / span).astype(np.float32)  # 0 root .. 1 tip
+        self._sqrt_u = np.sqrt((idx - start) / span).astype(np.float32)  # u: 0 root .. 1 tip
         self._base_color = colors[strand_of_sample]  # (m, 3) linear
+        # One vertex count for every strand (the usual groom): segments are two strided
+        # copies of the samples seen as (strands, samples per strand, 3), no index arrays.
+        uniform = strand_count > 0 and bool(np.all(sample_counts == sample_counts[0]))
+        self._uniform_samples = int(sample_counts[0]) if uniform and sample_counts[0] > 1 else 0
         # A segment starts at every sample but each strand's last one.
         is_start = np.ones(m, dtype=bool)
         is_start[end[sample_counts[strand_of_sample] > 0]] = False
@@ -156,9 +160,20 @@ class HairGeometry:
 
     def segments(self, samples: np.ndarray) -> np.ndarray:
         """Line segments [m], shape (segment_count, 2, 3), float32, C-contiguous."""
-        out = np.empty((self.segment_count, 2, 3), dtype=np.float32)
-        np.take(samples, self._first, axis=0, out=out[:, 0])
-        np.take(samples, self._first + 1, axis=0, out=out[:, 1])
+        return self._pairs(np.asarray(samples, dtype=np.float32), np.float32)
+
+    def _pairs(self, per_sample: np.ndarray, dtype: type) -> np.ndarray:
+        """(sample_count, 3) values -> (segment_count, 2, 3): each segment's two ends."""
+        out = np.empty((self.segment_count, 2, 3), dtype=dtype)
+        m = self._uniform_samples
+        if m:
+            strands = per_sample.reshape(self.strand_count, m, 3)
+            pairs = out.reshape(self.strand_count, m - 1, 2, 3)
+            pairs[:, :, 0] = strands[:, :-1]
+            pairs[:, :, 1] = strands[:, 1:]
+        else:
+            np.take(per_sample, self._first, axis=0, out=out[:, 0])
+            np.take(per_sample, self._first + 1, axis=0, out=out[:, 1])
         return out
 
     def shade(
@@ -180,28 +195,51 @@ class HairGeometry:
         H = L + _unit(eye_dir)
         nh = float(np.linalg.norm(H))
         H = H / nh if nh > 1e-6 else L
-        T = samples[self._next] - samples[self._prev]
-        norm = np.sqrt(np.einsum("ij,ij->i", T, T))
-        np.maximum(norm, 1e-12, out=norm)
-        T /= norm[:, None]
+        # Unnormalised central differences: T.L / |T| needs only |T|^2.
+        T = np.take(samples, self._next, axis=0)
+        T -= np.take(samples, self._prev, axis=0)
+        inv_len2 = np.einsum("ij,ij->i", T, T)
+        np.maximum(inv_len2, 1e-24, out=inv_len2)
+        np.reciprocal(inv_len2, out=inv_len2)
         tl = T @ L
         th = T @ H
-        diffuse = np.sqrt(np.clip(1.0 - tl * tl, 0.0, 1.0))
-        spec = np.power(np.clip(1.0 - th * th, 0.0, 1.0), sh.shininess * 0.5)
-        occ = sh.root_occlusion + (1.0 - sh.root_occlusion) * np.sqrt(self._u)
+        # sin^2 of the angles to L and H
+        tl *= tl
+        tl *= inv_len2
+        np.subtract(1.0, tl, out=tl)
+        np.clip(tl, 0.0, 1.0, out=tl)
+        th *= th
+        th *= inv_len2
+        np.subtract(1.0, th, out=th)
+        np.clip(th, 0.0, 1.0, out=th)
+        diffuse = np.sqrt(tl, out=tl)
+        spec = _power(th, sh.shininess * 0.5)
+        occ = sh.root_occlusion + (1.0 - sh.root_occlusion) * self._sqrt_u
         lit = self._base_color * (sh.ambient + sh.diffuse * diffuse)[:, None]
         lit += (sh.specular * spec)[:, None]
         lit *= occ[:, None]
-        rgb = linear_to_bytes(lit)
-        out = np.empty((self.segment_count, 2, 3), dtype=np.uint8)
-        np.take(rgb, self._first, axis=0, out=out[:, 0])
-        np.take(rgb, self._first + 1, axis=0, out=out[:, 1])
-        return out
+        return self._pairs(linear_to_bytes(lit), np.uint8)
 
     def flat_colors(self) -> np.ndarray:
         """Unshaded per-vertex colours (linear bytes), shape (segment_count, 2, 3), uint8."""
-        rgb = linear_to_bytes(self._base_color)
-        return np.stack([rgb[self._first], rgb[self._first + 1]], axis=1)
+        return self._pairs(linear_to_bytes(self._base_color), np.uint8)
+
+
+def _power(x: np.ndarray, p: float) -> np.ndarray:
+    """x**p for x >= 0; an integer p by repeated squaring (a float pow is ~10x slower)."""
+    n = round(p)
+    if abs(p - n) > 1e-9 or n < 1 or n > 1024:
+        return np.power(x, p)
+    result: np.ndarray | None = None
+    base = x.copy()
+    while n:
+        if n & 1:
+            result = base.copy() if result is None else np.multiply(result, base, out=result)
+        n >>= 1
+        if n:
+            np.multiply(base, base, out=base)
+    assert result is not None
+    return result
 
 
 def _node_slices(seg_offsets: np.ndarray, max_segments: int) -> list[slice]:

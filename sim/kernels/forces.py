@@ -56,6 +56,25 @@ def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  #
         force[j + 1, 2] -= fz
 
 
+ANGLE_FACTOR_MAX = 10.0
+
+
+@njit(cache=True, fastmath=True)
+def angle_factor(d):
+    """psi / sin(psi) for a kink |t_i - t_{i-1}| = d = 2 sin(psi / 2).
+
+    E = c/2 psi^2 (the turning angle itself, as in the continuum M = EI kappa) has the
+    gradient c (psi / sin psi) (t_i - t_{i-1}): the plain |t_i - t_{i-1}|^2 energy times
+    this smooth factor (1 + psi^2/6 + ...), capped near a fold (psi -> pi)."""
+    if d < 1e-4:
+        return 1.0 + d * d / 6.0
+    psi = 2.0 * math.asin(min(0.5 * d, 1.0))
+    sp = math.sin(psi)
+    if sp * ANGLE_FACTOR_MAX <= psi:
+        return ANGLE_FACTOR_MAX
+    return psi / sp
+
+
 @njit(cache=True, fastmath=True)
 def _project_div(tx, ty, tz, inv_l, gx, gy, gz):
     """(I - t t^T) g / l."""
@@ -82,9 +101,13 @@ def add_bend_forces(
             px, py, pz = root_dir[0], root_dir[1], root_dir[2]
         else:
             px, py, pz = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
-        gx = c * (tx - px - bend_target[i, 0])
-        gy = c * (ty - py - bend_target[i, 1])
-        gz = c * (tz - pz - bend_target[i, 2])
+        dx = tx - px - bend_target[i, 0]
+        dy = ty - py - bend_target[i, 1]
+        dz = tz - pz - bend_target[i, 2]
+        c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
+        gx = c * dx
+        gy = c * dy
+        gz = c * dz
         # dE/dx_{i+1} = P_i g / l_i ; dE/dx_{i-1} = P_{i-1} g / l_{i-1}; dE/dx_i = -(both)
         li = length[i]
         inv_li = 1.0 / li if li > 1e-30 else 0.0

@@ -16,6 +16,7 @@ import math
 
 from numba import njit, prange
 
+from sim.kernels.forces import angle_factor
 from sim.kernels.integrate import strand_forces
 
 __all__ = ["BAND", "banded_cholesky_solve", "step_implicit"]
@@ -207,8 +208,15 @@ def step_implicit(
                 c = bend_k[i]
                 if c == 0.0:
                     continue
-                ch2 = c * h2
                 tb0, tb1, tb2 = tangent[i, 0], tangent[i, 1], tangent[i, 2]
+                if i > a:
+                    q0, q1, q2 = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
+                else:
+                    q0, q1, q2 = root_frame[s, 0, 0], root_frame[s, 0, 1], root_frame[s, 0, 2]
+                k0 = tb0 - q0 - bend_target[i, 0]
+                k1 = tb1 - q1 - bend_target[i, 1]
+                k2 = tb2 - q2 - bend_target[i, 2]
+                ch2 = c * angle_factor(math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)) * h2
                 inv_lb = 1.0 / max(length[i], 1e-30)
                 _projector(tb0, tb1, tb2, inv_lb * inv_lb, BB)
                 # J v~ and its distribution

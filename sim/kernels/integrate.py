@@ -16,6 +16,7 @@ from sim.kernels.forces import (
     add_bend_forces,
     add_external_forces,
     add_stretch_forces,
+    angle_factor,
     compute_edges,
     transport_bend_targets,
 )
@@ -135,29 +136,8 @@ def _edge(pos, j):
 
 
 @njit(cache=True, fastmath=True)
-def _project_stretch(pos, inv_mass, rest_length, compliance, lam, j):  # outputs: pos, lam
-    """XPBD distance constraint C = l - L on segment j (Macklin et al. 2016, eq. 18)."""
-    ex = pos[j + 1, 0] - pos[j, 0]
-    ey = pos[j + 1, 1] - pos[j, 1]
-    ez = pos[j + 1, 2] - pos[j, 2]
-    l = math.sqrt(ex * ex + ey * ey + ez * ez)
-    wa = inv_mass[j]
-    wb = inv_mass[j + 1]
-    if l < 1e-30 or wa + wb == 0.0:
-        return
-    d = (-(l - rest_length[j]) - compliance * lam[j]) / (wa + wb + compliance)
-    lam[j] += d
-    s = d / l
-    pos[j, 0] -= wa * s * ex
-    pos[j, 1] -= wa * s * ey
-    pos[j, 2] -= wa * s * ez
-    pos[j + 1, 0] += wb * s * ex
-    pos[j + 1, 1] += wb * s * ey
-    pos[j + 1, 2] += wb * s * ez
-
-
-@njit(cache=True, fastmath=True)
-def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):  # outputs: pos, lam
+def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):
+    # outputs: pos, lam
     """XPBD vector constraint C = t_i - t_{i-1} - r_i (3 rows) at vertex i.
 
     Gradients: dC/dx_{i+1} = P_i / l_i = B, dC/dx_{i-1} = P_{i-1} / l_{i-1} = A,
@@ -207,6 +187,8 @@ def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i): 
     s12 += wn * (b01 * b02 + b11 * b12 + b12 * b22)
     s22 = wp * (a02 * a02 + a12 * a12 + a22 * a22) + wi * (m02 * m02 + m12 * m12 + m22 * m22)
     s22 += wn * (b02 * b02 + b12 * b12 + b22 * b22) + compliance
+    # E = c/2 psi^2 (see forces.angle_factor): stiffer by psi / sin(psi) at a large kink
+    compliance /= angle_factor(math.sqrt(cx * cx + cy * cy + cz * cz))
     r0 = -cx - compliance * lam[i, 0]
     r1 = -cy - compliance * lam[i, 1]
     r2 = -cz - compliance * lam[i, 2]
@@ -227,6 +209,59 @@ def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i): 
         pos[i + 1, 0] += wn * (b00 * d0 + b01 * d1 + b02 * d2)
         pos[i + 1, 1] += wn * (b01 * d0 + b11 * d1 + b12 * d2)
         pos[i + 1, 2] += wn * (b02 * d0 + b12 * d1 + b22 * d2)
+
+
+@njit(cache=True, fastmath=True)
+def _solve_stretch_direct(
+    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, lam, diag, upper, rhs
+):  # outputs: pos, lam; scratch tangent, diag, upper, rhs (per vertex, strand a..b-1)
+    """All stretch constraints of a strand at once: one Newton step of the XPBD system
+    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain, solved by the
+    Thomas algorithm. Gauss-Seidel needs O(n) sweeps to pass a tension along a strand;
+    this needs one."""
+    m = b - 1 - a
+    if m <= 0:
+        return
+    for j in range(a, b - 1):
+        ex = pos[j + 1, 0] - pos[j, 0]
+        ey = pos[j + 1, 1] - pos[j, 1]
+        ez = pos[j + 1, 2] - pos[j, 2]
+        l = math.sqrt(ex * ex + ey * ey + ez * ez)
+        inv = 1.0 / l if l > 1e-30 else 0.0
+        tangent[j, 0] = ex * inv
+        tangent[j, 1] = ey * inv
+        tangent[j, 2] = ez * inv
+        alpha = inv_h2 / stretch_k[j]
+        diag[j] = inv_mass[j] + inv_mass[j + 1] + alpha
+        rhs[j] = -(l - rest_length[j]) - alpha * lam[j]
+        if j + 1 < b - 1:
+            upper[j] = -inv_mass[j + 1] * (
+                tangent[j, 0] * (pos[j + 2, 0] - pos[j + 1, 0])
+                + tangent[j, 1] * (pos[j + 2, 1] - pos[j + 1, 1])
+                + tangent[j, 2] * (pos[j + 2, 2] - pos[j + 1, 2])
+            )
+            nl = math.sqrt(
+                (pos[j + 2, 0] - pos[j + 1, 0]) ** 2
+                + (pos[j + 2, 1] - pos[j + 1, 1]) ** 2
+                + (pos[j + 2, 2] - pos[j + 1, 2]) ** 2
+            )
+            upper[j] = upper[j] / nl if nl > 1e-30 else 0.0
+    # Thomas: forward elimination (symmetric tridiagonal), then back substitution
+    for j in range(a + 1, b - 1):
+        w = upper[j - 1] / diag[j - 1]
+        diag[j] -= w * upper[j - 1]
+        rhs[j] -= w * rhs[j - 1]
+    rhs[b - 2] /= diag[b - 2]
+    for j in range(b - 3, a - 1, -1):
+        rhs[j] = (rhs[j] - upper[j] * rhs[j + 1]) / diag[j]
+    for j in range(a, b - 1):
+        d = rhs[j]
+        lam[j] += d
+        wa = inv_mass[j]
+        wb = inv_mass[j + 1]
+        for k in range(3):
+            pos[j, k] -= wa * d * tangent[j, k]
+            pos[j + 1, k] += wb * d * tangent[j, k]
 
 
 @njit(cache=True, parallel=True, fastmath=True)
@@ -255,12 +290,16 @@ def step_pbd(
     pos_prev,
     lam_stretch,
     lam_bend,
+    diag,
+    upper,
+    rhs,
     pos,
     vel,
-):  # outputs: scratch (tangent .. lam_bend); pos, vel (state, in place)
+):  # outputs: scratch (tangent .. rhs); pos, vel (state, in place)
     """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity and (implicit) drag,
-    then Gauss-Seidel over stretch and bending constraints from root to tip with
-    compliances L/EA and l_vor/EI; v = (x - x_prev) / h."""
+    then per iteration a direct (tridiagonal) solve of the stretch constraints and a
+    Gauss-Seidel sweep over the bending constraints from root to tip, with compliances
+    L/EA and l_vor/EI; v = (x - x_prev) / h."""
     inv_h2 = 1.0 / (h * h)
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
@@ -284,16 +323,18 @@ def step_pbd(
                         pos[i, k] += h * vel[i, k]
                     else:
                         pos[i, k] = root_pos[s, k]
-                lam_stretch[i] = 0.0
-                lam_bend[i, 0] = 0.0
-                lam_bend[i, 1] = 0.0
-                lam_bend[i, 2] = 0.0
+            for j in range(a, b):
+                lam_stretch[j] = 0.0
+                lam_bend[j, 0] = 0.0
+                lam_bend[j, 1] = 0.0
+                lam_bend[j, 2] = 0.0
             first_bend = a if clamped else a + 1
             for _ in range(iterations):
+                _solve_stretch_direct(
+                    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent,
+                    lam_stretch, diag, upper, rhs,
+                )  # fmt: skip
                 for j in range(a, b - 1):
-                    _project_stretch(
-                        pos, inv_mass, rest_length, inv_h2 / stretch_k[j], lam_stretch, j
-                    )
                     if j >= first_bend and bend_k[j] > 0.0:
                         _project_bend(
                             pos, inv_mass, bend_target, root_frame[s, 0], inv_h2 / bend_k[j],

@@ -44,7 +44,7 @@ _FORMAT_VERSION = 1
 _BVH_LEAF_SIZE = 4
 _BVH_STACK = 128
 # Newton iterations of the push-out, and the tolerance [fraction of spacing] to stop.
-_PUSH_ITERATIONS = 4
+_PUSH_ITERATIONS = 8
 _PUSH_TOLERANCE = 1e-6
 
 
@@ -487,7 +487,7 @@ def collide_sdf(
     (the grid's ``pad`` must exceed ``margin``). Where the interpolated phi < margin, the
     vertex moves by -(phi - margin) along the normalised gradient (central differences
     of the trilinear interpolant, step spacing / 2), repeated (Newton) until phi reaches
-    margin or 4 steps are done; the result goes back to world coordinates.
+    margin or 8 steps are done (usually 2-3); the result goes back to world coordinates.
 
     Args:
         vertex_pos: [m], shape (V, 3), float32 or float64; updated in place.

@@ -38,6 +38,9 @@ class Solver:
     def step(self, state: State, inputs: StepInputs, dt: float) -> None:
         raise NotImplementedError
 
+    def reset(self) -> None:
+        """Forget solver memory carried between steps (after a reset of the state)."""
+
     def _common(self) -> dict:
         m = self.model
         return dict(

@@ -22,6 +22,9 @@ class SolverPbd(Solver):
         self.pos_prev = np.zeros((V, 3), dtype=model.dtype)
         self.lam_stretch = np.zeros(V)
         self.lam_bend = np.zeros((V, 3))
+        self.diag = np.zeros(V)
+        self.upper = np.zeros(V)
+        self.rhs = np.zeros(V)
 
     def step(self, state: State, inputs: StepInputs, dt: float) -> None:
         step_pbd(
@@ -38,6 +41,9 @@ class SolverPbd(Solver):
             pos_prev=self.pos_prev,
             lam_stretch=self.lam_stretch,
             lam_bend=self.lam_bend,
+            diag=self.diag,
+            upper=self.upper,
+            rhs=self.rhs,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
         )

@@ -21,12 +21,13 @@ def stretch_energy(x: np.ndarray, rest: np.ndarray, k: np.ndarray) -> float:
 def bend_energy(
     x: np.ndarray, c: np.ndarray, target: np.ndarray, root_dir: np.ndarray | None
 ) -> float:
-    """sum c_i/2 |t_i - t_{i-1} - r_i|^2; with root_dir the clamp term at vertex 0 uses
+    """sum c_i/2 psi_i^2 with 2 sin(psi_i / 2) = |t_i - t_{i-1} - r_i|; with root_dir the clamp term at vertex 0 uses
     t_{-1} = root_dir. c, target: per vertex (the last vertex has no term)."""
     t, _ = tangents(x)
     prev = np.vstack([root_dir[None, :] if root_dir is not None else t[:1] * np.nan, t[:-1]])
     d = t - prev - target[: len(t)]
-    terms = 0.5 * c[: len(t)] * np.sum(d * d, axis=1)
+    psi = 2 * np.arcsin(np.minimum(0.5 * np.linalg.norm(d, axis=1), 1.0))
+    terms = 0.5 * c[: len(t)] * psi**2
     if root_dir is None:
         terms[0] = 0.0
     return float(np.sum(terms))
@@ -52,7 +53,9 @@ def bend_forces(
         if i == 0 and root_dir is None:
             continue
         prev = root_dir if i == 0 else t[i - 1]
-        g = c[i] * (t[i] - prev - target[i])
+        d = t[i] - prev - target[i]
+        psi = 2 * np.arcsin(min(0.5 * np.linalg.norm(d), 1.0))
+        g = c[i] * (psi / np.sin(psi) if psi > 0 else 1.0) * d
         B = (eye - np.outer(t[i], t[i])) / l[i]
         f[i + 1] -= B @ g
         f[i] += B @ g

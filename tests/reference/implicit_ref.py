@@ -30,7 +30,9 @@ def stiffness(x, rest, k, c, root_dir):
             A = (eye - np.outer(t[i - 1], t[i - 1])) / l[i - 1]
             J[:, 3 * (i - 1) : 3 * i] += A
             J[:, 3 * i : 3 * i + 3] -= A
-        K += c[i] * J.T @ J
+        prev = root_dir if i == 0 else t[i - 1]
+        psi = 2 * np.arcsin(min(0.5 * np.linalg.norm(t[i] - prev), 1.0))
+        K += c[i] * (psi / np.sin(psi) if psi > 0 else 1.0) * J.T @ J
     return K
 
 

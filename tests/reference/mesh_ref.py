@@ -177,7 +177,7 @@ def collide_sdf_ref(
     spacing: float,
     values: np.ndarray,
     margin: float,
-    iterations: int = 4,
+    iterations: int = 8,
     tolerance: float = 1e-6,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Twin of ``collide_sdf``: returns new points and push distances (vectorised)."""

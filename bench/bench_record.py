@@ -1,0 +1,252 @@
+"""Recording benchmark: what MCAP recording costs the loop, file sizes and errors, replay pace.
+
+    uv run python -m bench.bench_record [--scene head] [--seconds 2] [--json]
+
+1. Size and error: SCENE is simulated for --seconds and every frame goes to three
+   recorders at once (float32, float16, uint16; lossless). Bytes per minute is the file
+   size scaled from the simulated seconds recorded to 60 s (the head scene runs slower
+   than real time here, so a short recording is scaled, not a minute recorded); the
+   position error is the largest and the mean |p_file - p_float32| over all frames.
+2. Cost: the loop's work per frame (step_frame, encode float32, offer to the sinks)
+   without a recorder and with one (float32, then uint16, drop policy as in serve), in
+   alternating runs of --cost-frames frames; the cost is the extra wall time per frame
+   in % of the loop time without a recorder. The writer thread's CPU time is reported
+   too (it runs on the other core when there is one).
+3. Replay pace: the float32 file is played at 1x with a callback that decodes every
+   frame (what the browser view does); drift = the largest |wall elapsed - simulated
+   elapsed| between the first frame and each later one, plus the frames skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DTYPES = ("float32", "float16", "uint16")
+
+
+def _simulation(scene: str) -> Any:
+    from sim.scene import load_scene
+    from sim.simulation import Simulation
+
+    sim = Simulation(load_scene(scene))
+    sim.warm_up()
+    return sim
+
+
+def _sink(sim: Any, path: Path, dtype: str, *, when_full: str, foxglove: bool = False) -> Any:
+    from server.record import SinkMcap, build_info
+
+    # stats as the loop gives them (cached figures): not a fresh measure() each second
+    def stats() -> dict[str, Any]:
+        return {"steps": sim.stats.steps, "step_ms": sim.stats.step_seconds * 1e3}
+
+    return SinkMcap(
+        path,
+        info=build_info(sim, dtype=dtype),  # type: ignore[arg-type]
+        scene_text=sim.spec.text,
+        frame_dt=sim.frame_dt,
+        dtype=dtype,  # type: ignore[arg-type]
+        foxglove=foxglove,
+        when_full=when_full,  # type: ignore[arg-type]
+        stats_source=stats,
+    )
+
+
+def size_and_error(scene: str, seconds: float, workdir: Path) -> dict[str, Any]:
+    """Record the same frames in every dtype; bytes per minute and position errors."""
+    from server.replay import read_recording
+    from sim.frame import encode_frame
+
+    sim = _simulation(scene)
+    frames = max(1, round(seconds / sim.frame_dt))
+    sinks = {d: _sink(sim, workdir / f"{d}.mcap", d, when_full="block") for d in DTYPES}
+    truth: list[np.ndarray] = []
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        frame = sim.step_frame()
+        payload = encode_frame(frame)
+        truth.append(frame.positions.astype(np.float32))
+        for sink in sinks.values():
+            sink.offer(frame, payload)
+    sim_wall = time.perf_counter() - t0
+    for sink in sinks.values():
+        sink.close()
+    sim_s = frames * sim.frame_dt
+    out: dict[str, Any] = {
+        "scene": scene,
+        "vertices": int(sim.model.vertex_count),
+        "frames": frames,
+        "sim_s": sim_s,
+        "sim_wall_s": sim_wall,
+        "dtypes": {},
+    }
+    for dtype, sink in sinks.items():
+        path = workdir / f"{dtype}.mcap"
+        rec = read_recording(path)
+        worst = total = 0.0
+        count = 0
+        for i, p in zip(rec.play_order, truth, strict=True):
+            err = np.abs(rec.frame(i).positions.astype(np.float64) - p)
+            worst = max(worst, float(err.max()))
+            total += float(err.sum())
+            count += err.size
+        size = path.stat().st_size
+        raw = sum(len(rec.frame_bytes(i)) for i in rec.play_order)
+        out["dtypes"][dtype] = {
+            "file_bytes": size,
+            "bytes_per_minute": size / sim_s * 60.0,
+            "compression_ratio": raw / size,
+            "max_error_m": worst,
+            "mean_error_m": total / max(count, 1),
+            "chunks": sink.chunks_written,
+            "writer_cpu_s": sink.writer_cpu_s,
+        }
+        rec.close()
+    return out
+
+
+def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float]:
+    """Wall time per frame [s] of step + encode + offer, and the slowest offer [s]."""
+    from sim.frame import encode_frame
+
+    slowest = 0.0
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        frame = sim.step_frame()
+        payload = encode_frame(frame)
+        if sink is not None:
+            t1 = time.perf_counter()
+            sink.offer(frame, payload)
+            slowest = max(slowest, time.perf_counter() - t1)
+    return (time.perf_counter() - t0) / frames, slowest
+
+
+def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
+    """Alternating runs without and with a recorder; extra loop time in %."""
+    sim = _simulation(scene)
+    _loop_frames(sim, 5, None)
+    rows: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
+    writer_cpu: dict[str, float] = {"float32": 0.0, "uint16": 0.0}
+    dropped: dict[str, int] = {"float32": 0, "uint16": 0}
+    slowest_offer = 0.0
+    for r in range(rounds):
+        for dtype in ("float32", "uint16"):
+            base, _ = _loop_frames(sim, frames, None)
+            rows["none"].append(base)
+            sink = _sink(sim, workdir / f"cost-{dtype}-{r}.mcap", dtype, when_full="drop")
+            per_frame, slow = _loop_frames(sim, frames, sink)
+            sink.close()
+            rows[dtype].append(per_frame)
+            writer_cpu[dtype] += sink.writer_cpu_s
+            dropped[dtype] += sink.frames_dropped
+            slowest_offer = max(slowest_offer, slow)
+    base = statistics.median(rows["none"])
+    out: dict[str, Any] = {
+        "scene": scene,
+        "frames_per_run": frames,
+        "rounds": rounds,
+        "loop_ms_per_frame": base * 1e3,
+        "slowest_offer_ms": slowest_offer * 1e3,
+    }
+    for dtype in ("float32", "uint16"):
+        med = statistics.median(rows[dtype])
+        wall = sum(rows[dtype]) * frames
+        out[dtype] = {
+            "loop_ms_per_frame": med * 1e3,
+            "cost_percent": (med - base) / base * 100.0,
+            "writer_cpu_percent_of_loop": writer_cpu[dtype] / wall * 100.0,
+            "frames_dropped": dropped[dtype],
+        }
+    return out
+
+
+def replay_pace(path: Path) -> dict[str, Any]:
+    """Play at 1x, decoding each frame like a viewer; drift and skipped frames."""
+    from server.replay import Replayer, read_recording
+
+    rec = read_recording(path)
+    seen: list[tuple[float, float]] = []
+
+    def on_frame(frame: Any) -> None:
+        seen.append((time.perf_counter(), frame.time))
+
+    with Replayer(rec, on_frame=on_frame) as replayer:
+        replayer.start()
+        replayer.wait(rec.duration * 3 + 30)
+    rec.close()
+    w0, t0 = seen[0]
+    drift = [abs((w - w0) - (t - t0)) for w, t in seen]
+    return {
+        "file": path.name,
+        "duration_s": rec.duration,
+        "frames": len(rec.frames),
+        "frames_played": replayer.pace.frames_played,
+        "frames_skipped": replayer.pace.frames_skipped,
+        "drift_max_ms": max(drift) * 1e3,
+        "drift_end_ms": drift[-1] * 1e3,
+        "lag_mean_ms": replayer.pace.lag_mean_s * 1e3,
+        "lag_max_ms": replayer.pace.lag_max_s * 1e3,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_record", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="head", help="scene to record (default head)")
+    p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds for sizes")
+    p.add_argument("--cost-frames", type=int, default=40, help="frames per cost run")
+    p.add_argument("--rounds", type=int, default=2, help="alternating cost rounds")
+    p.add_argument("--pace-scene", default="human_hair", help="a long recording for pace")
+    p.add_argument("--pace-seconds", type=float, default=20.0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    results: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
+        work = Path(tmp)
+        results["size"] = size_and_error(args.scene, args.seconds, work)
+        results["cost"] = cost(args.scene, args.cost_frames, args.rounds, work)
+        results["pace"] = [replay_pace(work / "float32.mcap")]
+        pace_dir = work / "pace"
+        pace_dir.mkdir()
+        results["size_pace_scene"] = size_and_error(args.pace_scene, args.pace_seconds, pace_dir)
+        results["pace"].append(replay_pace(pace_dir / "uint16.mcap"))
+    if args.json:
+        print(json.dumps(results))
+        return 0
+    s = results["size"]
+    print(
+        f"size: {s['scene']} ({s['vertices']} vertices), {s['frames']} frames = {s['sim_s']:.2f} s"
+    )
+    for dtype, row in s["dtypes"].items():
+        print(
+            f"  {dtype:8s} {row['bytes_per_minute'] / 1e6:8.1f} MB/min  ratio "
+            f"{row['compression_ratio']:.2f}  max err {row['max_error_m']:.2e} m  mean err "
+            f"{row['mean_error_m']:.2e} m"
+        )
+    c = results["cost"]
+    print(f"cost: {c['scene']} loop {c['loop_ms_per_frame']:.1f} ms/frame without a recorder")
+    for dtype in ("float32", "uint16"):
+        row = c[dtype]
+        print(
+            f"  {dtype:8s} {row['loop_ms_per_frame']:.1f} ms/frame: {row['cost_percent']:+.1f} %"
+            f", writer CPU {row['writer_cpu_percent_of_loop']:.1f} % of loop time, "
+            f"{row['frames_dropped']} dropped"
+        )
+    for row in results["pace"]:
+        print(
+            f"pace: {row['file']} {row['duration_s']:.1f} s: drift max {row['drift_max_ms']:.1f} "
+            f"ms, at the end {row['drift_end_ms']:.1f} ms, {row['frames_skipped']} skipped"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,369 @@
+"""Browser-view benchmark: hair updates per second arriving in a real page, and their cost.
+
+    uv run python -m bench.bench_view [--strands 2000] [--vertices 32] [--seconds 10] [--json]
+    uv run python -m bench.bench_view --screenshot SCENE OUT.png   (README pictures)
+
+Part 1, the view path alone: frames of an ellipsoid head with STRANDS x VERTICES
+(recorded from a short run, then offered in a cycle at 60 Hz by a feeder thread, so
+the figure does not depend on how fast the engine is on this machine) go to a `View`;
+headless Debian chromium (software WebGL, flags of DESIGN §6) opens the page. An init
+script counts, inside the page, the websocket messages and bytes that arrive and the
+animation frames drawn (requestAnimationFrame). Reported: hair updates per second
+arriving in the page (messages at least half the size of one update), bytes per update,
+the rendered frame rate, and the server-side cost of one update (spline sampling,
+segments, colours when due, viser's copies, as measured around `View.draw`).
+
+Part 2, loop slowdown: the real `server.loop.Loop` on the same scene, measured alone,
+with a view attached (no page), and with the view and one page, for SECONDS each;
+reported as frames per second and ms per frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+# Counts websocket messages (and their sizes) and rendered frames inside the page.
+COUNTER_JS = """
+(() => {
+  const stats = { batches: 0, hair: 0, points: 0, pointsBytes: 0, raf: 0, types: {},
+                  ws: { messages: 0, bytes: 0, big: 0 } };
+  window.__hairsim = stats;
+  // Runs first inside viser's websocket worker: counts what arrives on the socket.
+  const prelude = `
+    const __c = { messages: 0, bytes: 0, big: 0 };
+    const __WS = self.WebSocket;
+    self.WebSocket = function (...a) {
+      const ws = new __WS(...a);
+      ws.addEventListener("message", (e) => {
+        const n = e.data.byteLength || e.data.size || 0;
+        __c.messages += 1; __c.bytes += n; if (n >= ${BIG_BYTES}) __c.big += 1;
+      });
+      return ws;
+    };
+    self.WebSocket.prototype = __WS.prototype;
+    Object.assign(self.WebSocket, __WS);
+    setInterval(() => self.postMessage({ type: "__hairsim_counts", counts: __c }), 200);
+  `;
+  const Native = window.Worker;
+  window.Worker = function (url, options) {
+    const module = options && options.type === "module";
+    const body = prelude + (module ? `import(${JSON.stringify(String(url))});`
+                                   : `importScripts(${JSON.stringify(String(url))});`);
+    const wrapped = URL.createObjectURL(new Blob([body], { type: "text/javascript" }));
+    const w = new Native(wrapped, options);
+    w.addEventListener("message", (ev) => {
+      const d = ev.data;
+      if (!d) return;
+      if (d.type === "__hairsim_counts") { stats.ws = d.counts; return; }
+      if (d.type !== "message_batch") return;
+      stats.batches += 1;
+      for (const m of d.messages) {
+        const t = m.type || "?";
+        stats.types[t] = (stats.types[t] || 0) + 1;
+        const p = m.updates && m.updates.points;
+        if (p && p.byteLength !== undefined) {
+          stats.points += 1;
+          stats.pointsBytes += p.byteLength;
+          if (m.name === "/hair/part_0") stats.hair += 1;
+        }
+      }
+    });
+    return w;
+  };
+  window.Worker.prototype = Native.prototype;
+  const tick = () => { stats.raf += 1; requestAnimationFrame(tick); };
+  requestAnimationFrame(tick);
+})();
+"""
+
+
+def bench_scene_text(strands: int, vertices: int) -> str:
+    """The head scene with `strands` strands of `vertices` masses."""
+    from sim.scene import SCENES_DIR
+
+    text = (SCENES_DIR / "head.toml").read_text()
+    text = text.replace("strand_count = 5000", f"strand_count = {strands}")
+    return text.replace("segments = 24", f"segments = {vertices - 1}")
+
+
+def make_simulation(strands: int, vertices: int) -> Any:
+    import tomllib
+
+    from sim.scene import SCENES_DIR, parse_scene
+    from sim.simulation import Simulation
+
+    text = bench_scene_text(strands, vertices)
+    spec = parse_scene(tomllib.loads(text), name="bench", source=SCENES_DIR / "head.toml", text=text)
+    sim = Simulation(spec)
+    sim.warm_up()
+    return sim
+
+
+class FrameFeeder:
+    """A view source that offers pre-recorded frames at a fixed rate (no engine in the way)."""
+
+    def __init__(self, sim: Any, frames: list[Any], rate: float) -> None:
+        from server.loop import info_json
+        from server.sinks import FanOut
+
+        self.sim = sim
+        self.frames = frames
+        self.rate = rate
+        self.sinks = FanOut()
+        self.offered = 0
+        self._info = info_json(sim, name="bench")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate
+        nxt = time.perf_counter()
+        i = 0
+        while not self._stop.is_set():
+            self.sinks.offer(self.frames[i % len(self.frames)], b"")
+            self.offered += 1
+            i += 1
+            nxt += period
+            delay = nxt - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                nxt = time.perf_counter()
+
+    def info(self) -> dict[str, Any]:
+        return self._info
+
+    def stats(self) -> dict[str, Any]:
+        return {"fps": self.rate, "strands": int(self.sim.model.strand_count)}
+
+    def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+        return {"ok": False, "error": "benchmark source takes no commands"}
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+
+
+def _launch(playwright: Any) -> Any:
+    exe = shutil.which("chromium")
+    if exe is None:
+        raise SystemExit("bench_view: Debian chromium not found (apt-get install chromium)")
+    return playwright.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+
+
+def _page_counts(page: Any) -> dict[str, Any]:
+    return page.evaluate(
+        "() => { const s = window.__hairsim; return {hair: s.hair, points: s.points, "
+        "bytes: s.pointsBytes, batches: s.batches, raf: s.raf, t: performance.now(), "
+        "types: s.types, ws: {...s.ws}}; }"
+    )
+
+
+def measure_view(
+    strands: int,
+    vertices: int,
+    seconds: float,
+    spline_factor: int,
+    viewport: tuple[int, int] = (1000, 700),
+) -> dict[str, Any]:
+    """Part 1: updates/s arriving in the page, bytes per update, rendered fps, server cost."""
+    from playwright.sync_api import sync_playwright
+
+    from web.app import View
+
+    sim = make_simulation(strands, vertices)
+    frames = [sim.step_frame() for _ in range(30)]
+    feeder = FrameFeeder(sim, frames, rate=60.0)
+    view = View(feeder, port=0, spline_factor=spline_factor)
+    geometry = view._geometry
+    assert geometry is not None
+    update_bytes = geometry.segment_count * 2 * 3 * 4
+    feeder.start()
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
+            page.add_init_script(COUNTER_JS.replace("${BIG_BYTES}", str(update_bytes // 2)))
+            page.goto(view.url)
+            page.wait_for_function("() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000)
+            time.sleep(2.0)  # past the initial scene
+            a = _page_counts(page)
+            u0, s0, w0 = view.updates, view.update_seconds, time.perf_counter()
+            time.sleep(seconds)
+            u1, s1, w1 = view.updates, view.update_seconds, time.perf_counter()
+            b = _page_counts(page)
+            browser.close()
+    finally:
+        view.close()
+        feeder.stop()
+    span = (b["t"] - a["t"]) / 1000.0
+    hair = b["hair"] - a["hair"]
+    return {
+        "strands": strands,
+        "vertices": vertices,
+        "spline_factor": spline_factor,
+        "viewport": list(viewport),
+        "segments": int(geometry.segment_count),
+        "nodes": len(geometry.node_slices),
+        "offered_per_s": 60.0,
+        "sent_per_s": (u1 - u0) / (w1 - w0),
+        "server_ms_per_update": 1e3 * (s1 - s0) / max(u1 - u0, 1),
+        "points_bytes_per_update": update_bytes,
+        "page_hair_updates_per_s": hair / span,
+        "page_points_bytes_per_update": (b["bytes"] - a["bytes"]) / max(hair, 1),
+        "page_batches_per_s": (b["batches"] - a["batches"]) / span,
+        "socket_messages_per_s": (b["ws"]["messages"] - a["ws"]["messages"]) / span,
+        "socket_hair_messages_per_s": (b["ws"]["big"] - a["ws"]["big"]) / span,
+        "socket_bytes_per_s": (b["ws"]["bytes"] - a["ws"]["bytes"]) / span,
+        "rendered_fps": (b["raf"] - a["raf"]) / span,
+        "message_types": b["types"],
+        "seconds": span,
+    }
+
+
+def _loop_rate(loop: Any, seconds: float) -> dict[str, float]:
+    f0, t0 = loop.frames, time.perf_counter()
+    s0 = loop.sim.stats.wall_seconds
+    time.sleep(seconds)
+    f1, t1 = loop.frames, time.perf_counter()
+    s1 = loop.sim.stats.wall_seconds
+    return {
+        "fps": (f1 - f0) / (t1 - t0),
+        "ms_per_frame": 1e3 * (s1 - s0) / max(f1 - f0, 1),
+        "slow_offers": int(loop.sinks.slow_offers),
+    }
+
+
+def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int) -> dict[str, Any]:
+    """Part 2: the loop's frame rate alone, with a view, and with a view and one page."""
+    from playwright.sync_api import sync_playwright
+
+    from server.loop import Loop
+    from web.app import View
+
+    sim = make_simulation(strands, vertices)
+    loop = Loop(sim, name="bench")
+    loop.start()
+    out: dict[str, Any] = {"strands": strands, "vertices": vertices, "target_fps": 1 / loop.period}
+    try:
+        time.sleep(1.0)
+        out["alone"] = _loop_rate(loop, seconds)
+        view = View(loop, port=0, spline_factor=spline_factor)
+        try:
+            time.sleep(1.0)
+            out["with_view"] = _loop_rate(loop, seconds)
+            with sync_playwright() as p:
+                browser = _launch(p)
+                page = browser.new_page(viewport={"width": 1000, "height": 700})
+                page.add_init_script(COUNTER_JS)
+                page.goto(view.url)
+                page.wait_for_function(
+                    "() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000
+                )
+                time.sleep(1.0)
+                a = _page_counts(page)
+                out["with_page"] = _loop_rate(loop, seconds)
+                b = _page_counts(page)
+                span = (b["t"] - a["t"]) / 1000.0
+                out["with_page"]["page_rendered_fps"] = (b["raf"] - a["raf"]) / span
+                out["with_page"]["view_updates_per_s"] = view.updates_per_second()
+                browser.close()
+        finally:
+            view.close()
+    finally:
+        loop.stop()
+    alone = out["alone"]["fps"]
+    for key in ("with_view", "with_page"):
+        out[key]["slowdown_pct"] = 100.0 * (1.0 - out[key]["fps"] / alone) if alone else 0.0
+    return out
+
+
+def screenshot(scene: str, path: str, *, seconds: float = 12.0, width: int = 1200, height: int = 800) -> None:
+    """A picture of SCENE in the page (the panel open, the WebGL notice closed)."""
+    from playwright.sync_api import sync_playwright
+
+    from server.loop import Loop
+    from sim.scene import load_scene
+    from sim.simulation import Simulation
+    from web.app import View
+
+    sim = Simulation(load_scene(scene))
+    sim.warm_up()
+    loop = Loop(sim, name="shot")
+    loop.start()
+    view = View(loop, port=0)
+    try:
+        with sync_playwright() as p:
+            browser = _launch(p)
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(view.url)
+            page.get_by_role("slider").first.wait_for(timeout=60_000)
+            time.sleep(seconds)
+            page.evaluate(
+                """() => { for (const b of document.querySelectorAll('button')) { let p = b;
+                for (let i = 0; i < 4 && p; i++) { p = p.parentElement;
+                if (p && p.textContent.includes('Software WebGL') && p.textContent.length < 400)
+                { b.click(); return; } } } }"""
+            )
+            time.sleep(1.5)
+            page.screenshot(path=path)
+            browser.close()
+    finally:
+        view.close()
+        loop.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_view", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--strands", type=int, default=2000)
+    ap.add_argument("--vertices", type=int, default=32)
+    ap.add_argument("--spline-factor", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--skip-loop", action="store_true", help="part 1 only")
+    ap.add_argument(
+        "--viewport", type=int, nargs=2, default=(1000, 700), metavar=("W", "H"),
+        help="page size in pixels (software WebGL cost grows with it)",
+    )
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--screenshot", nargs=2, metavar=("SCENE", "OUT"), help="take a README picture")
+    args = ap.parse_args(argv)
+    if args.screenshot:
+        screenshot(*args.screenshot)
+        return 0
+    results: dict[str, Any] = {
+        "view": measure_view(
+            args.strands, args.vertices, args.seconds, args.spline_factor, tuple(args.viewport)
+        )
+    }
+    if not args.skip_loop:
+        results["loop"] = measure_loop(args.strands, args.vertices, args.seconds, args.spline_factor)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,401 @@
+"""Mesh collision: BSP tree and signed-distance grid against trimesh and NumPy twins.
+
+The collision mesh is bunny.obj scaled to head size (about 0.2 m across). Test points
+lie near its surface (surface samples moved along the normal by N(0, 4 mm)).
+
+Stated tolerances (measured values in brackets, seed fixed):
+- BSP classification vs trimesh ``contains``: disagreement only within 1e-6 m of the
+  surface, and on < 0.5 % of points [0].
+- BSP ray exit vs trimesh ray casting: 1e-9 m.
+- collide_bsp: no pushed point inside; push distance >= exact closest distance +
+  margin (it is a ray exit); excess over it <= 25 % of the depth for 95 % of points
+  [12 %] and <= 100 % for all [35 %], median <= 5 % [2.3 %].
+- collide_sdf (64 nodes across, margin = spacing / 2): no pushed point inside; exact
+  signed distance after the push within 0.4 spacing of the margin [-0.35 .. 0.24],
+  98 % within 0.15 spacing.
+- Twins: classification identical; push-out positions 1e-9 m.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from sim.bases.mesh import load_mesh
+from sim.kernels.bsp import (
+    BSP_EMPTY,
+    BSP_MAX_DEPTH,
+    BSP_SOLID,
+    bsp_classify_point,
+    bsp_classify_points,
+    bsp_push_directions,
+    bsp_ray_exit,
+    build_bsp_tree,
+    collide_bsp,
+)
+from sim.kernels.sdf import (
+    build_or_load_sdf_grid,
+    build_sdf_grid,
+    collide_sdf,
+    load_sdf_grid,
+    save_sdf_grid,
+    sdf_sample,
+)
+from tests.reference.mesh_ref import (
+    bsp_classify_ref,
+    closest_distance_ref,
+    collide_bsp_ref,
+    collide_sdf_ref,
+    ray_exit_ref,
+    sdf_sample_ref,
+)
+
+
+def _find_data() -> Path:
+    """Third-party meshes: $HAIRSIM_DATA, else shared/data in or next to the repo."""
+    if os.environ.get("HAIRSIM_DATA"):
+        return Path(os.environ["HAIRSIM_DATA"])
+    repo = Path(__file__).resolve().parents[1]
+    for candidate in (repo / "shared" / "data", repo.parent / "shared" / "data"):
+        if candidate.is_dir():
+            return candidate
+    return repo / "shared" / "data"
+
+
+BUNNY = _find_data() / "bunny.obj"
+pytestmark = pytest.mark.skipif(not BUNNY.is_file(), reason="shared/data/bunny.obj missing")
+
+SCALE = 0.13  # bunny.obj is about 1.55 wide: this makes it about 0.2 m
+MARGIN = 1e-3  # [m]
+IDENTITY = np.eye(3)
+ZERO = np.zeros(3)
+
+
+@pytest.fixture(scope="module")
+def bunny():
+    return load_mesh(BUNNY, scale=SCALE)
+
+
+@pytest.fixture(scope="module")
+def tri_bunny(bunny):
+    return trimesh.Trimesh(bunny.vertices, bunny.faces, process=False)
+
+
+@pytest.fixture(scope="module")
+def tree(bunny):
+    return build_bsp_tree(bunny.vertices, bunny.faces)
+
+
+@pytest.fixture(scope="module")
+def grid(bunny, tree):
+    return build_sdf_grid(bunny, resolution=64, pad=0.01, bsp=tree)
+
+
+@pytest.fixture(scope="module")
+def near_points(tri_bunny):
+    rng = np.random.default_rng(0)
+    p, face = trimesh.sample.sample_surface(tri_bunny, 3000, seed=1)
+    return p + tri_bunny.face_normals[face] * rng.normal(0.0, 0.004, size=(len(p), 1))
+
+
+def _tree_args(tree):
+    return tree.node_plane, tree.node_front, tree.node_back
+
+
+def _classify(tree, points):
+    out = np.empty(len(points), dtype=bool)
+    bsp_classify_points(*_tree_args(tree), np.ascontiguousarray(points, dtype=np.float64), out)
+    return out
+
+
+def _offsets(n, partitions):
+    return np.linspace(0, n, partitions + 1).astype(np.int64)
+
+
+def _collide_bsp(
+    tree, points, *, partitions=8, rot=IDENTITY, pos=ZERO, inv_mass=None, directions=None
+):
+    x = points.copy()
+    inv_mass = np.ones(len(x)) if inv_mass is None else inv_mass
+    directions = bsp_push_directions(14) if directions is None else directions
+    depth = np.zeros(partitions)
+    count = np.zeros(partitions, dtype=np.int64)
+    collide_bsp(
+        x,
+        inv_mass,
+        _offsets(len(x), partitions),
+        rot,
+        pos,
+        *_tree_args(tree),
+        directions,
+        MARGIN,
+        depth,
+        count,
+    )
+    return x, depth, count
+
+
+def _collide_sdf(grid, points, margin, *, partitions=8, rot=IDENTITY, pos=ZERO, inv_mass=None):
+    x = points.copy()
+    inv_mass = np.ones(len(x)) if inv_mass is None else inv_mass
+    depth = np.zeros(partitions)
+    count = np.zeros(partitions, dtype=np.int64)
+    collide_sdf(
+        x,
+        inv_mass,
+        _offsets(len(x), partitions),
+        rot,
+        pos,
+        grid.origin,
+        grid.spacing,
+        grid.values,
+        margin,
+        depth,
+        count,
+    )
+    return x, depth, count
+
+
+def _random_pose(seed):
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q, rng.normal(0.0, 0.5, size=3)
+
+
+# ---------------------------------------------------------------- BSP tree
+
+
+def test_bsp_tree_layout(tree):
+    n = tree.node_count
+    assert n > 1000 and 0 < tree.depth < BSP_MAX_DEPTH
+    assert tree.node_plane.shape == (n, 4) and tree.node_plane.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(tree.node_plane[:, :3], axis=1), 1.0)
+    for child in (tree.node_front, tree.node_back):
+        assert child.dtype == np.int64
+        assert np.all((child == BSP_EMPTY) | (child == BSP_SOLID) | ((child > 0) & (child < n)))
+    # every node but the root has exactly one parent
+    children = np.concatenate([tree.node_front, tree.node_back])
+    children = children[children >= 0]
+    assert len(children) == n - 1 and len(np.unique(children)) == n - 1
+
+
+def test_bsp_classify_agrees_with_trimesh(bunny, tree, tri_bunny, near_points):
+    rng = np.random.default_rng(5)
+    lo, hi = bunny.bounds
+    # trimesh's contains costs ~1 ms per point here (no embree): 2100 points.
+    box = rng.uniform(lo - 0.02, hi + 0.02, size=(1500, 3))
+    points = np.concatenate([box, near_points[:600]])
+    inside = _classify(tree, points)
+    expected = tri_bunny.contains(points)
+    assert 0.1 < inside[:1500].mean() < 0.9  # the box test is not trivial
+    wrong = np.flatnonzero(inside != expected)
+    assert len(wrong) < 0.005 * len(points)
+    if len(wrong):
+        near = closest_distance_ref(bunny.vertices, bunny.faces, points[wrong])
+        assert near.max() < 1e-6, near
+    # the scalar kernel agrees with the batch kernel
+    for p, b in zip(points[:50], inside[:50], strict=True):
+        assert bsp_classify_point(*_tree_args(tree), p[0], p[1], p[2]) == b
+
+
+def test_bsp_classify_matches_twin(tree, near_points):
+    inside, _ = bsp_classify_ref(tree, near_points)
+    np.testing.assert_array_equal(_classify(tree, near_points), inside)
+
+
+def test_bsp_ray_exit_matches_trimesh_ray_cast(bunny, tree, tri_bunny, near_points):
+    rng = np.random.default_rng(11)
+    origins = near_points[_classify(tree, near_points)][:200]
+    dirs = rng.normal(size=(len(origins), 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t = np.array(
+        [bsp_ray_exit(*_tree_args(tree), o, d, 10.0) for o, d in zip(origins, dirs, strict=True)]
+    )
+    loc, ray, _ = tri_bunny.ray.intersects_location(origins, dirs, multiple_hits=True)
+    first = np.full(len(origins), np.inf)
+    np.minimum.at(first, ray, np.einsum("ij,ij->i", loc - origins[ray], dirs[ray]))
+    np.testing.assert_allclose(t, first, rtol=0, atol=1e-9)
+    # the triangle-crossing twin gives the same first exit
+    for k in range(20):
+        np.testing.assert_allclose(
+            t[k], ray_exit_ref(bunny.vertices, bunny.faces, origins[k], dirs[k])[0], atol=1e-9
+        )
+    # from outside the exit is immediate; a short ray that stays inside returns max_t
+    outside = np.array([1.0, 1.0, 1.0])
+    assert bsp_ray_exit(*_tree_args(tree), outside, dirs[0], 10.0) == 0.0
+    assert bsp_ray_exit(*_tree_args(tree), origins[0], dirs[0], 0.5 * t[0]) == 0.5 * t[0]
+
+
+# ---------------------------------------------------------------- collide_bsp
+
+
+def test_collide_bsp_pushes_out_with_bounded_error(bunny, tree, tri_bunny, near_points):
+    inside0 = _classify(tree, near_points)
+    x, depth, count = _collide_bsp(tree, near_points)
+    assert count.sum() == inside0.sum() > 500
+    assert not np.any(_classify(tree, x))
+    moved = np.linalg.norm(x - near_points, axis=1)
+    assert np.all(moved[~inside0] == 0.0)
+    np.testing.assert_allclose(depth.max(), moved.max())
+    # Against trimesh's closest point (which overestimates by up to ~2e-5 m here) ...
+    _, dist, _ = trimesh.proximity.closest_point(tri_bunny, near_points[inside0])
+    excess = moved[inside0] - (dist + MARGIN)
+    assert excess.min() > -3e-5
+    rel = excess / dist
+    assert np.median(rel) < 0.05
+    assert np.quantile(rel, 0.95) < 0.25
+    assert rel.max() < 1.0
+    # ... and exactly, on a subset, against the brute-force closest distance.
+    exact = closest_distance_ref(bunny.vertices, bunny.faces, near_points[inside0][:200])
+    assert np.all(moved[inside0][:200] >= exact + MARGIN - 1e-12)
+    # Landing points are outside but never farther than the margin from the surface.
+    final = -trimesh.proximity.signed_distance(tri_bunny, x[inside0][:300])
+    assert final.min() > 0.0 and final.max() < MARGIN + 1e-9
+
+
+def test_collide_bsp_matches_twin(bunny, tree, near_points):
+    points = near_points[:300]
+    inv_mass = np.ones(len(points))
+    inv_mass[::7] = 0.0  # fixed vertices stay
+    dirs = bsp_push_directions(14)
+    x, _, _ = _collide_bsp(tree, points, inv_mass=inv_mass)
+    x_ref, _ = collide_bsp_ref(
+        points, inv_mass, IDENTITY, ZERO, tree, bunny.vertices, bunny.faces, dirs, MARGIN
+    )
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(x[::7], points[::7])
+
+
+def test_collide_bsp_base_pose(tree, near_points):
+    rot, pos = _random_pose(3)
+    world = near_points @ rot.T + pos
+    x_world, depth_w, count_w = _collide_bsp(tree, world, rot=rot, pos=pos)
+    x_local, depth_l, count_l = _collide_bsp(tree, near_points)
+    np.testing.assert_array_equal(count_w, count_l)
+    np.testing.assert_allclose(x_world, x_local @ rot.T + pos, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(depth_w, depth_l, rtol=0, atol=1e-12)
+
+
+def test_collide_bsp_float32_and_partitions(tree, near_points):
+    x1, d1, c1 = _collide_bsp(tree, near_points, partitions=1)
+    x8, d8, c8 = _collide_bsp(tree, near_points, partitions=8)
+    np.testing.assert_array_equal(x1, x8)
+    assert c1.sum() == c8.sum() and d1.max() == d8.max()
+    p32 = near_points.astype(np.float32)
+    x32, _, c32 = _collide_bsp(tree, p32)
+    assert x32.dtype == np.float32
+    assert not np.any(_classify(tree, x32.astype(np.float64)))
+    # float32 rounding of the input moves classification only for points on the surface
+    assert abs(int(c32.sum()) - int(c8.sum())) <= 3
+    same = np.all(np.abs(x32 - x8) < 1e-5, axis=1)
+    assert same.mean() > 0.99
+
+
+# ---------------------------------------------------------------- SDF grid
+
+
+def test_sdf_grid_values_are_exact_signed_distances(bunny, grid, tri_bunny):
+    assert grid.values.shape[0] == 64 or max(grid.values.shape) == 64
+    rng = np.random.default_rng(2)
+    flat = rng.choice(grid.values.size, 300, replace=False)
+    ijk = np.array(np.unravel_index(flat, grid.values.shape)).T
+    nodes = grid.origin + ijk * grid.spacing
+    expected = -trimesh.proximity.signed_distance(tri_bunny, nodes)  # trimesh: + inside
+    # trimesh's closest point is itself off by up to ~2e-5 m on this mesh ...
+    np.testing.assert_allclose(grid.values.reshape(-1)[flat], expected, rtol=0, atol=3e-5)
+    assert np.mean(np.abs(grid.values.reshape(-1)[flat] - expected) < 1e-9) > 0.95
+    # ... the brute-force twin is exact.
+    exact = closest_distance_ref(bunny.vertices, bunny.faces, nodes[:100])
+    np.testing.assert_allclose(np.abs(grid.values.reshape(-1)[flat[:100]]), exact, atol=1e-12)
+    assert grid.values.min() < -0.02 and grid.values.max() > 0.0
+
+
+def test_sdf_sample_matches_twin(grid):
+    rng = np.random.default_rng(4)
+    lo = grid.origin - grid.spacing
+    hi = grid.origin + (np.array(grid.values.shape) + 1) * grid.spacing  # some outside
+    points = rng.uniform(lo, hi, size=(500, 3))
+    got = np.array([sdf_sample(grid.origin, grid.spacing, grid.values, *p) for p in points])
+    np.testing.assert_allclose(
+        got, sdf_sample_ref(grid.origin, grid.spacing, grid.values, points), rtol=0, atol=1e-14
+    )
+    # at a node the interpolant is the node value
+    assert sdf_sample(
+        grid.origin, grid.spacing, grid.values, *(grid.origin + grid.spacing * np.array([3, 4, 5]))
+    ) == pytest.approx(grid.values[3, 4, 5], abs=1e-15)
+
+
+def test_sdf_save_load(bunny, tree, grid, tmp_path):
+    path = tmp_path / "bunny_sdf.npz"
+    save_sdf_grid(grid, path)
+    back = load_sdf_grid(path, key=grid.key)
+    assert back is not None
+    np.testing.assert_array_equal(back.values, grid.values)
+    np.testing.assert_array_equal(back.origin, grid.origin)
+    assert back.spacing == grid.spacing
+    assert load_sdf_grid(path, key="another mesh") is None
+    assert load_sdf_grid(tmp_path / "missing.npz") is None
+    # build_or_load reuses a matching file and rebuilds on other settings
+    same = build_or_load_sdf_grid(bunny, path, resolution=64, pad=0.01)
+    np.testing.assert_array_equal(same.values, grid.values)
+    other = build_or_load_sdf_grid(bunny, path, resolution=16, pad=0.01, bsp=tree)
+    assert max(other.values.shape) == 16
+    assert load_sdf_grid(path).key == other.key
+
+
+# ---------------------------------------------------------------- collide_sdf
+
+
+def test_collide_sdf_pushes_out_within_tolerance(tree, grid, tri_bunny, near_points):
+    margin = 0.5 * grid.spacing
+    x, depth, count = _collide_sdf(grid, near_points, margin)
+    moved = np.linalg.norm(x - near_points, axis=1)
+    pushed = moved > 0
+    assert count.sum() == pushed.sum()
+    assert pushed.sum() > _classify(tree, near_points).sum()  # also the thin skin outside
+    np.testing.assert_allclose(depth.max(), moved.max())
+    assert not np.any(_classify(tree, x))
+    phi = -trimesh.proximity.signed_distance(tri_bunny, x[pushed])
+    err = (phi - margin) / grid.spacing
+    assert np.abs(err).max() < 0.4
+    assert np.quantile(np.abs(err), 0.98) < 0.15
+    # the interpolant itself reaches the margin (Newton converged) nearly everywhere
+    phi_grid = sdf_sample_ref(grid.origin, grid.spacing, grid.values, x[pushed])
+    assert np.all(phi_grid >= margin - 1e-3 * grid.spacing)
+
+
+def test_collide_sdf_matches_twin(grid, near_points):
+    margin = 0.5 * grid.spacing
+    inv_mass = np.ones(len(near_points))
+    inv_mass[::5] = 0.0
+    x, _, _ = _collide_sdf(grid, near_points, margin, inv_mass=inv_mass)
+    x_ref, _ = collide_sdf_ref(
+        near_points, inv_mass, IDENTITY, ZERO, grid.origin, grid.spacing, grid.values, margin
+    )
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(x[::5], near_points[::5])
+
+
+def test_collide_sdf_base_pose_float32_partitions(grid, near_points):
+    margin = 0.5 * grid.spacing
+    rot, pos = _random_pose(8)
+    x_world, _, cw = _collide_sdf(grid, near_points @ rot.T + pos, margin, rot=rot, pos=pos)
+    x_local, dl, cl = _collide_sdf(grid, near_points, margin)
+    np.testing.assert_array_equal(cw, cl)
+    np.testing.assert_allclose(x_world, x_local @ rot.T + pos, rtol=0, atol=1e-12)
+    x1, d1, c1 = _collide_sdf(grid, near_points, margin, partitions=1)
+    np.testing.assert_array_equal(x1, x_local)
+    assert c1.sum() == cl.sum() and d1.max() == dl.max()
+    x32, _, _ = _collide_sdf(grid, near_points.astype(np.float32), margin)
+    assert x32.dtype == np.float32
+    np.testing.assert_allclose(x32, x_local, rtol=0, atol=1e-5)
+    # points outside the grid box are left alone
+    far = np.array([[5.0, 5.0, 5.0]])
+    x_far, _, c_far = _collide_sdf(grid, far, margin, partitions=1)
+    assert c_far.sum() == 0 and np.array_equal(x_far, far)
