@@ -7,7 +7,7 @@ measured with trimesh's closest point (which itself overestimates distances by u
 ~2e-5 m on this mesh):
 
 - inside after: points still inside the mesh (exact BSP classification);
-- penetration after: max(0, -phi) of all points after the push [mm];
+- penetration after: max(0, -phi) of all points after the push [um];
 - |phi - margin|: how far pushed points land from the target level set [mm];
 - excess: displacement minus the least needed, (margin - phi_before) [mm].
 
@@ -204,7 +204,7 @@ def main() -> None:
     )
     head = (
         "| method | build [s] | ns/point | CPU ns/point | ns/pushed | pushed | inside after | "
-        "pen. mean/max [mm] | abs(phi-margin) mean/max [mm] | excess mean/max [mm] |"
+        "pen. mean/max [um] | abs(phi-margin) mean/max [mm] | excess mean/max [mm] |"
     )
     print(head)
     print("|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|")
@@ -213,7 +213,7 @@ def main() -> None:
             f"| {r['method']} | {r['build_s']:.2f} | {r['ns_per_point']:.0f} | "
             f"{r['cpu_ns_per_point']:.0f} | "
             f"{r['ns_per_pushed']:.0f} | {r['pushed']} | {r['inside_after']} | "
-            f"{r['pen_mean_mm']:.4f} / {r['pen_max_mm']:.3f} | "
+            f"{r['pen_mean_mm'] * 1e3:.3f} / {r['pen_max_mm'] * 1e3:.1f} | "
             f"{r['land_err_mean_mm']:.3f} / {r['land_err_max_mm']:.3f} | "
             f"{r['excess_mean_mm']:.3f} / {r['excess_max_mm']:.3f} |"
         )

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -114,12 +115,13 @@ def size_and_error(scene: str, seconds: float, workdir: Path) -> dict[str, Any]:
     return out
 
 
-def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float]:
-    """Wall time per frame [s] of step + encode + offer, and the slowest offer [s]."""
+def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float, float]:
+    """Per frame of step + encode + offer: wall time [s], process CPU time [s] (all
+    threads: numba's workers, the loop, the writer), and the slowest offer [s]."""
     from sim.frame import encode_frame
 
     slowest = 0.0
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for _ in range(frames):
         frame = sim.step_frame()
         payload = encode_frame(frame)
@@ -127,43 +129,60 @@ def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float]
             t1 = time.perf_counter()
             sink.offer(frame, payload)
             slowest = max(slowest, time.perf_counter() - t1)
-    return (time.perf_counter() - t0) / frames, slowest
+    if sink is not None:
+        sink.close()  # the writer's work for these frames counts too
+    wall = (time.perf_counter() - t0) / frames
+    return wall, (time.process_time() - c0) / frames, slowest
 
 
 def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
-    """Alternating runs without and with a recorder; extra loop time in %."""
+    """Alternating runs without and with a recorder: extra wall and CPU time per frame.
+
+    Wall time is what the issue's target is about, but on a shared 2-core machine it is
+    as noisy as the machine's load (reported with it); the CPU time of the whole process
+    is steadier: its increase is what the recording takes from the cores."""
     sim = _simulation(scene)
     _loop_frames(sim, 5, None)
-    rows: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
+    wall: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
+    cpu: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
     writer_cpu: dict[str, float] = {"float32": 0.0, "uint16": 0.0}
     dropped: dict[str, int] = {"float32": 0, "uint16": 0}
     slowest_offer = 0.0
+    load = [os.getloadavg()[0]]
     for r in range(rounds):
         for dtype in ("float32", "uint16"):
-            base, _ = _loop_frames(sim, frames, None)
-            rows["none"].append(base)
+            w, c, _ = _loop_frames(sim, frames, None)
+            wall["none"].append(w)
+            cpu["none"].append(c)
             sink = _sink(sim, workdir / f"cost-{dtype}-{r}.mcap", dtype, when_full="drop")
-            per_frame, slow = _loop_frames(sim, frames, sink)
-            sink.close()
-            rows[dtype].append(per_frame)
+            w, c, slow = _loop_frames(sim, frames, sink)
+            wall[dtype].append(w)
+            cpu[dtype].append(c)
             writer_cpu[dtype] += sink.writer_cpu_s
             dropped[dtype] += sink.frames_dropped
             slowest_offer = max(slowest_offer, slow)
-    base = statistics.median(rows["none"])
+            load.append(os.getloadavg()[0])
+    base_wall = statistics.median(wall["none"])
+    base_cpu = statistics.median(cpu["none"])
     out: dict[str, Any] = {
         "scene": scene,
         "frames_per_run": frames,
         "rounds": rounds,
-        "loop_ms_per_frame": base * 1e3,
+        "load_average_1min": [round(x, 2) for x in load],
+        "loop_ms_per_frame": base_wall * 1e3,
+        "loop_cpu_ms_per_frame": base_cpu * 1e3,
         "slowest_offer_ms": slowest_offer * 1e3,
     }
     for dtype in ("float32", "uint16"):
-        med = statistics.median(rows[dtype])
-        wall = sum(rows[dtype]) * frames
+        med_wall = statistics.median(wall[dtype])
+        med_cpu = statistics.median(cpu[dtype])
         out[dtype] = {
-            "loop_ms_per_frame": med * 1e3,
-            "cost_percent": (med - base) / base * 100.0,
-            "writer_cpu_percent_of_loop": writer_cpu[dtype] / wall * 100.0,
+            "loop_ms_per_frame": med_wall * 1e3,
+            "wall_cost_percent": (med_wall - base_wall) / base_wall * 100.0,
+            "cpu_ms_per_frame": med_cpu * 1e3,
+            "cpu_cost_percent": (med_cpu - base_cpu) / base_cpu * 100.0,
+            "writer_cpu_ms_per_frame": writer_cpu[dtype] / (rounds * frames) * 1e3,
+            "writer_cpu_percent": writer_cpu[dtype] / (rounds * frames) / base_cpu * 100.0,
             "frames_dropped": dropped[dtype],
         }
     return out
@@ -232,12 +251,17 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['mean_error_m']:.2e} m"
         )
     c = results["cost"]
-    print(f"cost: {c['scene']} loop {c['loop_ms_per_frame']:.1f} ms/frame without a recorder")
+    print(
+        f"cost: {c['scene']} loop {c['loop_ms_per_frame']:.1f} ms/frame "
+        f"({c['loop_cpu_ms_per_frame']:.1f} ms CPU) without a recorder; load "
+        f"{c['load_average_1min']}"
+    )
     for dtype in ("float32", "uint16"):
         row = c[dtype]
         print(
-            f"  {dtype:8s} {row['loop_ms_per_frame']:.1f} ms/frame: {row['cost_percent']:+.1f} %"
-            f", writer CPU {row['writer_cpu_percent_of_loop']:.1f} % of loop time, "
+            f"  {dtype:8s} wall {row['loop_ms_per_frame']:.1f} ms/frame "
+            f"({row['wall_cost_percent']:+.1f} %), CPU {row['cpu_cost_percent']:+.1f} %, writer "
+            f"thread {row['writer_cpu_percent']:.1f} % of the loop's CPU, "
             f"{row['frames_dropped']} dropped"
         )
     for row in results["pace"]:

@@ -28,8 +28,6 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
-
 CHROMIUM_ARGS = [
     "--headless",
     "--no-sandbox",

@@ -18,7 +18,13 @@ log = logging.getLogger("hairsim")
 
 # Modules that add subcommands: each defines register(subparsers) and raises CliError
 # (from this module) for user errors.
-COMMAND_MODULES: list[str] = ["server.record", "server.replay", "server.service", "web.app"]
+COMMAND_MODULES: list[str] = [
+    "server.check",
+    "server.record",
+    "server.replay",
+    "server.service",
+    "web.app",
+]
 
 
 class CliError(Exception):
@@ -124,11 +130,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from bench import engine
-
     if args.what == "engine":
+        from bench import engine
+
         return engine.main(quick=args.quick, as_json=args.json)
-    raise CliError(f"unknown benchmark {args.what!r}")
+    from bench import accuracy
+
+    return accuracy.main(quick=args.quick, out_dir=args.out, as_json=args.json)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -174,9 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a benchmark and print its figures",
         description="engine: vertex-steps per second of each integrator on 5,000 strands x 32 "
         "vertices, float32 and float64, 1 and 2 threads, and first-call compile time with and "
-        "without Numba's cache. --quick runs a reduced set in under a minute.",
+        "without Numba's cache. accuracy: work-precision chart (error against wall time per "
+        "simulated second) of every integrator on a released strand and a head in a gust, "
+        "and the cantilever's spatial convergence; writes accuracy.json and "
+        "work_precision.png to --out. --quick runs a reduced set.",
     )
-    bench.add_argument("what", choices=("engine",), help="which benchmark")
+    bench.add_argument("what", choices=("engine", "accuracy"), help="which benchmark")
+    bench.add_argument("--out", default="docs/img", help="accuracy: folder for JSON and PNG")
     bench.add_argument("--quick", action="store_true", help="reduced set (under a minute)")
     bench.add_argument("--json", action="store_true", help="print a JSON list of results")
     bench.set_defaults(func=cmd_bench)

@@ -8,7 +8,8 @@ A command is a JSON object with one or more of these keys (DESIGN §4):
               "stretch_stiffness": 13, "mass_per_length": 5e-6, "length": 0.3, "segments": 24}}
     {"base": {"position": [0, 0, 0], "orientation": [1, 0, 0, 0]}}   (w, x, y, z)
     {"base": {"scripted": true}}          hand the base back to the scene's motion script
-    {"pause": true}   {"resume": true}   {"reset": true}   {"step": 1}  (frames, while paused)
+    {"pause": true}   {"resume": true} (= {"pause": false})   {"reset": true}
+    {"step": 1}  (frames, while paused)
     {"integrator": "pbd"}   {"substeps": 4}   {"dt": 0.002}
     {"record": {"start": "name.mcap"}}   {"record": {"stop": true}}   (handled by the server)
     {"ping": true}    changes nothing; numbered and acknowledged like any command, so that the
@@ -143,13 +144,17 @@ def parse_command(obj: Any) -> dict[str, Any]:
             if "scripted" in t:
                 b["scripted"] = _flag(t["scripted"], "base.scripted")
             edit["base"] = b
-        elif key in ("pause", "resume", "reset"):
+        elif key == "pause":
+            # false is accepted as resume, so that every edit is itself a valid command
+            # (workers and replays re-validate the edits they are sent)
+            edit["pause"] = _flag(value, "pause")
+        elif key in ("resume", "reset"):
             if not _flag(value, key):
                 raise CommandError(f"{key}: only true is meaningful")
             if key == "reset":
                 edit["reset"] = True
             else:
-                edit["pause"] = key == "pause"
+                edit["pause"] = False
         elif key == "ping":
             if not _flag(value, "ping"):
                 raise CommandError("ping: only true is meaningful")

@@ -259,6 +259,8 @@ class Loop:
         self._queue: collections.deque[tuple[int, dict[str, Any]]] = collections.deque()
         self._queue_lock = threading.Lock()
         self._listeners: list[ControlListener] = []
+        # id(edit) -> (seq, edit) for edits given to the simulation and not yet applied
+        self._submitted: dict[int, tuple[int, dict[str, Any]]] = {}
         self._seq = 0  # last accepted command's number
         self._control_seq = 0  # last applied command's number
         self._thread: threading.Thread | None = None
@@ -460,21 +462,27 @@ class Loop:
         return items
 
     def _iterate(self) -> Frame:
-        """One frame: apply queued commands, step, publish."""
-        items = self._drain()
-        for _, edit in items:
-            if any(k != "ping" for k in edit):
-                self.sim.submit({k: v for k, v in edit.items() if k != "ping"})
+        """One frame: hand queued commands to the simulation, step, publish."""
+        for seq, edit in self._drain():
+            self._submitted[id(edit)] = (seq, edit)
+            self.sim.submit(edit)  # pings too: they take the very path of every command
         t0 = time.perf_counter()
         with self._sim_lock:
             frame = self.sim.step_frame()
         step_wall = time.perf_counter() - t0
-        if items:
-            self._control_seq = items[-1][0]
-            if any(k in edit for _, edit in items for k in _INFO_KEYS):
+        # What the simulation applied in this frame (normally all that was submitted; after
+        # a failed frame of a distributed simulation, some edits wait for the next one).
+        applied = []
+        for edit in getattr(self.sim, "last_applied", []):
+            item = self._submitted.pop(id(edit), None)
+            if item is not None:
+                applied.append(item)
+        if applied:
+            self._control_seq = max(seq for seq, _ in applied)
+            if any(k in edit for _, edit in applied for k in _INFO_KEYS):
                 self.info_seq += 1
                 self._period = float(self.sim.frame_dt)
-            for seq, edit in items:
+            for seq, edit in applied:
                 for listener in self._listeners:
                     try:
                         listener(seq, edit, frame.index)
@@ -491,7 +499,7 @@ class Loop:
             self._last_measure = now
             with self._sim_lock:
                 self._measures = self.sim.measure()
-        changed = frame.index != self._last_published_index or bool(items)
+        changed = frame.index != self._last_published_index or bool(applied)
         if changed or now - self._last_publish >= self.paused_republish:
             payload = encode_frame(frame, dtype=self.wire_dtype)
             self.sinks.offer(frame, payload)

@@ -72,7 +72,6 @@ __all__ = [
     "read_recording",
     "register",
     "verify_recording",
-    "zenoh_config",
 ]
 
 log = logging.getLogger("hairsim.replay")
@@ -825,41 +824,22 @@ class Replayer:
 # -- the bus --------------------------------------------------------------------------
 
 
-def zenoh_config(*, connect: list[str] | None = None, listen: list[str] | None = None) -> Any:
-    """The one Zenoh configuration of a replay session (DESIGN §5, §6).
+def open_zenoh_session(*, connect: list[str] | None = None, listen: list[str] | None = None) -> Any:
+    """The replay's Zenoh session: `server.bus.open_session` (peer mode, multicast scouting
+    and gossip off, only the endpoints given; DESIGN §5-§6), listening on
+    tcp/127.0.0.1:7447 when neither `listen` nor `connect` is given, so that a viewer on
+    this host finds it (`hairsim view --connect tcp/127.0.0.1:7447`).
 
-    Peer mode, multicast scouting and gossip off (no UDP socket is opened), and only the
-    endpoints given: `listen` defaults to tcp/127.0.0.1:7447 when neither is given, so a
-    viewer on this host can connect.
+    Raises:
+        server.bus.BusError: a bad or busy endpoint.
     """
-    import zenoh
+    from server.bus import DEFAULT_ROUTER_ENDPOINT, open_session
 
     listen = list(listen or [])
     connect = list(connect or [])
     if not listen and not connect:
-        listen = ["tcp/127.0.0.1:7447"]
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("peer"))
-    config.insert_json5("listen/endpoints", json.dumps(listen))
-    config.insert_json5("connect/endpoints", json.dumps(connect))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("scouting/gossip/enabled", "false")
-    return config
-
-
-def open_zenoh_session(*, connect: list[str] | None = None, listen: list[str] | None = None) -> Any:
-    """A Zenoh session with `zenoh_config` (the service's server.bus helper when present)."""
-    try:
-        from server import bus  # the service's session helper, when it exists
-
-        helper = getattr(bus, "open_session", None)
-        if callable(helper):
-            return helper(connect=connect or [], listen=listen or [])
-    except ImportError:
-        pass
-    import zenoh
-
-    return zenoh.open(zenoh_config(connect=connect, listen=listen))
+        listen = [DEFAULT_ROUTER_ENDPOINT]
+    return open_session(mode="peer", listen=listen, connect=connect)
 
 
 class BusReplay:
@@ -872,13 +852,22 @@ class BusReplay:
     """
 
     def __init__(self, session: Any, name: str, recording: Recording) -> None:
+        import zenoh
+
+        from server.bus import Keys
+
         self.session = session
+        self.keys = Keys(name)  # checks the name
         self.name = name
         self.recording = recording
         self.replayer: Replayer | None = None
-        self._pub = session.declare_publisher(f"hairsim/{name}/frame")
-        self._info = session.declare_queryable(f"hairsim/{name}/info", self._on_info)
-        self._control = session.declare_queryable(f"hairsim/{name}/control", self._on_control)
+        # a slow subscriber loses frames rather than slowing the replay
+        self._pub = session.declare_publisher(
+            self.keys.frame, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._info = session.declare_queryable(self.keys.info, self._on_info)
+        self._control = session.declare_queryable(self.keys.control, self._on_control)
+        self._control_put = session.declare_subscriber(self.keys.control, self._on_control_put)
 
     def publish(self, payload: bytes) -> None:
         self._pub.put(payload)
@@ -887,6 +876,7 @@ class BusReplay:
         info = dict(self.recording.info)
         info.update(
             {
+                "name": self.name,
                 "replay": True,
                 "file": str(self.recording.path),
                 "duration_s": self.recording.duration,
@@ -929,6 +919,17 @@ class BusReplay:
             return {"ok": False, "error": f"{key}: {exc}"}
         return {"ok": True}
 
+    def _on_control_put(self, sample: Any) -> None:
+        """A command sent as a put: the reply goes to control/reply (as the service does)."""
+        try:
+            reply = self.control(json.loads(sample.payload.to_bytes()))
+        except ValueError as exc:
+            reply = {"ok": False, "error": f"not JSON: {exc}"}
+        try:
+            self.session.put(self.keys.control_reply, json.dumps(reply).encode())
+        except Exception as exc:
+            log.warning("control reply failed: %s", exc)
+
     def _on_control(self, query: Any) -> None:
         try:
             payload = query.payload
@@ -942,7 +943,7 @@ class BusReplay:
             log.warning("control reply failed: %s", exc)
 
     def close(self) -> None:
-        for handle in (self._control, self._info, self._pub):
+        for handle in (self._control_put, self._control, self._info, self._pub):
             try:
                 handle.undeclare()
             except Exception as exc:  # already gone with the session
@@ -1086,13 +1087,18 @@ def _read_or_fail(path: str) -> Recording:
     return rec
 
 
-def _default_name() -> str:
-    try:
-        from server import bus
+def _default_name(rec: Recording) -> str:
+    """The recorded service's name (a viewer of that service finds the replay), else the
+    scene's."""
+    from server.bus import check_name
 
-        return str(getattr(bus, "DEFAULT_NAME", "hairsim"))
-    except ImportError:
-        return "hairsim"
+    for name in (rec.info.get("name"), rec.scene_name):
+        if isinstance(name, str):
+            try:
+                return check_name(name)
+            except ValueError:
+                continue
+    return "replay"
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -1120,13 +1126,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         return 0 if report["ok"] else 1
-    name = args.name or _default_name()
-    if not re.match(r"^[A-Za-z0-9_-]+$", name):
-        raise CliError(f"--name: letters, digits, '_' and '-' only, got {name!r}")
+    from server.bus import check_endpoint, check_name
+
+    name = args.name or _default_name(rec)
+    try:
+        check_name(name)
+        for endpoint in (*args.connect, *args.listen):
+            check_endpoint(endpoint)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
     try:
         session = open_zenoh_session(connect=args.connect, listen=args.listen)
-    except Exception as exc:  # zenoh.ZError: a bad or busy endpoint
-        raise CliError(f"cannot open the Zenoh session: {exc} (see --listen/--connect)") from exc
+    except Exception as exc:  # BusError: a busy port, nobody at a --connect endpoint
+        raise CliError(f"{exc} (see --listen/--connect)") from exc
     bus = BusReplay(session, name, rec)
     replayer = Replayer(rec, speed=args.speed, loop=args.loop, publish=bus.publish)
     bus.replayer = replayer
@@ -1169,7 +1181,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="playback rate (default 1)")
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     p.add_argument("--seek", type=float, help="start at this time [s] from the first frame")
-    p.add_argument("--name", help="publish under hairsim/NAME/ (default: the service's default)")
+    p.add_argument(
+        "--name", help="publish under hairsim/NAME/ (default: the recorded service's name)"
+    )
     p.add_argument(
         "--connect",
         action="append",

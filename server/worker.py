@@ -114,6 +114,8 @@ class SimulationPartial(Simulation):
         super().__init__(spec)
 
     def _set_model(self, model: Model) -> None:
+        if model is getattr(self, "_sliced", None):
+            model = self.full_model  # a solver change re-binds the current model: slice once
         first, end = self.partition_range
         if not 0 <= first < end <= model.partition_count:
             raise ValueError(
@@ -125,6 +127,7 @@ class SimulationPartial(Simulation):
             partition_strand_offsets=model.partition_strand_offsets[first : end + 1].copy(),
             partition_vertex_offsets=model.partition_vertex_offsets[first : end + 1].copy(),
         )
+        self._sliced = sliced
         super()._set_model(sliced)
 
     @property
@@ -388,7 +391,8 @@ class SimulationDistributed:
         self.missing: list[int] = []
         self.retried_ticks = 0
         self.seq = 0
-        self._pending: tuple[int, bytes] | None = None  # a tick sent whose parts are missing
+        # a tick sent whose parts are missing: (seq, message, its edits)
+        self._pending: tuple[int, bytes, list[dict[str, Any]]] | None = None
         self._edits: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self._parts: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._measures = {"max_stretch": 0.0, "max_speed": 0.0, "max_penetration": 0.0}
@@ -484,7 +488,6 @@ class SimulationDistributed:
                     break
             for edit in edits:
                 self.local.apply(edit)  # never stepped: keeps scene, model, controls for info
-            self.last_applied = edits
             self.seq += 1
             tick = {
                 "session": self.session_id,
@@ -493,12 +496,11 @@ class SimulationDistributed:
                 "edits": edits,
                 "measure": self.seq == 1 or self.seq % self.measure_every == 0,
             }
-            self._pending = (self.seq, json.dumps(tick).encode())
-        else:
-            self.last_applied = []
-        seq, payload = self._pending
+            self._pending = (self.seq, json.dumps(tick).encode(), edits)
+        seq, payload, edits = self._pending
         parts = self._collect(seq, payload)
         self._pending = None
+        self.last_applied = edits
         frame = self._assemble(parts)
         wall = time.perf_counter() - t0
         self.stats.step_seconds = wall

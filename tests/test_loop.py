@@ -292,7 +292,7 @@ def test_record_commands_go_to_the_recorder(calm_path: Path) -> None:
     assert reply["ok"] and reply["seq"] == 1  # the rest of the command still goes to the sim
     loop.run_frames(1)
     assert loop.sim.control.turbulence == 0.5
-    assert all("record" not in edit for edit in loop.sim.last_applied)
+    assert loop.sim.last_applied == [{"wind": {"turbulence": 0.5}}]
 
 
 def test_control_listeners_see_applied_edits(calm_path: Path) -> None:

@@ -17,14 +17,15 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from server.bus import open_session, process_udp_sockets
 from server.cli import main
 from server.record import TOPIC_CONTROL, TOPIC_FRAME, SinkMcap, build_info
 from server.replay import (
     BusReplay,
     Replayer,
+    open_zenoh_session,
     read_recording,
     verify_recording,
-    zenoh_config,
 )
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
@@ -357,18 +358,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_zenoh_config_is_loopback_peer_without_scouting() -> None:
-    config = json.loads(str(zenoh_config()))
-    assert config["mode"] == "peer"
-    assert config["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
-    assert config["scouting"]["multicast"]["enabled"] is False
-    assert config["scouting"]["gossip"]["enabled"] is False
-
-
 def _subscriber(port: int) -> tuple[Any, list[bytes], Any]:
-    import zenoh
-
-    session = zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    session = open_session(listen=[f"tcp/127.0.0.1:{port}"])
     got: list[bytes] = []
     sub = session.declare_subscriber("hairsim/*/frame", lambda s: got.append(s.payload.to_bytes()))
     return session, got, sub
@@ -387,19 +378,19 @@ def _get(session: Any, key: str, payload: bytes | None = None) -> dict[str, Any]
 def test_bus_replay_publishes_frames_info_and_takes_controls(
     recorded: tuple[Path, list[Frame]],
 ) -> None:
-    import zenoh
-
     path, made = recorded
     port = free_port()
     viewer, got, sub = _subscriber(port)
-    replay_session = zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    replay_session = open_zenoh_session(connect=[f"tcp/127.0.0.1:{port}"])
+    assert process_udp_sockets() == []  # no multicast scouting, no datagrams
     rec = read_recording(path)
     bus = BusReplay(replay_session, "t1", rec)
     replayer = Replayer(rec, speed=2.0, publish=bus.publish)
     bus.replayer = replayer
     try:
         info = _get(viewer, "hairsim/t1/info")
-        assert info["replay"] is True and info["strand_offsets"] == rec.info["strand_offsets"]
+        assert info["replay"] is True and info["name"] == "t1"
+        assert info["strand_offsets"] == rec.info["strand_offsets"]
         assert info["wire_version"] == rec.info["wire_version"]
         replayer.start()
         assert replayer.wait(10)
@@ -409,6 +400,16 @@ def test_bus_replay_publishes_frames_info_and_takes_controls(
         assert _get(viewer, "hairsim/t1/control", b'{"seek": 0.25}') == {"ok": True}
         reply = _get(viewer, "hairsim/t1/control", b'{"wind": {"velocity": [1, 0, 0]}}')
         assert reply["ok"] is False and "live service" in reply["error"]
+        replies: list[bytes] = []
+        listener = viewer.declare_subscriber(
+            "hairsim/t1/control/reply", lambda s: replies.append(s.payload.to_bytes())
+        )
+        viewer.put("hairsim/t1/control", b'{"speed": 3}')  # a put gets its reply there
+        deadline = time.monotonic() + 5
+        while not replies and time.monotonic() < deadline:
+            time.sleep(0.02)
+        listener.undeclare()
+        assert replies and json.loads(replies[0]) == {"ok": True} and replayer.speed == 3.0
     finally:
         replayer.stop()
         bus.close()

@@ -182,7 +182,7 @@ class View:
         self.server.scene.set_up_direction("+z")
         self.server.scene.world_axes.visible = False
         self._settings = self._read_settings()
-        self._center = self._scene_center(info)
+        self._center = self._scene_center(info, self._settings)
         hair_length = float(self._settings.get("hair", {}).get("length", 0.0) or 0.0)
         target = self._center - np.array([0.0, 0.0, 0.35 * hair_length])
         cam = target + self._eye * (self._scene_radius(info) + 2.0 * hair_length)
@@ -258,9 +258,10 @@ class View:
         return {}
 
     @staticmethod
-    def _scene_center(info: dict[str, Any]) -> np.ndarray:
+    def _scene_center(info: dict[str, Any], settings: dict[str, Any]) -> np.ndarray:
+        """World centre of the base's surface at its applied pose (the camera's target)."""
         surface = info.get("surface") or {}
-        base = info.get("base") or {}
+        base = settings.get("base") or {}
         pos = np.asarray(base.get("position", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
         verts = _as_array(surface.get("vertices"), np.float64, 3)
         if verts is not None:
@@ -565,6 +566,14 @@ def settings_from_info(info: dict[str, Any], stats: dict[str, Any]) -> dict[str,
                 },
                 "integrator": spec.simulation.integrator,
                 "substeps": spec.simulation.substeps,
+                "base": {
+                    # the initial pose (Base.initial_pos: the centre of an ellipsoid)
+                    "position": list(
+                        spec.base.center if spec.base.kind == "ellipsoid" else (0.0, 0.0, 0.0)
+                    ),
+                    "orientation": [1.0, 0.0, 0.0, 0.0],
+                    "scripted": spec.base.motion.kind != "none",
+                },
                 "scripted_motion": spec.base.motion.kind != "none",
             }
     for key in ("integrator", "substeps", "dt", "paused"):

@@ -16,9 +16,13 @@ or :data:`BSP_SOLID` (-2, inside). Node 0 is the root.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit, prange
+
+if TYPE_CHECKING:
+    from sim.bases.mesh import MeshData
 
 __all__ = [
     "BSP_EMPTY",
@@ -30,8 +34,10 @@ __all__ = [
     "bsp_classify_points",
     "bsp_push_directions",
     "bsp_ray_exit",
+    "build_bsp",
     "build_bsp_tree",
     "collide_bsp",
+    "default_directions",
 ]
 
 BSP_EMPTY = -1
@@ -589,3 +595,15 @@ def bsp_push_directions(count: int = 14) -> np.ndarray:
         raise ValueError(f"bsp_push_directions: count must be 6, 14 or 26, got {count!r}")
     d = np.array(table[count], dtype=np.float64)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def default_directions() -> np.ndarray:
+    """The default push directions of :func:`collide_bsp`: the 14 of
+    ``bsp_push_directions(14)`` (the +-axes and the 8 cube diagonals), shape (14, 3)."""
+    return bsp_push_directions(14)
+
+
+def build_bsp(mesh: MeshData, *, seed: int = 0) -> BspTree:
+    """:func:`build_bsp_tree` of a mesh object with ``vertices`` (N, 3) [m] and ``faces``
+    (F, 3) (e.g. ``sim.bases.mesh.MeshData``; check it with ``check_closed`` first)."""
+    return build_bsp_tree(mesh.vertices, mesh.faces, seed=seed)

@@ -1,0 +1,103 @@
+"""Accuracy against references nobody tuned: the elastica, the Euler-Bernoulli beam, and
+the integrators' temporal orders. docs/ACCURACY.md has the full study
+(`hairsim bench accuracy`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.scene import parse_scene
+from sim.simulation import Simulation
+from tests.reference.beam_modes import cantilever_beta_l, cantilever_frequencies
+from tests.reference.elastica import cantilever_tip
+
+L, EI, MU = 0.2, 4e-9, 5e-6  # one real human hair
+
+
+def cantilever(gamma: float, segments: int, integrator: str = "implicit", **sim) -> Simulation:
+    g = gamma * EI / (MU * L**3)
+    doc = {
+        "simulation": {"integrator": integrator, "dt": 2e-3, "dtype": "float64",
+                       "length_tolerance": 0.0, "gravity": [0.0, 0.0, -g], **sim},
+        "hair": {"length": L, "segments": segments, "mass_per_length": MU, "bend_stiffness": EI,
+                 "stretch_stiffness": 1e4, "damping": 5.0, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    return Simulation(parse_scene(doc))
+
+
+def tip_error(gamma: float, segments: int) -> float:
+    sim = cantilever(gamma, segments)
+    sim.advance(8000)  # 16 s: settled
+    assert sim.measure()["max_speed"] < 1e-6
+    ref = np.array(cantilever_tip(gamma)) * L
+    return float(np.linalg.norm(sim.state.vertex_pos[-1, [0, 2]] - ref) / L)
+
+
+@pytest.mark.parametrize(("gamma", "bound"), [(1, 2e-3), (10, 2e-3), (100, 2e-3), (1000, 5e-3)])
+def test_cantilever_tip_within_target_at_32_segments(gamma: float, bound: float) -> None:
+    assert tip_error(gamma, 32) <= bound
+
+
+def test_cantilever_converges_at_second_order() -> None:
+    errors = [tip_error(100, n) for n in (16, 32, 64)]
+    orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
+    assert all(abs(p - 2.0) < 0.3 for p in orders), (errors, orders)
+
+
+def test_first_bending_mode_within_one_percent() -> None:
+    """Small-amplitude first mode of a clamped-free rod: omega_1 = 1.8751^2 sqrt(EI/(mu L^4))."""
+    n = 32
+    doc = {
+        "simulation": {"integrator": "implicit", "dt": 2e-3, "dtype": "float64",
+                       "length_tolerance": 0.0, "gravity": [0.0, 0.0, 0.0]},
+        "hair": {"length": L, "segments": n, "mass_per_length": MU, "bend_stiffness": EI,
+                 "stretch_stiffness": 0.05, "damping": 0.0, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    sim = Simulation(parse_scene(doc))
+    bl = float(cantilever_beta_l(1)[0])
+    b = bl / L
+    s = np.linspace(0, L, n + 1)
+    sig = (math.cosh(bl) + math.cos(bl)) / (math.sinh(bl) + math.sin(bl))
+    shape = np.cosh(b * s) - np.cos(b * s) - sig * (np.sinh(b * s) - np.sin(b * s))
+    sim.state.vertex_pos[:, 2] = 1e-3 * L * shape / shape[-1]
+    omega = float(cantilever_frequencies(EI, MU, L, 1)[0])
+    steps = int(2.3 * 2 * math.pi / omega / 2e-3)
+    z = np.empty(steps)
+    for k in range(steps):
+        sim.advance(1)
+        z[k] = sim.state.vertex_pos[-1, 2]
+    down = np.flatnonzero((z[:-1] > 0) & (z[1:] <= 0))
+    t = (down + z[down] / (z[down] - z[down + 1]) + 1) * 2e-3
+    assert len(t) >= 2
+    measured = 2 * math.pi / float(np.mean(np.diff(t)))
+    assert measured == pytest.approx(omega, rel=1e-2)
+
+
+def released_tip(integrator: str, dt: float, T: float = 0.1) -> np.ndarray:
+    """A soft strand released from horizontal (clamped), after T seconds."""
+    doc = {
+        "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
+                       "length_tolerance": 0.0},
+        "hair": {"preset": "wisp", "length": 0.2, "segments": 16, "damping": 0.0, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    sim = Simulation(parse_scene(doc))
+    sim.advance(round(T / dt))
+    return sim.state.vertex_pos.copy()
+
+
+@pytest.mark.parametrize(
+    ("integrator", "dt", "order"),
+    [("explicit", 2e-5, 1.0), ("implicit", 4e-4, 1.0), ("pbd", 4e-4, 1.0)],
+)
+def test_temporal_order(integrator: str, dt: float, order: float) -> None:
+    """Differences between successive halvings of dt shrink as dt^order."""
+    x = [released_tip(integrator, dt / 2**k) for k in range(3)]
+    d1 = np.abs(x[0] - x[1]).max()
+    d2 = np.abs(x[1] - x[2]).max()
+    assert math.log2(d1 / d2) == pytest.approx(order, abs=0.2)

@@ -1,0 +1,359 @@
+"""The browser view in a real browser: Debian chromium, headless, driven by playwright.
+
+One service for the module: the real `server.loop.Loop` on a small head (200 strands x
+17 masses, orange hair so the hair's pixels can be counted), published on Zenoh by the
+real `server.bus.Bus` (peer session listening on a free loopback port), with the real
+`web.app.View` on port 0. Tests read the simulation's state and the frames on the bus.
+
+WebGL runs in software (SwiftShader) with the flags of DESIGN §6; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+CHROMIUM = shutil.which("chromium")
+pytestmark = [
+    pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed"),
+    pytest.mark.timeout(120),
+]
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+HAIR_RGB = (0.9, 0.25, 0.0)  # linear; drawn orange, a colour nothing else on the page has
+NAME = "webtest"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+
+
+class _Errors(logging.Handler):
+    """Collects ERROR records and uncaught thread exceptions."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.records: list[logging.LogRecord] = []
+        self.thread_errors: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def problems(self) -> list[str]:
+        return [r.getMessage() for r in self.records] + self.thread_errors
+
+
+@pytest.fixture(scope="module")
+def errors() -> Iterator[_Errors]:
+    handler = _Errors()
+    root = logging.getLogger()
+    root.addHandler(handler)
+    previous = threading.excepthook
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        handler.thread_errors.append(f"{args.thread}: {args.exc_type.__name__}: {args.exc_value}")
+        previous(args)
+
+    threading.excepthook = hook
+    yield handler
+    threading.excepthook = previous
+    root.removeHandler(handler)
+
+
+def small_head_scene(directory: Path, *, strands: int = 200, segments: int = 16) -> Path:
+    """The shipped head scene with fewer, shorter-chained strands and orange hair."""
+    from sim.scene import SCENES_DIR
+
+    text = (SCENES_DIR / "head.toml").read_text()
+    text = text.replace("strand_count = 5000", f"strand_count = {strands}")
+    text = text.replace("segments = 24", f"segments = {segments}")
+    text = text.replace("color = [0.30, 0.18, 0.09]", f"color = {list(HAIR_RGB)}")
+    assert f"strand_count = {strands}" in text and "0.9, 0.25" in text
+    path = directory / "small_head.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory, errors: _Errors) -> Iterator[Any]:
+    from server.bus import Bus, open_session
+    from server.loop import Loop
+    from server.record import RecordControl
+    from sim.scene import load_scene
+    from sim.simulation import Simulation
+    from web.app import View
+
+    directory = tmp_path_factory.mktemp("web")
+    sim = Simulation(load_scene(small_head_scene(directory)))
+    loop = Loop(sim, name=NAME, warm_up=True)
+    loop.recorder = RecordControl(loop, directory=directory / "recordings").on_record
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    session = open_session(listen=[endpoint])
+    bus = Bus(loop, session, name=NAME, stats_interval=0.5)
+    loop.start()
+    view = View(loop, port=0)
+    try:
+        yield SimpleNamespace(
+            loop=loop, sim=sim, view=view, bus=bus, session=session, endpoint=endpoint,
+            directory=directory,
+        )  # fmt: skip
+    finally:
+        view.close()
+        bus.close()
+        loop.stop()
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with playwright_sync.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_page(browser: Any, url: str, *, width: int = 1000, height: int = 700) -> Any:
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.goto(url, timeout=30_000)
+    page.get_by_role("slider").first.wait_for(timeout=30_000)
+    return page
+
+
+def slider(page: Any, label: str) -> tuple[Any, Any]:
+    """(thumb, number input) of the viser slider whose label contains `label`."""
+    uid = page.locator("label", has_text=label).first.get_attribute("for", timeout=10_000)
+    root = page.locator(f'[id="{uid}"]')
+    return root.get_by_role("slider"), root.locator("xpath=..").locator("input")
+
+
+def hair_pixels(png: bytes) -> int:
+    """Pixels of the orange hair (red high, green well below, blue low)."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int32)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return int(np.sum((r > 90) & (r > g + 45) & (b < 0.45 * r) & (g > 0.08 * r)))
+
+
+def tips(frame: Any, offsets: np.ndarray) -> np.ndarray:
+    return np.asarray(frame.positions)[offsets[1:] - 1]
+
+
+# -- tests -----------------------------------------------------------------------------
+def test_page_loads_and_shows_hair(service: Any, browser: Any) -> None:
+    page = open_page(browser, service.view.url)
+    try:
+        assert page.get_by_text("Wind", exact=True).first.is_visible()
+        for word in ("Stiffness", "Damping"):
+            assert page.get_by_text(word).first.is_visible(), word
+        assert page.get_by_role("button", name="Reset").is_visible()
+        _wait(lambda: service.view.updates > 5, 20, "hair updates")
+        time.sleep(2.0)  # a few rendered frames (software WebGL)
+        with_hair = hair_pixels(page.screenshot())
+        nodes = service.view._hair_nodes
+        assert 1 <= len(nodes) <= 8, "a few large nodes, not one per strand"
+        for node in nodes:
+            node.visible = False
+        time.sleep(1.5)
+        without_hair = hair_pixels(page.screenshot())
+        for node in nodes:
+            node.visible = True
+        assert with_hair > 3000, f"only {with_hair} hair-coloured pixels"
+        assert without_hair < 0.05 * with_hair, (with_hair, without_hair)
+    finally:
+        page.close()
+
+
+def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, browser: Any) -> None:
+    from server.bus import RingSubscriber, open_session
+    from sim.frame import decode_frame
+
+    offsets = np.asarray(service.sim.model.strand_offsets)
+    client = open_session(mode="auto", connect=[service.endpoint])
+    frames = RingSubscriber(client, f"hairsim/{NAME}/frame", capacity=2)
+    page = open_page(browser, service.view.url)
+    try:
+        sample = _wait(lambda: frames.latest(0.5), 15, "a frame on the bus")
+        before = tips(decode_frame(sample.payload.to_bytes()), offsets)
+        thumb, _ = slider(page, "Wind speed")
+        thumb.focus()
+        thumb.press("End")  # 30 m/s towards azimuth 270 deg: -y
+        _wait(lambda: thumb.get_attribute("aria-valuenow") == "30", 5, "slider at 30")
+        wind = _wait(
+            lambda: (v := service.sim.control.wind_velocity)[1] < -29 and v, 10, "wind applied"
+        )
+        assert abs(wind[0]) < 1e-6 and abs(wind[2]) < 1e-6
+        time.sleep(2.0)
+        after_frame = decode_frame(frames.latest(2.0).payload.to_bytes())
+        after = tips(after_frame, offsets)
+        shift = float(np.mean(after[:, 1] - before[:, 1]))
+        assert shift < -0.02, f"tips moved {shift:+.3f} m along y, expected downwind (-y)"
+    finally:
+        page.close()
+        service.loop.submit_command({"wind": {"velocity": [0.0, -1.5, 0.0], "turbulence": 0.3}})
+        frames.close()
+        client.close()
+
+
+def test_typed_out_of_range_is_clamped_visibly(service: Any, browser: Any) -> None:
+    page = open_page(browser, service.view.url)
+    try:
+        _, number = slider(page, "Damping")
+        number.fill("1000000")
+        number.press("Enter")
+        _wait(lambda: service.sim.spec.hair.damping == 50.0, 10, "damping clamped to 50")
+        page.get_by_text("Damping clamped").first.wait_for(timeout=5_000)
+        _wait(lambda: number.input_value() == "50", 5, "the input shows 50")
+        _, gx = slider(page, "Drag")
+        gx.fill("-3")
+        gx.press("Enter")
+        page.get_by_text("Drag clamped").first.wait_for(timeout=5_000)
+        _wait(lambda: service.sim.spec.hair.drag == 0.0, 10, "drag clamped to 0")
+        assert service.loop.running
+    finally:
+        page.close()
+
+
+def test_record_start_stop_and_a_refused_name(service: Any, browser: Any) -> None:
+    page = open_page(browser, service.view.url)
+    recordings = service.directory / "recordings"
+    try:
+        page.get_by_text("Record", exact=True).first.click()  # the folder starts closed
+        name = page.get_by_role("textbox").first
+        name.fill("from-the-page.mcap")
+        name.press("Enter")
+        page.get_by_role("button", name="Start recording").click(timeout=5_000)
+        page.get_by_text("Recording to").first.wait_for(timeout=10_000)
+        time.sleep(0.5)
+        page.get_by_role("button", name="Stop recording").click(timeout=5_000)
+        page.get_by_text("Not recording").first.wait_for(timeout=10_000)
+        assert (recordings / "from-the-page.mcap").stat().st_size > 0
+        # A name the server refuses: the reason shows on the page.
+        name.fill("../escape.mcap")
+        name.press("Enter")
+        page.get_by_role("button", name="Start recording").click(timeout=5_000)
+        page.get_by_text("plain file name").first.wait_for(timeout=10_000)
+        assert not (service.directory / "escape.mcap").exists()
+    finally:
+        page.close()
+
+
+def test_two_tabs_share_one_simulation(service: Any, browser: Any) -> None:
+    a = open_page(browser, service.view.url)
+    b = open_page(browser, service.view.url)
+    try:
+        ta, _ = slider(a, "Turbulence")
+        tb, _ = slider(b, "Turbulence")
+        ta.focus()
+        ta.press("End")
+        _wait(lambda: service.sim.control.turbulence == 1.0, 10, "turbulence 1 applied")
+        _wait(lambda: tb.get_attribute("aria-valuenow") == "1", 10, "tab B shows tab A's change")
+        # Both tabs on the same control, interleaved faster than the loop.
+        frames_before = service.loop.frames
+        tb.focus()
+        for i in range(10):
+            (ta if i % 2 else tb).press("ArrowLeft")
+        tb.press("Home")
+        _wait(lambda: service.sim.control.turbulence == 0.0, 10, "the last value wins")
+        _wait(lambda: ta.get_attribute("aria-valuenow") == "0", 10, "tab A shows the last value")
+        _wait(lambda: service.loop.frames > frames_before + 30, 10, "the loop keeps running")
+    finally:
+        a.close()
+        b.close()
+
+
+def test_disconnect_mid_update_is_harmless(service: Any, browser: Any, errors: _Errors) -> None:
+    view, loop = service.view, service.loop
+    other = browser.browser_type.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+    pages = [open_page(other, view.url) for _ in range(2)]
+    _wait(lambda: len(view.server.get_clients()) >= 2, 10, "two clients")
+    pages[0].close()  # one tab closes while hair streams
+    u0 = view.updates
+    _wait(lambda: view.updates > u0 + 5, 10, "updates go on")
+    other.close()  # the whole browser goes away mid-update
+    _wait(lambda: len(view.server.get_clients()) == 0, 10, "clients gone")
+    u1, f1 = view.updates, loop.frames
+    _wait(lambda: view.updates > u1 + 10 and loop.frames > f1 + 10, 10, "view and loop run on")
+    assert loop.errors == 0
+    assert errors.problems() == []
+
+
+def test_replay_timeline_scrubs(service: Any, browser: Any) -> None:
+    from server.bus import open_session
+    from server.record import start_recording, stop_recording
+    from server.replay import BusReplay, Replayer, read_recording
+    from web.app import BusSource, View
+
+    path = service.directory / "short.mcap"
+    sink = start_recording(service.loop, path)
+    assert sink.error is None, sink.error
+    time.sleep(2.0)
+    stop_recording(service.loop, sink)
+    rec = read_recording(path)
+    assert rec.duration > 1.0
+    replay = BusReplay(service.session, "webreplay", rec)
+    replayer = Replayer(rec, publish=replay.publish, loop=True)
+    replay.replayer = replayer
+    replayer.start()
+    client = open_session(mode="auto", connect=[service.endpoint])
+    source = BusSource(client, "webreplay")
+    view = View(source, port=0)
+    page = open_page(browser, view.url)
+    try:
+        assert view.timeline is not None
+        page.get_by_text("Replay", exact=True).first.wait_for(timeout=10_000)
+        page.get_by_role("button", name="Pause").first.click()
+        _wait(lambda: replayer.paused, 10, "paused from the page")
+        thumb, _ = slider(page, "Time [s]")
+        thumb.focus()
+        thumb.press("End")
+        _wait(lambda: replayer.position > rec.duration - 0.05, 10, "seek to the end")
+        thumb.press("Home")
+        _wait(lambda: replayer.position < 0.05, 10, "seek to the start")
+        for _ in range(20):
+            thumb.press("ArrowRight")
+        _wait(lambda: 0.01 < replayer.position < rec.duration - 0.05, 10, "seek forward")
+        assert replayer.paused
+        _wait(lambda: source.frames_received > 3, 10, "frames over the bus")
+    finally:
+        page.close()
+        view.close()
+        source.close()
+        client.close()
+        replayer.stop()
+        replay.close()
+        rec.close()

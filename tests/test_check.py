@@ -1,0 +1,58 @@
+"""`hairsim check`: pass, fail, unusable scene; JSON and JUnit reports."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+
+def check(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "server.cli", "check", *args],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+def test_passing_scene_writes_both_reports(tmp_path) -> None:
+    rep, junit = tmp_path / "r.json", tmp_path / "r.xml"
+    res = check("cantilever", "--seconds", "0.2", "--report", str(rep), "--junit", str(junit))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(rep.read_text())
+    assert report["passed"] and {c["name"] for c in report["checks"]} == {
+        "finite", "max_stretch", "max_penetration"}  # fmt: skip
+    assert report["max_stretch"] < 1e-3 and report["real_time_factor"] > 0
+    suite = ET.parse(junit).getroot()
+    assert suite.get("tests") == "3" and suite.get("failures") == "0"
+
+
+def test_failing_limit_exits_one(tmp_path) -> None:
+    res = check("cantilever", "--seconds", "0.2", "--max-stretch", "1e-12")
+    assert res.returncode == 1
+    report = json.loads(res.stdout)
+    assert not report["passed"]
+    assert [c["name"] for c in report["checks"] if not c["passed"]] == ["max_stretch"]
+
+
+def test_unstable_explicit_is_warned_and_fails(tmp_path) -> None:
+    scene = tmp_path / "boom.toml"
+    scene.write_text(
+        "[simulation]\nintegrator='explicit'\ndt=0.001\nsubsteps=1\n"
+        "[hair]\npreset='human'\nlength=0.2\nsegments=16\n"
+        "[base]\nkind='explicit'\nroots=[[0,0,0]]\ndirections=[[1,0,0]]\n"
+    )
+    res = check(str(scene), "--seconds", "0.2")
+    assert res.returncode == 1
+    report = json.loads(res.stdout)
+    assert any("stability limit" in w for w in report["warnings"])
+    assert not next(c for c in report["checks"] if c["name"] == "stable_step")["passed"]
+
+
+def test_broken_scene_still_writes_a_report(tmp_path) -> None:
+    scene = tmp_path / "bad.toml"
+    scene.write_text("[base]\nkind='explicit'\nroots=[[0,0,0]]\n[hair]\nsegments=0\n")
+    rep = tmp_path / "r.json"
+    res = check(str(scene), "--report", str(rep))
+    assert res.returncode == 2
+    report = json.loads(rep.read_text())
+    assert not report["passed"] and "hair.segments" in report["error"]
+    assert "Traceback" not in res.stderr

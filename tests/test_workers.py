@@ -1,0 +1,370 @@
+"""Workers: partitions stepped in other processes, assembled bit for bit.
+
+A router and two worker processes (partitions 0-3 and 4-7) serve two coordinators in turn:
+one in this process driven frame by frame with commands (every frame must equal a single
+process run with the same commands, bit for bit), then `hairsim serve --workers 2`, whose
+published frames must equal a single-process run's. Plus: the partial simulation alone,
+the part message, discovery problems, and a stalled worker's tick retried without loss."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server.bus import BusError, RingSubscriber, open_session
+from server.commands import parse_command
+from server.loop import Loop
+from server.worker import (
+    SimulationDistributed,
+    SimulationPartial,
+    Worker,
+    WorkerTimeout,
+    decode_part,
+    encode_part,
+    parse_partitions,
+)
+from sim.frame import Frame, decode_frame, encode_frame
+from sim.scene import load_scene
+from sim.simulation import Simulation
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
+
+# A nodding ellipsoid head (collisions in a moving frame), float64, 40 strands.
+NODDING = """
+[simulation]
+integrator = "implicit"
+frame_rate = 60
+substeps = 2
+dtype = "float64"
+[wind]
+velocity = [0.0, -1.0, 0.0]
+turbulence = 0.3
+[hair]
+preset = "wisp"
+length = 0.2
+segments = 10
+[base]
+kind = "ellipsoid"
+center = [0.0, 0.0, 1.6]
+semi_axes = [0.08, 0.10, 0.115]
+phi = [0.0, 2.0]
+theta = [0.0, 6.283185307179586]
+strand_count = 40
+seed = 3
+[base.motion]
+kind = "nod"
+amplitude = 0.4
+frequency = 1.5
+"""
+
+# Commands before frame k (1-based): each kind of edit, including rebuilds.
+COMMANDS: dict[int, dict[str, Any]] = {
+    3: {"wind": {"velocity": [4.0, 0.0, 0.0], "turbulence": 0.6}},
+    5: {"hair": {"damping": 2.0, "color": [0.9, 0.1, 0.1]}},
+    7: {"gravity": [0.0, 1.0, -9.81]},
+    9: {"base": {"position": [0.02, 0.0, 1.6], "orientation": [0.98, 0.2, 0.0, 0.0]}},
+    11: {"pause": True},
+    13: {"step": 1},
+    14: {"resume": True},
+    16: {"base": {"scripted": True}},
+    18: {"reset": True},
+    20: {"integrator": "pbd", "substeps": 3},
+    23: {"hair": {"segments": 7}},
+    25: {"hair": {"bend_stiffness": 2e-6}},
+}
+FRAMES = 28
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Proc:
+    """A `python -m server.cli ...` child; output lines collected by a thread."""
+
+    def __init__(self, *args: str) -> None:
+        self.args = args
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", *args],
+            cwd=ROOT,
+            env=ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        self._q: queue.Queue[str | None] = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.popen.stdout is not None
+        for line in self.popen.stdout:
+            self.lines.append(line.rstrip("\n"))
+            self._q.put(line)
+        self._q.put(None)
+
+    def wait_line(self, prefix: str, timeout: float = 40.0) -> str:
+        deadline = time.monotonic() + timeout
+        if any(line.startswith(prefix) for line in self.lines):
+            return next(line for line in self.lines if line.startswith(prefix))
+        while time.monotonic() < deadline:
+            try:
+                line = self._q.get(timeout=max(deadline - time.monotonic(), 0.01))
+            except queue.Empty:
+                break
+            if line is None:
+                break
+            if line.startswith(prefix):
+                return line
+        raise AssertionError(f"{self.args}: no line {prefix!r}; output:\n" + "\n".join(self.lines))
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+
+
+class Collect:
+    def __init__(self) -> None:
+        self.frames: list[Frame] = []
+        self.payloads: list[bytes] = []
+
+    def offer(self, frame: Frame, payload: bytes) -> None:
+        self.frames.append(frame)
+        self.payloads.append(payload)
+
+    def close(self) -> None:
+        pass
+
+
+def _drive(loop: Loop, frames: int = FRAMES) -> Collect:
+    """Run `frames` frames with COMMANDS; every frame is kept (even a paused repeat)."""
+    loop.paused_republish = 0.0
+    sink = loop.sinks.add(Collect())
+    for k in range(1, frames + 1):
+        if k in COMMANDS:
+            assert loop.submit_command(COMMANDS[k])["ok"]
+        loop.run_frames(1)
+    return sink  # type: ignore[return-value]
+
+
+def _assert_same(reference: Collect, other: Collect) -> None:
+    assert len(reference.frames) == len(other.frames) > 0
+    for a, b in zip(reference.frames, other.frames, strict=True):
+        assert (a.index, a.time, a.control_seq) == (b.index, b.time, b.control_seq)
+        assert a.positions.dtype == b.positions.dtype
+        assert a.positions.tobytes() == b.positions.tobytes(), f"frame {a.index} differs"
+        assert a.base_pos.tobytes() == b.base_pos.tobytes()  # type: ignore[union-attr]
+        assert a.base_quat.tobytes() == b.base_quat.tobytes()  # type: ignore[union-attr]
+    assert reference.payloads == other.payloads  # the wire bytes too
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("scenes") / "nodding.toml"
+    path.write_text(NODDING)
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(scene: Path) -> Collect:
+    sim = Simulation(load_scene(scene))
+    sim.warm_up()
+    return _drive(Loop(sim, name="ref"))
+
+
+@pytest.fixture(scope="module")
+def cluster_procs(scene: Path) -> Iterator[tuple[str, list[Proc]]]:
+    """A router and two workers (partitions 0-3, 4-7) for the service 'nodding'."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    procs = [Proc("router", "--listen", endpoint)]
+    try:
+        procs[0].wait_line("ready")
+        for parts in ("0-3", "4-7"):
+            procs.append(
+                Proc("worker", str(scene), "--partitions", parts, "--connect", endpoint)
+            )
+        for proc in procs[1:]:
+            proc.wait_line("ready")
+        yield endpoint, procs
+    finally:
+        for proc in procs[::-1]:
+            proc.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster(cluster_procs: tuple[str, list[Proc]]) -> str:
+    return cluster_procs[0]
+
+
+# --- in one process ------------------------------------------------------------------------
+
+
+def test_partial_simulations_together_equal_the_whole(scene: Path, reference: Collect) -> None:
+    spec = load_scene(scene)
+    parts = [SimulationPartial(spec, 0, 3), SimulationPartial(spec, 3, 8)]
+    for sim in parts:
+        sim.warm_up()
+    for k, expected in enumerate(reference.frames, start=1):
+        for sim in parts:
+            if k in COMMANDS:
+                sim.submit(parse_command(COMMANDS[k]))
+            frame = sim.step_frame()
+            a, b = sim.vertex_range
+            assert frame.positions[a:b].tobytes() == expected.positions[a:b].tobytes(), k
+    a0, b0 = parts[0].vertex_range
+    assert a0 == 0 and b0 == parts[1].vertex_range[0] and b0 > 0
+
+
+def test_part_message_round_trip(scene: Path) -> None:
+    sim = SimulationPartial(load_scene(scene), 2, 5)
+    frame = sim.step_frame()
+    part = decode_part(encode_part(sim, frame, seq=7, measures=(0.1, 2.0, 0.003)))
+    a, b = sim.vertex_range
+    assert (part.seq, part.index, part.first, part.end, part.vertex_start) == (7, 1, 2, 5, a)
+    assert part.positions.tobytes() == frame.positions[a:b].tobytes()
+    assert part.model_vertex_count == sim.model.vertex_count and part.measures[1] == 2.0
+    assert part.base_quat.tolist() == frame.base_quat.tolist()  # type: ignore[union-attr]
+    data = encode_part(sim, frame, seq=1)
+    for bad in (data[:20], b"XXXX" + data[4:], data[:-8]):
+        with pytest.raises(ValueError, match="part"):
+            decode_part(bad)
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"), [("0-3", (0, 4)), ("5", (5, 6)), ("4-7", (4, 8)), ("2-2", (2, 3))]
+)
+def test_parse_partitions(text: str, expected: tuple[int, int]) -> None:
+    assert parse_partitions(text, 8) == expected
+
+
+@pytest.mark.parametrize("text", ["3-1", "0-8", "-1", "a-b", "", "9"])
+def test_parse_partitions_refuses(text: str) -> None:
+    with pytest.raises(ValueError, match="--partitions"):
+        parse_partitions(text, 8)
+
+
+# --- over the bus ----------------------------------------------------------------------------
+
+
+def test_router_and_two_workers_equal_one_process(
+    scene: Path, reference: Collect, cluster: str
+) -> None:
+    session = open_session(connect=[cluster])
+    sim = SimulationDistributed(load_scene(scene), session, name="nodding", timeout=5.0)
+    try:
+        found = sim.discover(timeout=30)
+        assert [w["partitions"] for w in found] == [[0, 4], [4, 8]]
+        assembled = _drive(Loop(sim, name="ref"))
+    finally:
+        sim.close()
+        session.close()
+    _assert_same(reference, assembled)
+    assert assembled.frames[-1].vertex_count == 40 * 8  # the segments rebuild reached all
+    assert sim.retried_ticks == 0
+
+
+def test_serve_with_workers_publishes_single_process_frames(scene: Path, cluster: str) -> None:
+    """A second coordinator (`hairsim serve --workers 2`): the workers start again from the
+    scene's initial state at its tick 1, and what it publishes equals one process."""
+    server = Proc("serve", str(scene), "--headless", "--workers", "2", "--connect", cluster)
+    try:
+        server.wait_line("ready")
+        session = open_session(connect=[cluster])
+        sub = RingSubscriber(session, "hairsim/nodding/frame", capacity=2)
+        got: dict[int, bytes] = {}
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            sample = sub.recv(0.1)
+            if sample is not None:
+                data = sample.payload.to_bytes()
+                got[decode_frame(data).index] = data
+        sub.close()
+        session.close()
+    finally:
+        server.stop()
+    assert len(got) >= 30
+    sim = Simulation(load_scene(scene))
+    checked = 0
+    for k in range(1, max(got) + 1):
+        frame = Frame(**{**sim.step_frame().__dict__, "control_seq": 0})
+        if k in got:
+            assert encode_frame(frame) == got[k], f"frame {k} differs"
+            checked += 1
+    assert checked == len(got)
+
+
+def test_discovery_names_what_is_missing_or_mismatched(scene: Path, cluster: str) -> None:
+    session = open_session(connect=[cluster])
+    spec = load_scene(scene)
+    try:
+        lonely = SimulationDistributed(spec, session, name="nobody")
+        with pytest.raises(BusError, match=r"found partitions none of 0-7; missing \[0, 1"):
+            lonely.discover(timeout=0.5)
+        lonely.close()
+        odd = Worker(spec.with_simulation(substeps=5), session, first=0, end=8, name="odd")
+        coordinator = SimulationDistributed(spec, session, name="odd")
+        with pytest.raises(BusError, match="runs another scene or options"):
+            coordinator.discover(timeout=0.8)
+        coordinator.close()
+        odd.close()
+    finally:
+        session.close()
+
+
+def test_stalled_worker_tick_is_retried_without_loss(
+    scene: Path, reference: Collect, cluster_procs: tuple[str, list[Proc]]
+) -> None:
+    """A third coordinator on the same workers; worker 0-3 frozen mid-run, then thawed."""
+    endpoint, procs = cluster_procs
+    frozen = procs[1]
+    session = open_session(connect=[endpoint])
+    try:
+        sim = SimulationDistributed(
+            load_scene(scene), session, name="nodding", timeout=0.4, retries=1
+        )
+        sim.discover(timeout=30)
+        loop = Loop(sim, name="ref", paused_republish=0.0)
+        sink = loop.sinks.add(Collect())
+        for k in range(1, 4):
+            if k in COMMANDS:
+                loop.submit_command(COMMANDS[k])
+            loop.run_frames(1)
+        frozen.popen.send_signal(signal.SIGSTOP)
+        with pytest.raises(WorkerTimeout, match=r"tick 4: no part for partitions \[0, 1, 2, 3\]"):
+            sim.step_frame()
+        assert loop.stats()["workers"]["missing_partitions"] == [0, 1, 2, 3]
+        frozen.popen.send_signal(signal.SIGCONT)
+        for k in range(4, 11):  # the pending tick first, then on as if nothing happened
+            if k in COMMANDS:
+                loop.submit_command(COMMANDS[k])
+            loop.run_frames(1)
+        sim.close()
+    finally:
+        frozen.popen.send_signal(signal.SIGCONT)
+        session.close()
+    frames = sink.frames  # type: ignore[attr-defined]
+    assert [f.index for f in frames] == list(range(1, 11))
+    for got, expected in zip(frames, reference.frames[:10], strict=True):
+        assert got.positions.tobytes() == expected.positions.tobytes(), got.index
+        assert got.control_seq == expected.control_seq
+    assert sim.retried_ticks >= 1
