@@ -1,9 +1,10 @@
 """The real-time loop: one Simulation, its own thread, a fixed frame rate, honest timing.
 
 The loop steps the simulation once per frame period (`Simulation.frame_dt` = dt x substeps,
-1/60 s by default), so simulated time keeps pace with wall time. When a frame takes longer
-than its period the loop does not try to catch up (no spiral of death): it starts the next
-frame at once and the real-time factor it reports drops below one.
+1/60 s by default), so simulated time keeps pace with wall time. A short hiccup (at most
+`catch_up_frames` periods) is made up by running the missed frames at once; when frames
+take longer than their period the loop does not try to catch up (no spiral of death): it
+starts each next frame at once and the real-time factor it reports drops below one.
 
 Controls reach the simulation through one queue (DESIGN §3):
 
@@ -221,6 +222,9 @@ class Loop:
         measure_interval: [s] how often the loop measures stretch, speed and penetration.
         paused_republish: [s] while paused and unchanged, the frame is re-sent this often
             (so a viewer that joins late sees it); 0 re-sends every period.
+        catch_up_frames: a loop delayed by at most this many frame periods (a hiccup of the
+            machine) runs the missed frames at once to get back on schedule; further
+            behind, it drops the backlog and goes on from now, reporting rtf < 1.
         warm_up: call ``sim.warm_up()`` now.
 
     Attributes:
@@ -242,6 +246,7 @@ class Loop:
         log_interval: float = 10.0,
         measure_interval: float = 1.0,
         paused_republish: float = 1.0,
+        catch_up_frames: int = 4,
         warm_up: bool = False,
     ) -> None:
         self.sim = sim
@@ -253,6 +258,7 @@ class Loop:
         self.max_queue = int(max_queue)
         self.measure_interval = float(measure_interval)
         self.paused_republish = float(paused_republish)
+        self.catch_up_frames = max(1, int(catch_up_frames))
         self._bucket = TokenBucket(command_rate, command_burst)
         self._refusals = RefusalLog(log_interval)
         self._error_log = RefusalLog(log_interval)
@@ -452,8 +458,8 @@ class Loop:
                 self._stop.wait(deadline - now)
             else:
                 self.late_frames += 1
-                if now - deadline > self._period:
-                    deadline = now  # behind by more than a frame: drop the backlog, no spiral
+                if now - deadline > self.catch_up_frames * self._period:
+                    deadline = now  # too far behind: drop the backlog, never spiral
 
     def _drain(self) -> list[tuple[int, dict[str, Any]]]:
         with self._queue_lock:

@@ -20,8 +20,9 @@ records (docs/RECORDING.md describes them for readers in other languages):
     metadata "hairsim.end"  written by a clean finish: frames written and dropped, error
 
 Log time (and publish time) is the simulated time in ns. The chunk size is one second of
-frames (frame bytes x frame rate), and a chunk is also closed after a second of wall time
-without messages, so at most about one second of data is ever in an unfinished chunk:
+frames (frame bytes x frame rate) or CHUNK_SIZE_MAX (4 MiB), whichever is smaller, and a
+chunk is also closed after a second of wall time without messages, so at most about one
+second of data is ever in an unfinished chunk:
 a recorder killed with SIGKILL loses that chunk and nothing before it (server.replay reads
 every complete chunk of such a file).
 
@@ -55,6 +56,7 @@ from sim.frame import DTYPE_CODES, WIRE_VERSION, Frame, encode_frame
 
 __all__ = [
     "ATTACHMENT_SCENE",
+    "CHUNK_SIZE_MAX",
     "FOXGLOVE_POINTCLOUD_SCHEMA",
     "FRAME_MESSAGE_ENCODING",
     "FRAME_SCHEMA_NAME",
@@ -94,6 +96,11 @@ RECORDING_FORMAT = 1
 """Version of this file layout (topics, metadata keys); stored in the info object."""
 
 _MESSAGE_OVERHEAD = 31  # bytes of an MCAP message record besides its data
+CHUNK_SIZE_MAX = 4 * 2**20
+"""[bytes] Largest chunk (uncompressed). The MCAP writer copies a closing chunk with the
+GIL held (~1 ms per MB here, more on fresh pages), which would stall the loop thread for
+100-300 ms once a second with one-second chunks of the head scene (90 MB); zstd's
+window at level 3 is a few MB, so bigger chunks would not compress better anyway."""
 _IDLE_FLUSH_S = 1.0  # [s] wall time without messages after which an open chunk is closed
 
 FRAME_SCHEMA_TEXT = """hairsim.Frame: one frame in the hairsim wire format (docs/WIRE.md).
@@ -445,7 +452,9 @@ class SinkMcap:
         foxglove: add the /hairsim/points channel (foxglove.PointCloud, JSON).
         foxglove_rate: [Hz] simulated-time rate of the Foxglove channel (at most one
             point cloud per frame); 0 or less: every frame.
-        queue_frames: frames the queue holds before it drops (or blocks).
+        queue_frames: frames the queue holds before it drops (or blocks); default two
+            seconds of frames, at most `queue_bytes` of them.
+        queue_bytes: [bytes] memory bound of the default queue length.
         when_full: "drop" or "block".
         controls_source: called in offer() (on the loop's thread) for the edits applied
             in the frame being offered (e.g. `lambda: sim.last_applied`); alternatively
@@ -465,7 +474,8 @@ class SinkMcap:
         dtype: WireDtype = "float32",
         foxglove: bool = False,
         foxglove_rate: float = 10.0,
-        queue_frames: int = 120,
+        queue_frames: int | None = None,
+        queue_bytes: int = 256 * 2**20,
         when_full: Literal["drop", "block"] = "drop",
         controls_source: Callable[[], list[dict[str, Any]]] | None = None,
         stats_source: Callable[[], dict[str, Any]] | None = None,
@@ -483,7 +493,6 @@ class SinkMcap:
         self.frame_dt = float(frame_dt)
         self.foxglove = foxglove
         self.foxglove_rate = float(foxglove_rate)
-        self.queue_frames = max(1, int(queue_frames))
         self.when_full = when_full
         self.controls_source = controls_source
         self.stats_source = stats_source
@@ -507,6 +516,10 @@ class SinkMcap:
         self._next_foxglove_time = -math.inf
         self._rgba = _vertex_rgba(self.info) if foxglove else None
         self.chunk_size = self._chunk_size()
+        if queue_frames is None:
+            per_frame = self.chunk_size / max(1.0, round(1.0 / self.frame_dt))
+            queue_frames = min(round(2.0 / self.frame_dt), int(queue_bytes // per_frame))
+        self.queue_frames = max(4, int(queue_frames))
         self._output: _Output | None = None
         try:
             raw = open(output, "wb", buffering=0) if self.path is not None else output
@@ -520,7 +533,8 @@ class SinkMcap:
 
     # -- producer side (the loop's thread) ---------------------------------------------
     def _chunk_size(self) -> int:
-        """[bytes] one second of messages: frame bytes x frame rate (plus Foxglove)."""
+        """[bytes] one second of messages (frame bytes x frame rate, plus Foxglove), at
+        most `CHUNK_SIZE_MAX`."""
         v = int(self.info.get("vertex_count", 0) or 0)
         item = 2 if self.dtype != "float32" else 4
         empty = Frame(index=0, time=0.0, positions=np.zeros((0, 3), np.float32))
@@ -532,7 +546,7 @@ class SinkMcap:
             share = 1.0 if self.foxglove_rate <= 0 else min(1.0, self.foxglove_rate / fps)
             per_frame += int(cloud * share)
         frames = max(1.0, round(fps) - 0.5)  # close the chunk at the second's last frame
-        return max(4096, int(per_frame * frames))
+        return max(4096, min(CHUNK_SIZE_MAX, int(per_frame * frames)))
 
     name = "mcap"
 
@@ -573,7 +587,11 @@ class SinkMcap:
             self.frames_repeated += 1
             return
         self._last_index = frame.index
-        item = _Item("frame", index=frame.index, time=frame.time, frame=frame, payload=payload)
+        if payload is not None and not self.foxglove and self._payload_fits(payload):
+            frame_kept = None  # the bytes are all the writer needs: half the memory queued
+        else:
+            frame_kept = frame
+        item = _Item("frame", index=frame.index, time=frame.time, frame=frame_kept, payload=payload)
         with self._cond:
             while self._pending_frames >= self.queue_frames:
                 if self.when_full == "drop" or not self.running:
@@ -589,6 +607,10 @@ class SinkMcap:
                 self.offer_stats(frame.index, frame.time, self.stats_source())
             except Exception as exc:
                 log.warning("recorder: stats_source failed: %s", exc)
+
+    def _payload_fits(self, payload: bytes) -> bool:
+        """The payload is a frame in this recording's dtype (byte 10 holds the dtype code)."""
+        return len(payload) >= 12 and payload[10] == DTYPE_CODES[self.dtype]
 
     def offer_control(self, index: int, time_s: float, edits: list[dict[str, Any]]) -> None:
         """Record control edits applied before frame `index` (simulated time `time_s` [s])."""
@@ -770,15 +792,15 @@ class SinkMcap:
         t_ns = max(0, round(item.time * 1e9))
         if item.kind == "frame":
             frame = item.frame
-            assert frame is not None
             payload = item.payload
-            if payload is None or len(payload) < 12 or payload[10] != DTYPE_CODES[self.dtype]:
+            if payload is None or not self._payload_fits(payload):
+                assert frame is not None
                 payload = encode_frame(frame, dtype=self.dtype)
             writer.add_message(
                 channels["frame"], t_ns, payload, t_ns, sequence=item.index & 0xFFFFFFFF
             )
             self.frames_written += 1
-            if self.foxglove and item.time >= self._next_foxglove_time:
+            if self.foxglove and frame is not None and item.time >= self._next_foxglove_time:
                 if self.foxglove_rate > 0:
                     # fixed grid of sim times, so the rate holds whatever the frame rate
                     step = 1.0 / self.foxglove_rate
@@ -873,6 +895,9 @@ def start_recording(
     if sink.error is None:
         _sinks_add(loop.sinks, sink)
         log.info("recording to %s", path)
+        control = getattr(loop, "recorder", None)
+        if isinstance(control, RecordControl) and control.sink is None:
+            control.sink = sink  # so that {"record": {"stop": true}} stops --record too
     return sink
 
 

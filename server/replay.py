@@ -565,9 +565,10 @@ class Replayer:
 
     Frames go to `on_frame(frame)` (decoded, in-process: the browser view) and/or
     `publish(payload)` (the wire bytes: the bus), on the replayer's own thread. The pace
-    is wall time = anchor + (log time - anchor log time) / speed; a frame that is due
-    while the previous one is still late is skipped, so playback keeps the pace rather
-    than falling behind.
+    is wall time = anchor + (log time - anchor log time) / speed, re-anchored at the frame
+    shown on play, seek and speed changes; a frame more than `max_lag_s` late is skipped
+    (with every other frame already due but the newest), so playback keeps the pace
+    rather than falling behind.
 
     Args:
         recording: from `read_recording`.
@@ -740,7 +741,12 @@ class Replayer:
 
     # -- the playback thread --------------------------------------------------------------
     def _reanchor(self) -> None:
-        pos = min(self._cursor, len(self._times) - 1)
+        """The clock restarts now at the frame shown (so the next one comes one frame
+        period later), or at the next frame when none is shown before it."""
+        if 0 <= self._current < self._cursor:
+            pos = self._current
+        else:
+            pos = min(self._cursor, len(self._times) - 1)
         self._anchor_ns = self._times[pos]
         self._anchor_wall = time.perf_counter()
 

@@ -17,6 +17,9 @@ import argparse
 import collections
 import importlib
 import json
+import logging
+import os
+import random
 import signal
 import statistics
 import sys
@@ -30,6 +33,8 @@ from server.cli import CliError, _load_spec
 
 __all__ = ["register"]
 
+log = logging.getLogger("hairsim.service")
+
 _SHUTDOWN_S = 0.5  # [s] the loop gets this long to finish its frame when stopping
 
 
@@ -37,12 +42,19 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
+class _Stop(threading.Event):
+    """Set by SIGINT/SIGTERM (``signum`` says which) or by a timer (``signum`` None)."""
+
+    signum: int | None = None
+
+
 @contextmanager
-def _until_signal(seconds: float | None) -> Iterator[threading.Event]:
+def _until_signal(seconds: float | None) -> Iterator[_Stop]:
     """Yield an event set by SIGINT/SIGTERM (or after `seconds`); restores the handlers."""
-    stop = threading.Event()
+    stop = _Stop()
 
     def handler(signum: int, _frame: Any) -> None:
+        stop.signum = signum
         stop.set()
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -61,8 +73,24 @@ def _until_signal(seconds: float | None) -> Iterator[threading.Event]:
 
 
 def _wait(stop: threading.Event) -> None:
-    while not stop.wait(0.1):
+    while not stop.wait(0.05):
         pass
+
+
+def _exit_now_if_signalled(stop: _Stop) -> None:
+    """After a signal, once everything is closed: leave without interpreter teardown.
+
+    Finalisation (Numba's threading layer, Zenoh's runtime, freeing a large heap) takes
+    0.2 s on an idle machine and over a second on a loaded one, and a service told to stop
+    must be gone within a second. Sessions, sinks and recordings are closed by now, so
+    nothing is lost; only a run ended by --seconds (or called in-process) returns normally.
+    """
+    if stop.signum is None:
+        return
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _session(args: argparse.Namespace, *, default_listen: tuple[str, ...] = ()) -> Any:
@@ -138,9 +166,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if args.workers:
             from server.worker import SimulationDistributed
 
-            sim: Any = SimulationDistributed(
-                spec, session, name=name, timeout=args.worker_timeout
-            )
+            sim: Any = SimulationDistributed(spec, session, name=name, timeout=args.worker_timeout)
             closers.insert(0, sim.close)
             _say(f"waiting for workers covering {sim.model.partition_count} partitions ...")
             try:
@@ -194,12 +220,26 @@ def cmd_serve(args: argparse.Namespace) -> int:
             _say("ready")
             _wait(stop)
     finally:
-        for close in closers:
-            try:
-                close()
-            except Exception as exc:  # shut down as much as possible
-                print(f"hairsim serve: while stopping: {exc}", file=sys.stderr)
+        _close_all(closers, "serve")
+    _exit_now_if_signalled(stop)
     return 0
+
+
+def _close_all(closers: list[Callable[[], Any]], what: str) -> None:
+    """Call each closer in turn (logging how long each took); errors are printed, and the
+    rest still run."""
+    for close in closers:
+        t0 = time.perf_counter()
+        try:
+            close()
+        except Exception as exc:  # shut down as much as possible
+            print(f"hairsim {what}: while stopping: {exc}", file=sys.stderr)
+        log.debug(
+            "%s: %s took %.3f s",
+            what,
+            getattr(close, "__qualname__", close),
+            time.perf_counter() - t0,
+        )
 
 
 # -- router -----------------------------------------------------------------------------------
@@ -221,6 +261,7 @@ def cmd_router(args: argparse.Namespace) -> int:
             _wait(stop)
     finally:
         session.close()
+    _exit_now_if_signalled(stop)
     return 0
 
 
@@ -255,6 +296,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         if worker is not None:
             worker.close()
         session.close()
+    _exit_now_if_signalled(stop)
     return 0
 
 
@@ -292,7 +334,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
 
         def ping() -> None:
             payload = args.control_command or '{"ping": true}'
-            while not done.wait(args.interval):
+            while not done.wait(args.interval * random.uniform(0.7, 1.3)):  # no phase lock
                 t_send = time.perf_counter()
                 try:
                     reply = query_json(session, keys.control, payload, timeout=2.0)

@@ -27,8 +27,12 @@ log = logging.getLogger("hairsim.sinks")
 
 T = TypeVar("T")
 
-SLOW_OFFER_S = 0.010
-"""[s] An ``offer`` slower than this is a bug in that sink (it must not block): logged."""
+SLOW_OFFER_S = 0.002
+"""[s] A sink whose ``offer`` takes this long on average (over about 20 frames) breaks the
+never-block rule: logged. Single slow offers happen (the loop thread waits for the GIL or
+the CPU), so only the average counts, or one offer over `STALL_OFFER_S`."""
+STALL_OFFER_S = 0.050
+"""[s] One ``offer`` this slow is logged at once."""
 
 
 @runtime_checkable
@@ -188,6 +192,11 @@ class SinkLatest:
     def errors(self) -> int:
         return self._slot.errors
 
+    @property
+    def busy_s(self) -> float:
+        """[s] total wall time spent in `work`."""
+        return self._slot.busy_s
+
     def close(self) -> None:
         self._slot.close()
 
@@ -198,7 +207,7 @@ class FanOut:
     Sinks are added and removed from any thread (the list is replaced, never changed in
     place, so an offer in progress sees a consistent list). A sink that raises is logged
     (rate-limited) and counted, and the others still get the frame; a sink whose ``offer``
-    takes longer than `SLOW_OFFER_S` breaks the never-block rule and is logged too.
+    takes longer than `SLOW_OFFER_S` on average breaks the never-block rule and is logged.
     """
 
     def __init__(self, *, log_interval: float = 10.0) -> None:
@@ -206,6 +215,7 @@ class FanOut:
         self._lock = threading.Lock()
         self._log_interval = log_interval
         self._last_log: dict[str, float] = {}
+        self._mean_s: dict[int, float] = {}  # id(sink) -> moving mean of offer time [s]
         self.offered = 0
         self.errors = 0
         self.slow_offers = 0
@@ -222,6 +232,7 @@ class FanOut:
         """Remove a sink (not closed: the caller owns it now); unknown sinks are ignored."""
         with self._lock:
             self._sinks = tuple(s for s in self._sinks if s is not sink)
+        self._mean_s.pop(id(sink), None)
 
     @property
     def sinks(self) -> tuple[Sink, ...]:
@@ -242,12 +253,19 @@ class FanOut:
                 self.errors += 1
                 self._log(sink, "offer raised", exc=True)
             elapsed = time.perf_counter() - t0
-            if elapsed > SLOW_OFFER_S:
+            key = id(sink)
+            mean = self._mean_s.get(key, 0.0) * 0.95 + elapsed * 0.05
+            self._mean_s[key] = mean
+            if elapsed > STALL_OFFER_S or mean > SLOW_OFFER_S:
                 self.slow_offers += 1
-                self._log(sink, f"offer took {elapsed * 1e3:.1f} ms (sinks must not block)")
+                self._log(
+                    sink,
+                    f"offer took {elapsed * 1e3:.1f} ms (mean {mean * 1e3:.2f} ms; "
+                    "sinks must not block)",
+                )
 
     def _log(self, sink: Sink, message: str, *, exc: bool = False) -> None:
-        key = f"{type(sink).__name__}:{message[:12]}"
+        key = f"{id(sink)}:{'raised' if exc else 'slow'}"
         now = time.monotonic()
         if now - self._last_log.get(key, -1e9) < self._log_interval:
             return

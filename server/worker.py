@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from server.bus import BusError, Keys
-from server.commands import CommandError, parse_command
+from server.commands import parse_command
 from server.loop import RefusalLog
 from sim.frame import Frame
 from sim.model import Model
@@ -55,7 +55,7 @@ __all__ = [
     "SimulationDistributed",
     "SimulationPartial",
     "Worker",
-    "WorkerTimeout",
+    "WorkerTimeoutError",
     "decode_part",
     "encode_part",
     "parse_partitions",
@@ -72,7 +72,7 @@ _PART = struct.Struct("<4sIQQdHHHHIIIIQ3d4d3d")
 _ITEM_DTYPES = {4: np.dtype("<f4"), 8: np.dtype("<f8")}
 
 
-class WorkerTimeout(BusError):
+class WorkerTimeoutError(BusError):
     """Parts missing for a tick after the timeout (a worker is gone or stalled)."""
 
 
@@ -85,7 +85,9 @@ def parse_partitions(text: str, partition_count: int) -> tuple[int, int]:
         else:
             lo = hi = int(text)
     except ValueError:
-        raise ValueError(f"--partitions {text!r}: expected FIRST-LAST such as 0-3, or one index")
+        raise ValueError(
+            f"--partitions {text!r}: expected FIRST-LAST such as 0-3, or one index"
+        ) from None
     if not 0 <= lo <= hi < partition_count:
         raise ValueError(
             f"--partitions {text!r}: must lie within 0-{partition_count - 1} "
@@ -201,9 +203,7 @@ def decode_part(data: bytes) -> Part:
     if len(data) < _PART.size or data[:4] != PART_MAGIC:
         raise ValueError(f"not a part message ({len(data)} bytes, magic {data[:4]!r})")
     fields = _PART.unpack_from(data, 0)
-    (_, header_len, seq, index, t, first, end, pcount, itemsize, start, count, vtotal) = fields[
-        :12
-    ]
+    (_, header_len, seq, index, t, first, end, pcount, itemsize, start, count, vtotal) = fields[:12]
     resets, steps = fields[12], fields[13]
     base_pos = np.array(fields[14:17])
     base_quat = np.array(fields[17:21])
@@ -360,7 +360,7 @@ class SimulationDistributed:
         session: an open Zenoh session.
         name: the service name (key prefix).
         timeout: [s] to wait for a tick's parts before retrying it.
-        retries: re-sends of a tick before `step_frame` raises `WorkerTimeout` (the next
+        retries: re-sends of a tick before `step_frame` raises `WorkerTimeoutError` (the next
             call resumes the same tick: edits are never lost or applied twice).
         measure_every: ask workers to measure stretch/speed/penetration every this many ticks.
     """
@@ -469,7 +469,9 @@ class SimulationDistributed:
                 d["partitions"][0] <= p < d["partitions"][1] for d in found.values()
             )]  # fmt: skip
             if time.monotonic() >= deadline:
-                ranges = sorted(f"{d['partitions'][0]}-{d['partitions'][1] - 1}" for d in found.values())
+                ranges = sorted(
+                    f"{d['partitions'][0]}-{d['partitions'][1] - 1}" for d in found.values()
+                )
                 raise BusError(
                     f"workers for {self.keys.prefix}: found partitions {ranges or 'none'} of "
                     f"0-{P - 1}; missing {self.missing}" + (f"; {'; '.join(problems)}" if problems else "")
@@ -539,7 +541,7 @@ class SimulationDistributed:
             self.missing = [p for p in range(P) if not any(
                 q.first <= p < q.end for q in parts.values()
             )]  # fmt: skip
-        raise WorkerTimeout(
+        raise WorkerTimeoutError(
             f"tick {seq}: no part for partitions {self.missing} within "
             f"{self.timeout:g} s x {self.retries + 1} tries (is a worker down?)"
         )

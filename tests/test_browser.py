@@ -123,7 +123,7 @@ def service(tmp_path_factory: pytest.TempPathFactory, errors: _Errors) -> Iterat
     session = open_session(listen=[endpoint])
     bus = Bus(loop, session, name=NAME, stats_interval=0.5)
     loop.start()
-    view = View(loop, port=0)
+    view = View(loop, port=0, max_rate=20.0)  # light on this machine's two cores
     try:
         yield SimpleNamespace(
             loop=loop, sim=sim, view=view, bus=bus, session=session, endpoint=endpoint,
@@ -146,7 +146,17 @@ def browser() -> Iterator[Any]:
             b.close()
 
 
-def open_page(browser: Any, url: str, *, width: int = 1000, height: int = 700) -> Any:
+@pytest.fixture(scope="module")
+def page(service: Any, browser: Any) -> Iterator[Any]:
+    """One tab on the service's view, shared by the tests (a page load is slow here)."""
+    p = open_page(browser, service.view.url)
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+def open_page(browser: Any, url: str, *, width: int = 800, height: int = 600) -> Any:
     page = browser.new_page(viewport={"width": width, "height": height})
     page.goto(url, timeout=30_000)
     page.get_by_role("slider").first.wait_for(timeout=30_000)
@@ -157,7 +167,9 @@ def slider(page: Any, label: str) -> tuple[Any, Any]:
     """(thumb, number input) of the viser slider whose label contains `label`."""
     uid = page.locator("label", has_text=label).first.get_attribute("for", timeout=10_000)
     root = page.locator(f'[id="{uid}"]')
-    return root.get_by_role("slider"), root.locator("xpath=..").locator("input")
+    return root.get_by_role("slider"), root.locator("xpath=..").locator(
+        "input.mantine-NumberInput-input"
+    )
 
 
 def hair_pixels(png: bytes) -> int:
@@ -169,43 +181,47 @@ def hair_pixels(png: bytes) -> int:
     return int(np.sum((r > 90) & (r > g + 45) & (b < 0.45 * r) & (g > 0.08 * r)))
 
 
+def scene_shot(page: Any) -> bytes:
+    """A screenshot of the 3D view left of the GUI panel (smaller: faster to encode)."""
+    return page.screenshot(clip={"x": 0, "y": 0, "width": 440, "height": 600})
+
+
 def tips(frame: Any, offsets: np.ndarray) -> np.ndarray:
     return np.asarray(frame.positions)[offsets[1:] - 1]
 
 
 # -- tests -----------------------------------------------------------------------------
-def test_page_loads_and_shows_hair(service: Any, browser: Any) -> None:
-    page = open_page(browser, service.view.url)
-    try:
-        assert page.get_by_text("Wind", exact=True).first.is_visible()
-        for word in ("Stiffness", "Damping"):
-            assert page.get_by_text(word).first.is_visible(), word
-        assert page.get_by_role("button", name="Reset").is_visible()
-        _wait(lambda: service.view.updates > 5, 20, "hair updates")
-        time.sleep(2.0)  # a few rendered frames (software WebGL)
-        with_hair = hair_pixels(page.screenshot())
-        nodes = service.view._hair_nodes
-        assert 1 <= len(nodes) <= 8, "a few large nodes, not one per strand"
-        for node in nodes:
-            node.visible = False
-        time.sleep(1.5)
-        without_hair = hair_pixels(page.screenshot())
-        for node in nodes:
-            node.visible = True
-        assert with_hair > 3000, f"only {with_hair} hair-coloured pixels"
-        assert without_hair < 0.05 * with_hair, (with_hair, without_hair)
-    finally:
-        page.close()
+def test_page_loads_and_shows_hair(service: Any, page: Any) -> None:
+    assert page.get_by_text("Wind", exact=True).first.is_visible()
+    for word in ("Stiffness", "Damping"):
+        assert page.get_by_text(word).first.is_visible(), word
+    assert page.get_by_role("button", name="Reset").is_visible()
+    _wait(lambda: service.view.updates > 5, 20, "hair updates")
+    with_hair = _wait(lambda: (n := hair_pixels(scene_shot(page))) > 1500 and n, 40, "hair")
+    nodes = service.view._hair_nodes
+    assert 1 <= len(nodes) <= 8, "a few large nodes, not one per strand"
+    for node in nodes:
+        node.visible = False
+    without_hair = (
+        _wait(
+            lambda: (n := hair_pixels(scene_shot(page))) < 0.05 * with_hair and n + 1,
+            40,
+            "the hair hidden",
+        )
+        - 1
+    )
+    for node in nodes:
+        node.visible = True
+    assert without_hair < 0.05 * with_hair, (with_hair, without_hair)
 
 
-def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, browser: Any) -> None:
+def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, page: Any) -> None:
     from server.bus import RingSubscriber, open_session
     from sim.frame import decode_frame
 
     offsets = np.asarray(service.sim.model.strand_offsets)
     client = open_session(mode="auto", connect=[service.endpoint])
     frames = RingSubscriber(client, f"hairsim/{NAME}/frame", capacity=2)
-    page = open_page(browser, service.view.url)
     try:
         sample = _wait(lambda: frames.latest(0.5), 15, "a frame on the bus")
         before = tips(decode_frame(sample.payload.to_bytes()), offsets)
@@ -214,7 +230,9 @@ def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, browser: Any) 
         thumb.press("End")  # 30 m/s towards azimuth 270 deg: -y
         _wait(lambda: thumb.get_attribute("aria-valuenow") == "30", 5, "slider at 30")
         wind = _wait(
-            lambda: (v := service.sim.control.wind_velocity)[1] < -29 and v, 10, "wind applied"
+            lambda: (v := service.sim.control.wind_velocity)[1] < -29 and tuple(v),
+            10,
+            "wind applied",
         )
         assert abs(wind[0]) < 1e-6 and abs(wind[2]) < 1e-6
         time.sleep(2.0)
@@ -223,57 +241,55 @@ def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, browser: Any) 
         shift = float(np.mean(after[:, 1] - before[:, 1]))
         assert shift < -0.02, f"tips moved {shift:+.3f} m along y, expected downwind (-y)"
     finally:
-        page.close()
         service.loop.submit_command({"wind": {"velocity": [0.0, -1.5, 0.0], "turbulence": 0.3}})
         frames.close()
         client.close()
 
 
-def test_typed_out_of_range_is_clamped_visibly(service: Any, browser: Any) -> None:
-    page = open_page(browser, service.view.url)
-    try:
-        _, number = slider(page, "Damping")
-        number.fill("1000000")
-        number.press("Enter")
-        _wait(lambda: service.sim.spec.hair.damping == 50.0, 10, "damping clamped to 50")
-        page.get_by_text("Damping clamped").first.wait_for(timeout=5_000)
-        _wait(lambda: number.input_value() == "50", 5, "the input shows 50")
-        _, gx = slider(page, "Drag")
-        gx.fill("-3")
-        gx.press("Enter")
-        page.get_by_text("Drag clamped").first.wait_for(timeout=5_000)
-        _wait(lambda: service.sim.spec.hair.drag == 0.0, 10, "drag clamped to 0")
-        assert service.loop.running
-    finally:
-        page.close()
+def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any) -> None:
+    _, number = slider(page, "Damping")
+    number.fill("1000000")
+    number.press("Enter")
+    _wait(lambda: service.sim.spec.hair.damping == 50.0, 10, "damping clamped to 50")
+    page.get_by_text("Damping clamped").first.wait_for(timeout=5_000)
+    _wait(lambda: number.input_value() == "50", 5, "the input shows 50")
+    _, gx = slider(page, "Drag")
+    gx.fill("-3")
+    gx.press("Enter")
+    page.get_by_text("Drag clamped").first.wait_for(timeout=5_000)
+    _wait(lambda: service.sim.spec.hair.drag == 0.0, 10, "drag clamped to 0")
+    assert service.loop.running
 
 
-def test_record_start_stop_and_a_refused_name(service: Any, browser: Any) -> None:
-    page = open_page(browser, service.view.url)
+def test_record_start_stop_and_a_refused_name(service: Any, page: Any) -> None:
     recordings = service.directory / "recordings"
-    try:
-        page.get_by_text("Record", exact=True).first.click()  # the folder starts closed
-        name = page.get_by_role("textbox").first
-        name.fill("from-the-page.mcap")
-        name.press("Enter")
-        page.get_by_role("button", name="Start recording").click(timeout=5_000)
-        page.get_by_text("Recording to").first.wait_for(timeout=10_000)
-        time.sleep(0.5)
-        page.get_by_role("button", name="Stop recording").click(timeout=5_000)
-        page.get_by_text("Not recording").first.wait_for(timeout=10_000)
-        assert (recordings / "from-the-page.mcap").stat().st_size > 0
-        # A name the server refuses: the reason shows on the page.
-        name.fill("../escape.mcap")
-        name.press("Enter")
-        page.get_by_role("button", name="Start recording").click(timeout=5_000)
-        page.get_by_text("plain file name").first.wait_for(timeout=10_000)
-        assert not (service.directory / "escape.mcap").exists()
-    finally:
-        page.close()
+    field = service.view.controls.record_name
+    page.get_by_text("Record", exact=True).first.click()  # the folder starts closed
+    name = (
+        page.locator("label", has_text="File")
+        .first.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+        .locator("input")
+    )
+    name.fill("from-the-page.mcap")
+    name.press("Enter")
+    _wait(lambda: field.value == "from-the-page.mcap", 10, "the name reaches the server")
+    page.get_by_role("button", name="Start recording").click(timeout=5_000)
+    page.get_by_text("Recording to").first.wait_for(timeout=10_000)
+    time.sleep(0.5)
+    page.get_by_role("button", name="Stop recording").click(timeout=5_000)
+    page.get_by_text("Not recording").first.wait_for(timeout=10_000)
+    assert (recordings / "from-the-page.mcap").stat().st_size > 0
+    # A name the server refuses: the reason shows on the page.
+    name.fill("../escape.mcap")
+    name.press("Enter")
+    _wait(lambda: field.value == "../escape.mcap", 10, "the name reaches the server")
+    page.get_by_role("button", name="Start recording").click(timeout=5_000)
+    page.get_by_text("plain file name").first.wait_for(timeout=10_000)
+    assert not (service.directory / "escape.mcap").exists()
 
 
-def test_two_tabs_share_one_simulation(service: Any, browser: Any) -> None:
-    a = open_page(browser, service.view.url)
+def test_two_tabs_share_one_simulation(service: Any, browser: Any, page: Any) -> None:
+    a = page
     b = open_page(browser, service.view.url)
     try:
         ta, _ = slider(a, "Turbulence")
@@ -292,27 +308,26 @@ def test_two_tabs_share_one_simulation(service: Any, browser: Any) -> None:
         _wait(lambda: ta.get_attribute("aria-valuenow") == "0", 10, "tab A shows the last value")
         _wait(lambda: service.loop.frames > frames_before + 30, 10, "the loop keeps running")
     finally:
-        a.close()
         b.close()
 
 
 def test_disconnect_mid_update_is_harmless(service: Any, browser: Any, errors: _Errors) -> None:
     view, loop = service.view, service.loop
     other = browser.browser_type.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-    pages = [open_page(other, view.url) for _ in range(2)]
-    _wait(lambda: len(view.server.get_clients()) >= 2, 10, "two clients")
-    pages[0].close()  # one tab closes while hair streams
+    clients = len(view.server.get_clients())
+    open_page(other, view.url)
+    _wait(lambda: len(view.server.get_clients()) > clients, 10, "one more client")
     u0 = view.updates
-    _wait(lambda: view.updates > u0 + 5, 10, "updates go on")
+    _wait(lambda: view.updates > u0 + 5, 10, "hair streaming to it")
     other.close()  # the whole browser goes away mid-update
-    _wait(lambda: len(view.server.get_clients()) == 0, 10, "clients gone")
+    _wait(lambda: len(view.server.get_clients()) == clients, 10, "the client gone")
     u1, f1 = view.updates, loop.frames
     _wait(lambda: view.updates > u1 + 10 and loop.frames > f1 + 10, 10, "view and loop run on")
     assert loop.errors == 0
     assert errors.problems() == []
 
 
-def test_replay_timeline_scrubs(service: Any, browser: Any) -> None:
+def test_replay_timeline_scrubs(service: Any, page: Any) -> None:
     from server.bus import open_session
     from server.record import start_recording, stop_recording
     from server.replay import BusReplay, Replayer, read_recording
@@ -332,7 +347,7 @@ def test_replay_timeline_scrubs(service: Any, browser: Any) -> None:
     client = open_session(mode="auto", connect=[service.endpoint])
     source = BusSource(client, "webreplay")
     view = View(source, port=0)
-    page = open_page(browser, view.url)
+    page.goto(view.url, timeout=30_000)  # the last test: the shared tab moves to the replay
     try:
         assert view.timeline is not None
         page.get_by_text("Replay", exact=True).first.wait_for(timeout=10_000)
@@ -350,7 +365,6 @@ def test_replay_timeline_scrubs(service: Any, browser: Any) -> None:
         assert replayer.paused
         _wait(lambda: source.frames_received > 3, 10, "frames over the bus")
     finally:
-        page.close()
         view.close()
         source.close()
         client.close()

@@ -175,7 +175,7 @@ def test_info_queryable(served: tuple) -> None:
 
 
 def test_control_queryable_answers_ok_and_refusals(served: tuple) -> None:
-    loop, bus, _, client = served
+    _, bus, _, client = served
     ok = query_json(client, bus.keys.control, '{"wind": {"turbulence": 0.1}}')
     assert ok["ok"] is True and ok["seq"] >= 1
     bad = query_json(client, bus.keys.control, '{"wind": {"turbulence": "high"}}')
@@ -224,7 +224,7 @@ def test_frames_and_stats_are_published(served: tuple) -> None:
 
 
 def test_ring_subscriber_keeps_only_the_newest(served: tuple) -> None:
-    _, bus, server, client = served
+    _, _, server, client = served
     ring = RingSubscriber(client, "hairsim/bus-test/ring-check", capacity=2)
     time.sleep(0.2)
     for i in range(50):

@@ -152,7 +152,7 @@ def test_loop_behind_reports_honest_rtf_and_does_not_spiral() -> None:
     assert stats["real_time_factor"] == pytest.approx(0.4, abs=0.08)
     assert stats["fps"] == pytest.approx(24.0, rel=0.2)
     assert stats["late_frames"] > 10
-    assert burst <= 0.5 * 60 + 3  # back to 60 Hz at once, not a catch-up burst
+    assert burst <= 0.5 * 60 + 4 + 2  # back to 60 Hz at once: at most a 4-frame catch-up
 
 
 def test_run_frames_is_deterministic(calm_path: Path) -> None:
@@ -405,3 +405,23 @@ def test_info_has_what_a_viewer_needs(calm_path: Path) -> None:
     path.write_text(SMALL_HEAD)
     surface = Loop(Simulation(load_scene(path)), name="h").info()["surface"]
     assert surface is not None and len(surface["faces"]) > 0 and len(surface["vertices"]) > 0
+
+
+def test_fanout_reports_a_sink_that_blocks(caplog: pytest.LogCaptureFixture) -> None:
+    class Blocking:
+        name = "blocking"
+
+        def offer(self, frame: Frame, payload: bytes) -> None:
+            time.sleep(0.004)  # a sink doing its slow work on the loop's thread
+
+        def close(self) -> None:
+            pass
+
+    fan = FanOut(log_interval=60.0)
+    fan.add(Blocking())
+    frame = Frame(0, 0.0, np.zeros((1, 3), np.float32))
+    with caplog.at_level(logging.WARNING, logger="hairsim.sinks"):
+        for _ in range(40):
+            fan.offer(frame, b"x")
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1 and "sink blocking" in lines[0] and "must not block" in lines[0]

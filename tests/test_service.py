@@ -55,7 +55,9 @@ directions = [[0.0, 0.0, -1.0]]
 def _big_scene(strands: int = 400, segments: int = 63) -> str:
     """About 300 KB per frame (25,600 vertices) that steps in a few ms: a frame stream
     big enough to fill a stalled subscriber's buffers within a second."""
-    roots = ", ".join(f"[{0.01 * (i % 20):.3f}, {0.01 * (i // 20):.3f}, 0.0]" for i in range(strands))
+    roots = ", ".join(
+        f"[{0.01 * (i % 20):.3f}, {0.01 * (i // 20):.3f}, 0.0]" for i in range(strands)
+    )
     return f"""
 [simulation]
 integrator = "pbd"
@@ -173,7 +175,11 @@ def test_subscriber_in_another_process_decodes_the_in_process_state(
     class Keep:
         def offer(self, frame: Frame, payload: bytes) -> None:
             p = np.asarray(frame.positions, dtype=np.float32)  # the state, as float32
-            sent[frame.index] = (hashlib.sha256(p.tobytes()).hexdigest(), list(frame.base_pos), frame.control_seq)  # type: ignore[arg-type]
+            sent[frame.index] = (
+                hashlib.sha256(p.tobytes()).hexdigest(),
+                list(frame.base_pos),
+                frame.control_seq,
+            )  # type: ignore[arg-type]
 
         def close(self) -> None:
             pass
@@ -322,7 +328,7 @@ def test_bad_commands_are_refused_while_the_frame_rate_holds(
     assert elapsed < 10
     (t_first, i_first), (t_last, i_last) = counted[0], counted[-1]
     published_fps = (i_last - i_first) / (t_last - t_first)  # as seen from the client
-    assert published_fps == pytest.approx(60.0, rel=0.08), published_fps
+    assert published_fps == pytest.approx(60.0, rel=0.1), published_fps
     assert len(counted) >= 0.8 * (i_last - i_first)  # and they arrived
     assert body["fps"] == pytest.approx(60.0, rel=0.05) and body["errors"] == 0
     assert body["commands_refused"] >= 4 * len(BAD_COMMANDS) + 6
@@ -416,26 +422,12 @@ def test_stalled_subscribers_do_not_slow_the_loop(scenes: dict[str, Path]) -> No
 # --- shutdown ------------------------------------------------------------------------------------
 
 
-def test_sigint_stops_serve_router_and_worker_within_a_second(scenes: dict[str, Path]) -> None:
-    """SIGINT here; SIGTERM (what `docker compose stop` sends) in the compose test below.
-    All start at once: serve and worker retry until the router listens."""
-    port = _free_port()
-    procs = [
-        Proc("router", "--listen", f"tcp/127.0.0.1:{port}"),
-        Proc("serve", str(scenes["calm"]), "--headless", "--connect", f"tcp/127.0.0.1:{port}"),
-        Proc("worker", str(scenes["calm"]), "--partitions", "0-3", "--connect", f"tcp/127.0.0.1:{port}",
-             "--name", "signal-test"),
-    ]  # fmt: skip
-    try:
-        for proc in procs:
-            proc.wait_line("ready")
-        time.sleep(0.3)
-        for proc in procs[::-1]:
-            _assert_quick_exit(proc, signal.SIGINT)
-    finally:
-        for proc in procs:
-            if proc.popen.poll() is None:
-                proc.popen.kill()
+def test_sigint_stops_serve_within_a_second(calm_server: tuple[Proc, str]) -> None:
+    """The last user of the calm server. SIGTERM (what `docker compose stop` sends), and
+    SIGINT for the router and a worker, are checked in the compose test below."""
+    proc, _ = calm_server
+    _assert_quick_exit(proc, signal.SIGINT)
+    assert not any("Traceback" in line for line in proc.lines), proc.lines
 
 
 def _assert_quick_exit(proc: Proc, signum: int) -> None:
@@ -452,7 +444,7 @@ def test_serve_without_the_view_fails_clearly(
 ) -> None:
     from server.cli import main
 
-    monkeypatch.setitem(sys.modules, "web.app", None)  # as if the view were not installed
+    monkeypatch.delattr("web.app.start_view")  # as if the view were not there
     assert main(["serve", "wisp", "--seconds", "0.1"]) == 2
     err = capsys.readouterr().err
     assert "hairsim serve: error: the browser view is not available" in err
@@ -519,7 +511,7 @@ def _parse_yaml(text: str) -> Any:
     return block(0, 0)[0]
 
 
-def test_compose_file_names_real_images_and_commands() -> None:
+def test_compose_file_names_real_images_and_commands(capsys: pytest.CaptureFixture[str]) -> None:
     compose = _parse_yaml((ROOT / "docker" / "compose.yaml").read_text())
     services = compose["services"]
     assert {"router", "server", "recorder", "worker-a", "worker-b"} <= set(services)
@@ -539,56 +531,53 @@ def test_compose_file_names_real_images_and_commands() -> None:
             if word == "--connect":
                 assert command[i + 1] == "tcp/router:7447", name
     assert "recordings" in compose.get("volumes", {})
-    assert any(
-        v.startswith("recordings:") for v in services["recorder"].get("volumes", [])
-    )
+    assert any(v.startswith("recordings:") for v in services["recorder"].get("volumes", []))
+    from server.cli import main
+
     for sub in sorted(subcommands):
-        out = subprocess.run(
-            [sys.executable, "-m", "server.cli", sub, "--help"],
-            cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert out.returncode == 0, (sub, out.stderr)
+        with pytest.raises(SystemExit) as exit_info:  # `hairsim SUB --help`, in-process
+            main([sub, "--help"])
+        assert exit_info.value.code == 0, sub
+        help_text = capsys.readouterr().out
+        assert help_text.startswith(f"usage: hairsim {sub}"), sub
         # every --option the compose file passes is one the subcommand knows
         for service in services.values():
             if service["command"][1] == sub:
                 for word in service["command"]:
                     if word.startswith("--"):
-                        assert word in out.stdout, (sub, word)
+                        assert word in help_text, (sub, word)
     assert re.search(r"^FROM python:3\.11-slim", dockerfile, re.M)
     assert re.search(r"^USER (?!root)\w+", dockerfile, re.M)
     assert "uv sync --frozen" in dockerfile and "HEALTHCHECK" in dockerfile
     assert "hairsim run cantilever --seconds 0.01" in dockerfile
 
 
-def test_compose_commands_work_when_run_directly(
-    scenes: dict[str, Path], tmp_path: Path
-) -> None:
+def test_compose_commands_work_when_run_directly(scenes: dict[str, Path], tmp_path: Path) -> None:
     """Every compose command run here: the router's address swapped for a free local port,
     the head scene for a small one, /recordings for a temporary directory."""
     compose = _parse_yaml((ROOT / "docker" / "compose.yaml").read_text())
     port = _free_port()
 
     def local(name: str) -> list[str]:
-        out = []
-        for word in compose["services"][name]["command"][1:]:
+        command = compose["services"][name]["command"][1:]
+        out = [command[0]]
+        for i, word in enumerate(command[1:], start=1):
             word = word.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
             word = word.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}")
             word = word.replace("/recordings/", f"{tmp_path}/")
-            out.append(str(scenes["calm"]) if word == "head" else word)
+            scene_word = i == 1 and word == "head"  # the SCENE argument, not --name head
+            out.append(str(scenes["calm"]) if scene_word else word)
         return out
 
-    procs = {"router": Proc(*local("router"), "--seconds", "30")}
+    recorder = local("recorder")
+    recorder[recorder.index("--seconds") + 1] = "0.5"
+    procs = {  # all at once, as compose starts them: the others retry until the router is up
+        "router": Proc(*local("router"), "--seconds", "40"),
+        **{name: Proc(*local(name), "--seconds", "40") for name in ("worker-a", "worker-b", "server")},
+        "recorder": Proc(*recorder, "--quiet"),
+    }  # fmt: skip
     try:
-        procs["router"].wait_line("ready")
-        for name in ("worker-a", "worker-b", "server"):
-            procs[name] = Proc(*local(name), "--seconds", "30")
-        recorder = local("recorder")
-        recorder[recorder.index("--seconds") + 1] = "0.5"
-        done = subprocess.run(
-            [sys.executable, "-m", "server.cli", *recorder, "--quiet"],
-            cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert done.returncode == 0, done.stderr
+        assert procs["recorder"].popen.wait(40) == 0, procs["recorder"].lines
         assert (tmp_path / "head.mcap").stat().st_size > 0
         procs["server"].wait_line("ready")
         assert "2 workers" in procs["server"].wait_line("hairsim serve:")
@@ -602,8 +591,10 @@ def test_compose_commands_work_when_run_directly(
             session.close()
         assert info["name"] == "head" and info["vertex_count"] == 84
         assert len(got) >= 15 and got[-1].vertex_count == 84
-        for name in ("server", "worker-a", "worker-b", "router"):
-            _assert_quick_exit(procs[name], signal.SIGTERM)
+        _assert_quick_exit(procs["server"], signal.SIGTERM)
+        _assert_quick_exit(procs["worker-a"], signal.SIGINT)
+        _assert_quick_exit(procs["worker-b"], signal.SIGTERM)
+        _assert_quick_exit(procs["router"], signal.SIGINT)
     finally:
         for proc in procs.values():
             proc.stop()

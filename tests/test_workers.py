@@ -20,7 +20,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from server.bus import BusError, RingSubscriber, open_session
@@ -30,7 +29,7 @@ from server.worker import (
     SimulationDistributed,
     SimulationPartial,
     Worker,
-    WorkerTimeout,
+    WorkerTimeoutError,
     decode_part,
     encode_part,
     parse_partitions,
@@ -200,9 +199,7 @@ def cluster_procs(scene: Path) -> Iterator[tuple[str, list[Proc]]]:
     try:
         procs[0].wait_line("ready")
         for parts in ("0-3", "4-7"):
-            procs.append(
-                Proc("worker", str(scene), "--partitions", parts, "--connect", endpoint)
-            )
+            procs.append(Proc("worker", str(scene), "--partitions", parts, "--connect", endpoint))
         for proc in procs[1:]:
             proc.wait_line("ready")
         yield endpoint, procs
@@ -350,7 +347,9 @@ def test_stalled_worker_tick_is_retried_without_loss(
                 loop.submit_command(COMMANDS[k])
             loop.run_frames(1)
         frozen.popen.send_signal(signal.SIGSTOP)
-        with pytest.raises(WorkerTimeout, match=r"tick 4: no part for partitions \[0, 1, 2, 3\]"):
+        with pytest.raises(
+            WorkerTimeoutError, match=r"tick 4: no part for partitions \[0, 1, 2, 3\]"
+        ):
             sim.step_frame()
         assert loop.stats()["workers"]["missing_partitions"] == [0, 1, 2, 3]
         frozen.popen.send_signal(signal.SIGCONT)

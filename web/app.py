@@ -135,7 +135,9 @@ class View:
         label: title of the GUI panel.
         shading: hair shading parameters.
         shade_interval: seconds between colour updates while the hair moves.
-        thickness: hair line thickness [m] (world units; thinner with distance).
+        thickness: hair line thickness [pixels] (screen units: a strand never thins below
+            its colour's full strength, which thin world-unit lines do against the background).
+        max_rate: hair updates per second at most (the newest frame is drawn).
 
     Attributes:
         url: the page's address, ``http://host:port``.
@@ -154,7 +156,8 @@ class View:
         label: str = "hairsim",
         shading: Shading | None = None,
         shade_interval: float = 0.5,
-        thickness: float = 0.002,
+        thickness: float = 2.0,
+        max_rate: float = 60.0,
     ) -> None:
         if spline_factor < 1:
             raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
@@ -163,6 +166,9 @@ class View:
         self.shading = shading or Shading()
         self.shade_interval = float(shade_interval)
         self.thickness = float(thickness)
+        if not max_rate > 0:
+            raise ValueError(f"max_rate must be > 0, got {max_rate}")
+        self.min_interval = 1.0 / float(max_rate)
         self._closed = threading.Event()
         self._info_stale = threading.Event()
         self._eye = DEFAULT_CAMERA_DIR / np.linalg.norm(DEFAULT_CAMERA_DIR)
@@ -185,7 +191,7 @@ class View:
         self._center = self._scene_center(info, self._settings)
         hair_length = float(self._settings.get("hair", {}).get("length", 0.0) or 0.0)
         target = self._center - np.array([0.0, 0.0, 0.35 * hair_length])
-        cam = target + self._eye * (self._scene_radius(info) + 2.0 * hair_length)
+        cam = target + self._eye * 0.9 * (self._scene_radius(info) + hair_length)
         self.server.initial_camera.position = tuple(float(v) for v in cam)
         self.server.initial_camera.look_at = tuple(float(v) for v in target)
         self.server.scene.add_light_directional(
@@ -225,6 +231,12 @@ class View:
             )
             self.timeline = Timeline(self.server, player)
         self._info_seq = info.get("info_seq")
+        scene = info.get("scene_name") or info.get("scene") or "scene"
+        kind = "replay of " if self.replay else ""
+        self.controls.set_status(
+            f"{kind}{scene if isinstance(scene, str) else 'scene'}: "
+            f"{self._geometry.strand_count if self._geometry else 0} strands"
+        )
         self.server.on_client_connect(self._on_connect)
 
         self._slot = _LatestFrame()
@@ -342,6 +354,7 @@ class View:
                     segments[sl],
                     shade[sl],
                     thickness=self.thickness,
+                    thickness_units="screen",
                 )
                 for i, sl in enumerate(geometry.node_slices)
             ]
@@ -387,10 +400,15 @@ class View:
 
     # -- drawing -----------------------------------------------------------------------
     def _draw_loop(self) -> None:
+        last = -1e9
         while not self._closed.is_set():
+            wait = last + self.min_interval - time.monotonic()
+            if wait > 0 and self._closed.wait(wait):
+                return
             frame = self._slot.take(timeout=0.25)
             if frame is None or self._closed.is_set():
                 continue
+            last = time.monotonic()
             try:
                 self.draw(frame)
             except Exception as exc:
