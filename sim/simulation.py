@@ -44,6 +44,10 @@ __all__ = ["Simulation", "StepStats", "base_motion_pose", "stable_dt"]
 log = logging.getLogger("hairsim.sim")
 
 TOPOLOGY_KEYS = ("length", "segments")
+# a base pose change larger than this within one frame is a teleport, not a motion: the
+# hair is carried along rigidly instead of being dragged through the base
+TELEPORT_DISTANCE = 0.25  # [m] per frame (15 m/s at 60 frames/s)
+TELEPORT_ANGLE = math.pi / 3  # [rad] per frame
 PROPERTY_KEYS = ("mass_per_length", "bend_stiffness", "stretch_stiffness", "damping", "drag")
 
 
@@ -133,6 +137,7 @@ class Simulation:
         self._modes = gust_modes(spec.wind.seed, spec.wind.gust_length, spec.wind.gust_period)
         self._set_model(self.model)
         self.stats.warnings.extend(spec.warnings)
+        self.stats.warnings.extend(self._push_roots_out())
         self.stats.warnings.extend(self.check_stability())
         for w in self.stats.warnings:
             log.warning("%s", w)
@@ -153,6 +158,37 @@ class Simulation:
         self._count = np.zeros(P, dtype=np.int64)
         self._stretch = np.zeros(P)
         self._speed = np.zeros(P)
+
+    def _push_roots_out(self) -> list[str]:
+        """Roots that start inside the collision surface are moved out (with their
+        strands' rest shapes) and counted: a root cannot be pushed while simulating."""
+        if self.base.collider is None:
+            return []
+        m = self.model
+        roots = m.strand_root_local.astype(m.dtype)
+        moved = roots.copy()
+        one = np.array([0, len(roots)], dtype=np.int64)
+        depth, count = np.zeros(1), np.zeros(1, dtype=np.int64)
+        self.base.collider.collide(
+            moved, np.ones(len(roots), dtype=m.dtype), one, np.eye(3), np.zeros(3), depth, count
+        )
+        shift = (moved - roots).astype(np.float64)
+        dist = np.linalg.norm(shift, axis=1)
+        margin = self.spec.base.margin
+        # within the margin band is where roots belong; deeper is inside the body
+        bad = np.flatnonzero(dist > margin * 1.01 + 1e-6)
+        if len(bad) == 0:
+            return []
+        shift[bad] *= ((dist[bad] - margin) / dist[bad])[:, None]  # onto the surface itself
+        for s in bad:
+            a, b = m.strand_offsets[s], m.strand_offsets[s + 1]
+            m.vertex_rest_local[a:b] += shift[s]
+            m.strand_root_local[s] += shift[s]
+        self.state = rest_state(m, self.state.base_pos, self.state.base_quat)
+        return [
+            f"{len(bad)} root(s) started inside the collision surface (by up to "
+            f"{float(dist.max() - margin):.3g} m) and were moved out with their strands"
+        ]
 
     def check_stability(self) -> list[str]:
         """Warnings about the chosen step: explicit past its stability limit."""
@@ -286,6 +322,9 @@ class Simulation:
         )  # fmt: skip
         p0, q0 = st.base_pos.copy(), st.base_quat.copy()
         p1, q1 = self._target_pose(st.time + h * steps)
+        if self._is_teleport(p0, q0, p1, q1):
+            self._carry_hair(p0, q0, p1, q1)
+            p0, q0 = st.base_pos.copy(), st.base_quat.copy()
         inputs = StepInputs(c.gravity, self.air_vel, self.root_pos, self.root_frame)
         collider = self.base.collider
         project = sim.length_tolerance > 0
@@ -335,6 +374,23 @@ class Simulation:
         self.stats.step_seconds = dt_wall
         self.stats.wall_seconds += dt_wall
 
+    def _is_teleport(self, p0, q0, p1, q1) -> bool:
+        """A base jump too large to be motion within one frame (a teleport)."""
+        turn = 2 * math.acos(min(1.0, abs(float(np.dot(q0, q1)))))
+        return bool(np.linalg.norm(p1 - p0) > TELEPORT_DISTANCE or turn > TELEPORT_ANGLE)
+
+    def _carry_hair(self, p0, q0, p1, q1) -> None:
+        """Move every strand rigidly with a teleported base (positions and velocities)."""
+        st = self.state
+        R0, R1 = quat_to_matrix(q0), quat_to_matrix(q1)
+        R = R1 @ R0.T
+        pos = st.vertex_pos.astype(np.float64)
+        st.vertex_pos[:] = (pos - p0) @ R.T + p1
+        st.vertex_vel[:] = st.vertex_vel.astype(np.float64) @ R.T
+        st.base_pos, st.base_quat = np.asarray(p1, dtype=np.float64).copy(), np.asarray(q1).copy()
+        self.solver.reset()
+        log.info("base teleported by %.3g m: hair carried along", float(np.linalg.norm(p1 - p0)))
+
     def _reset_strands(self, strands: np.ndarray, R: np.ndarray, p: np.ndarray) -> None:
         m, st = self.model, self.state
         for s in strands:
@@ -363,7 +419,8 @@ class Simulation:
 
     # -- measures -----------------------------------------------------------------------
     def measure(self) -> dict[str, float]:
-        """max_stretch (largest |l/L - 1|), max_speed [m/s], max_penetration [m]."""
+        """max_stretch (largest |l/L - 1|), max_speed [m/s], max_penetration [m] (largest
+        depth of a vertex below the collision surface)."""
         m, st = self.model, self.state
         measure_strands(
             m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
@@ -377,7 +434,9 @@ class Simulation:
                 probe, m.vertex_inv_mass, m.partition_vertex_offsets, R, st.base_pos,
                 self._depth, self._count,
             )  # fmt: skip
-            penetration = float(self._depth.max())
+            # the collider moves points to `margin` outside its surface: depth below the
+            # surface itself is what it moved beyond that margin
+            penetration = max(0.0, float(self._depth.max()) - self.spec.base.margin)
         return {
             "max_stretch": float(self._stretch.max()),
             "max_speed": float(self._speed.max()),
