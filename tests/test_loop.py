@@ -128,10 +128,14 @@ def test_loop_keeps_its_frame_rate(calm_path: Path) -> None:
     loop = _loop(calm_path)
     sink = loop.sinks.add(SinkNull())
     loop.start()
-    time.sleep(1.3)
-    stats = loop.stats()
+    time.sleep(0.2)
+    frames0, t0 = loop.frames, time.perf_counter()
+    time.sleep(2.0)
+    fps = (loop.frames - frames0) / (time.perf_counter() - t0)
+    stats = loop.stats(window=2.0)
     assert loop.stop(1.0)
     assert stats["target_fps"] == pytest.approx(60.0)
+    assert fps == pytest.approx(60.0, rel=0.05)
     assert stats["fps"] == pytest.approx(60.0, rel=0.05)
     assert stats["real_time_factor"] == pytest.approx(1.0, rel=0.05)
     assert sink.offered >= 60 and sink.closed  # stop() closes the sinks
@@ -149,8 +153,8 @@ def test_loop_behind_reports_honest_rtf_and_does_not_spiral() -> None:
     time.sleep(0.5)
     burst = slow.index - frames_before
     loop.stop(1.0)
-    assert stats["real_time_factor"] == pytest.approx(0.4, abs=0.08)
-    assert stats["fps"] == pytest.approx(24.0, rel=0.2)
+    assert 0.2 < stats["real_time_factor"] <= 0.42  # 1 / 2.5, less when sleeps overshoot
+    assert stats["fps"] / 60.0 == pytest.approx(stats["real_time_factor"], rel=0.05)
     assert stats["late_frames"] > 10
     assert burst <= 0.5 * 60 + 4 + 2  # back to 60 Hz at once: at most a 4-frame catch-up
 

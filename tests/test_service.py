@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server.bus import Bus, RingSubscriber, open_session, query_json
+from server.bus import Bus, RingSubscriber, open_session, process_udp_sockets, query_json
 from server.loop import Loop
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
@@ -420,6 +420,29 @@ def test_stalled_subscribers_do_not_slow_the_loop(scenes: dict[str, Path]) -> No
 
 
 # --- shutdown ------------------------------------------------------------------------------------
+
+
+def test_serve_opens_no_udp_socket_and_listens_on_loopback_only(
+    calm_server: tuple[Proc, str],
+) -> None:
+    proc, endpoint = calm_server
+    pid = proc.popen.pid  # python -m server.cli itself, no wrapper process
+    assert process_udp_sockets(pid) == []
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(int(target[8:-1]))
+    listening = []
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and int(f[9]) in inodes:
+                listening.append((f[1].split(":")[0], int(f[1].split(":")[1], 16)))
+    assert listening == [("0100007F", int(endpoint.rsplit(":", 1)[1]))], listening
 
 
 def test_sigint_stops_serve_within_a_second(calm_server: tuple[Proc, str]) -> None:
