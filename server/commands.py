@@ -5,7 +5,8 @@ A command is a JSON object with one or more of these keys (DESIGN §4):
     {"wind": {"velocity": [5, 0, 0], "turbulence": 0.3}}
     {"gravity": [0, 0, -9.81]}
     {"hair": {"bend_stiffness": 1e-8, "damping": 0.5, "drag": 1e-4, "color": [0.3, 0.2, 0.1],
-              "stretch_stiffness": 13, "mass_per_length": 5e-6, "length": 0.3, "segments": 24}}
+              "stretch_stiffness": 13, "mass_per_length": 5e-6, "length": 0.3, "segments": 24,
+              "density": 0.5}}   (density: strands relative to the scene's count; rebuilds)
     {"base": {"position": [0, 0, 0], "orientation": [1, 0, 0, 0]}}   (w, x, y, z)
     {"base": {"scripted": true}}          hand the base back to the scene's motion script
     {"pause": true}   {"resume": true} (= {"pause": false})   {"reset": true}
@@ -118,7 +119,7 @@ def parse_command(obj: Any) -> dict[str, Any]:
         elif key == "gravity":
             edit["gravity"] = _vector(value, "gravity", 3, 1000.0)
         elif key == "hair":
-            t = _table(value, "hair", (*HAIR_RANGES, "color", "segments"))
+            t = _table(value, "hair", (*HAIR_RANGES, "color", "segments", "density"))
             h: dict[str, Any] = {}
             for k, v in t.items():
                 if k == "color":
@@ -128,6 +129,8 @@ def parse_command(obj: Any) -> dict[str, Any]:
                     h["color"] = rgb
                 elif k == "segments":
                     h["segments"] = _integer(v, "hair.segments", 1, 256)
+                elif k == "density":
+                    h["density"] = _number(v, "hair.density", 0.01, 10.0)
                 else:
                     h[k] = _number(v, f"hair.{k}", *HAIR_RANGES[k])
             edit["hair"] = h

@@ -190,16 +190,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             pass
         bus = Bus(loop, session, name=name)
         closers.insert(0, bus.close)
-        closers.insert(0, lambda: loop.stop(_SHUTDOWN_S))
-        handles = []
         if start_recording is not None:
-            handles.append(start_recording(loop, args.record))
+            # a sink of the loop: loop.stop() below closes it, which finishes the file
+            start_recording(loop, args.record)
         url = None
         if start_view is not None:
             view = start_view(loop, host=args.host, port=args.port)
-            handles.append(view)
+            closers.insert(0, lambda: _stop_handle(view))
             url = getattr(view, "url", view if isinstance(view, str) else None)
-        closers[:0] = [lambda h=h: _stop_handle(h) for h in reversed(handles)]
+        # Shutdown order: the loop first (no more frames; every sink, the recording's
+        # included, is closed), then the view, the recorder hook, the bus, the session.
+        closers.insert(0, lambda: loop.stop(_SHUTDOWN_S))
         loop.start()
         m = sim.model
         _say(

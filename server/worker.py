@@ -328,8 +328,10 @@ class Worker:
         if seq != self.last_seq + 1:
             self._log.refused(f"tick: got {seq} after {self.last_seq}; out of step, ignored")
             return
-        for edit in tick.get("edits", []):
-            self.sim.submit(parse_command(edit))  # re-validated: anyone may put on tick
+        # re-validated (anyone on the bus may put on tick), all before any is applied
+        edits = [parse_command(edit) for edit in tick.get("edits", [])]
+        for edit in edits:
+            self.sim.submit(edit)
         frame = self.sim.step_frame()
         measures = None
         if tick.get("measure"):

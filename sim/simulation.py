@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.bases import build_base
 from sim.builder import build, build_model, rest_state
 from sim.control import Control, quat_slerp, quat_to_matrix
 from sim.frame import Frame
@@ -122,6 +123,7 @@ class Simulation:
     def __init__(self, spec: SceneSpec) -> None:
         self.spec = spec
         self.model, self.state, self.base = build(spec)
+        self._scene_strand_count = self.model.strand_count
         self.control = Control(
             gravity=np.asarray(spec.simulation.gravity, dtype=np.float64),
             wind_velocity=np.asarray(spec.wind.velocity, dtype=np.float64),
@@ -256,6 +258,12 @@ class Simulation:
             self.reset()
 
     def _apply_hair(self, hair: dict[str, Any]) -> None:
+        hair = dict(hair)
+        density = hair.pop("density", None)
+        if density is not None:
+            self._rebuild_density(float(density))
+        if not hair:
+            return
         old = self.spec.hair
         self.spec = self.spec.with_hair(**hair)
         props = self.base.properties
@@ -274,6 +282,19 @@ class Simulation:
             self.state = rest_state(model, self.state.base_pos, self.state.base_quat)
         else:
             self._set_model(model)
+
+    def _rebuild_density(self, factor: float) -> None:
+        """Regrow the hair with factor x the scene's strand count (same seed, same base
+        pose); an explicit base has a fixed list of roots, so it keeps them."""
+        if self.spec.base.kind == "explicit":
+            log.warning("hair.density: an explicit base lists its roots; nothing to regrow")
+            return
+        count = max(1, round(self._scene_strand_count * factor))
+        self.spec = replace(self.spec, base=replace(self.spec.base, strand_count=count))
+        self.base = build_base(self.spec.base, self.spec.hair)
+        model = build_model(self.spec, self.base)
+        self._set_model(model)
+        self.state = rest_state(model, self.state.base_pos, self.state.base_quat)
 
     def reset(self) -> None:
         """Every strand back to its rest pose at the current base pose, at rest."""

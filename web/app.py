@@ -194,12 +194,9 @@ class View:
         cam = target + self._eye * 0.9 * (self._scene_radius(info) + hair_length)
         self.server.initial_camera.position = tuple(float(v) for v in cam)
         self.server.initial_camera.look_at = tuple(float(v) for v in target)
-        self.server.scene.add_light_directional(
-            "/light",
-            color=(255, 255, 255),
-            intensity=1.6,
-            wxyz=_look_quat(np.asarray(self.shading.light_dir, dtype=np.float64)),
-        )
+        # Cheap lighting: software WebGL (headless chromium, SwiftShader) pays dearly for
+        # shadow maps and image-based lighting, and the hair is lit by its own colours.
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self._base_frame = self.server.scene.add_frame("/base", show_axes=False)
         self._base_nodes: list[Any] = []
         self._add_base(info)
@@ -325,6 +322,8 @@ class View:
                     color=tuple(int(c) for c in rgb),
                     flat_shading=False,
                     side="double",
+                    cast_shadow=False,
+                    receive_shadow=False,
                 )
             )
         base = self._settings.get("base", {})
@@ -529,21 +528,6 @@ def _frame_pose(frame: Frame) -> tuple[tuple[float, ...], tuple[float, ...]] | N
     if not all(math.isfinite(v) for v in (*p, *q)):
         return None
     return p, q
-
-
-def _look_quat(direction: np.ndarray) -> tuple[float, float, float, float]:
-    """wxyz of a rotation taking +z to -direction (a directional light shines along -z...)."""
-    d = -direction / np.linalg.norm(direction)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, d)
-    s = float(np.linalg.norm(axis))
-    c = float(np.dot(z, d))
-    if s < 1e-9:
-        return (1.0, 0.0, 0.0, 0.0) if c > 0 else (0.0, 1.0, 0.0, 0.0)
-    angle = math.atan2(s, c)
-    axis /= s
-    h = math.sin(angle / 2)
-    return (math.cos(angle / 2), axis[0] * h, axis[1] * h, axis[2] * h)
 
 
 def _can_record(source: Any) -> bool:

@@ -1,0 +1,118 @@
+"""Control commands: accepted edits, refusals with a reason, and their effect."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from server.commands import MAX_PAYLOAD_BYTES, CommandError, parse_command, parse_payload
+from sim.scene import parse_scene
+from sim.simulation import Simulation
+
+
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        {"wind": {"velocity": [5, 0, 0], "turbulence": 0.3}},
+        {"gravity": [0, 0, -9.81]},
+        {"hair": {"bend_stiffness": 1e-8, "damping": 0.5, "color": [0.1, 0.2, 0.3]}},
+        {"hair": {"length": 0.2, "segments": 12, "density": 0.5}},
+        {"base": {"position": [0, 0, 1], "orientation": [1, 0, 0, 0]}},
+        {"pause": True},
+        {"resume": True},
+        {"reset": True},
+        {"step": 3},
+        {"integrator": "pbd"},
+        {"substeps": 4},
+        {"dt": 0.002},
+        {"record": {"start": "a.mcap"}},
+        {"record": {"stop": True}},
+    ],
+)
+def test_valid_commands_are_accepted(cmd: dict) -> None:
+    edit = parse_command(cmd)
+    assert set(edit) <= set(cmd) | {"pause"}
+
+
+@pytest.mark.parametrize(
+    ("payload", "needle"),
+    [
+        ("{not json", "malformed JSON"),
+        ("[1, 2]", "JSON object"),
+        ('{"wind": {"velocity": [1, 2]}}', "wind.velocity"),
+        ('{"wind": {"velocity": [NaN, 0, 0]}}', "NaN"),
+        ('{"wind": {"velocity": [1e9, 0, 0]}}', "out of range"),
+        ('{"wind": {"speed": 3}}', "wind.speed: unknown key"),
+        ('{"hair": {"bend_stiffness": -1}}', "hair.bend_stiffness"),
+        ('{"hair": {"bend_stiffness": "stiff"}}', "expected a number"),
+        ('{"integrator": "rk4"}', "integrator"),
+        ('{"substeps": 0}', "substeps"),
+        ('{"teleport": true}', "unknown command"),
+        ('{"base": {"orientation": [0, 0, 0, 0]}}', "zero quaternion"),
+        ('{"a": {"b": {"c": {"d": {"e": 1}}}}}', "nested"),
+        ('{"pause": "yes"}', "true or false"),
+    ],
+)
+def test_bad_commands_are_refused_with_a_reason(payload: str, needle: str) -> None:
+    with pytest.raises(CommandError) as err:
+        parse_payload(payload)
+    assert needle in str(err.value)
+
+
+def test_oversized_payload_is_refused() -> None:
+    big = json.dumps({"wind": {"velocity": [1, 0, 0]}, "pad": "x" * MAX_PAYLOAD_BYTES})
+    with pytest.raises(CommandError, match="exceeds"):
+        parse_payload(big)
+
+
+def small_sim(**base) -> Simulation:
+    doc = {"hair": {"preset": "wisp", "length": 0.2, "segments": 8},
+           "base": {"kind": "ellipsoid", "strand_count": 40, "seed": 1, **base}}  # fmt: skip
+    return Simulation(parse_scene(doc))
+
+
+def test_edits_take_effect_between_frames() -> None:
+    sim = small_sim()
+    sim.submit(parse_command({"wind": {"velocity": [4, 0, 0]}, "gravity": [0, 0, -5]}))
+    assert sim.control.wind_velocity[0] == 0.0  # not before the next frame
+    sim.step_frame()
+    assert sim.control.wind_velocity[0] == 4.0 and sim.control.gravity[2] == -5.0
+    sim.submit(parse_command({"pause": True}))
+    f1 = sim.step_frame()
+    f2 = sim.step_frame()
+    assert f1.index == f2.index and np.array_equal(f1.positions, f2.positions)
+    sim.submit(parse_command({"step": 2}))
+    assert sim.step_frame().index == f1.index + 1
+    assert sim.step_frame().index == f1.index + 2
+    assert sim.step_frame().index == f1.index + 2
+
+
+def test_property_and_topology_edits_rebuild() -> None:
+    sim = small_sim()
+    k0 = sim.model.vertex_bend_k.max()
+    sim.submit(parse_command({"hair": {"bend_stiffness": 2 * sim.spec.hair.bend_stiffness}}))
+    sim.step_frame()
+    assert sim.model.vertex_bend_k.max() == pytest.approx(2 * k0, rel=1e-6)
+    sim.submit(parse_command({"hair": {"segments": 4}}))
+    sim.step_frame()
+    assert sim.model.vertex_count == 40 * 5
+    sim.submit(parse_command({"hair": {"density": 0.5}}))
+    sim.step_frame()
+    assert sim.model.strand_count == 20
+    sim.submit(parse_command({"integrator": "explicit", "dt": 1e-4, "substeps": 2}))
+    sim.step_frame()
+    assert sim.solver.name == "explicit" and sim.spec.simulation.substeps == 2
+
+
+def test_base_pose_and_reset() -> None:
+    sim = small_sim()
+    q = [math.cos(0.25), 0.0, 0.0, math.sin(0.25)]
+    sim.submit(parse_command({"base": {"position": [0.1, 0, 0], "orientation": q}}))
+    sim.step_frame()
+    assert np.allclose(sim.state.base_pos, [0.1, 0, 0]) and np.allclose(sim.state.base_quat, q)
+    sim.submit(parse_command({"reset": True}))
+    sim.step_frame()
+    assert np.abs(sim.state.vertex_vel).max() < 1.0
