@@ -214,4 +214,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run through the importable module, so subcommands' CliError is the one main() catches
+    from server.cli import main as _main
+
+    sys.exit(_main())

@@ -1060,6 +1060,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise CliError(f"--out: {out} is a directory; give a file name such as run.mcap")
+    try:  # fail before the simulation is built, not after
+        out.open("wb").close()
+    except OSError as exc:
+        raise CliError(f"--out: cannot open {out}: {exc.strerror or exc}") from exc
     controls = _load_controls(args.controls)
     spec_args = argparse.Namespace(integrator=args.integrator, dt=args.dt, substeps=args.substeps)
     spec = _load_spec(args.scene, spec_args)

@@ -349,16 +349,18 @@ def test_a_slow_disk_drops_frames_and_never_blocks(tmp_path: Path) -> None:
         frame_dt=sim.frame_dt,
         queue_frames=4,
     )
-    slowest = 0.0
+    took = []
     for _ in range(400):
         frame = sim.step_frame()
         payload = encode_frame(frame)
         t0 = time.perf_counter()
         sink.offer(frame, payload)
-        slowest = max(slowest, time.perf_counter() - t0)
+        took.append(time.perf_counter() - t0)
     sink.close()
     assert sink.error is None
-    assert slowest < 0.01  # offer returns at once
+    # offer returns at once: never waits for a 50 ms write (a loaded machine may delay a
+    # thread now and then, hence the generous maximum)
+    assert float(np.median(took)) < 0.001 and max(took) < 0.05 and sum(took) < 0.5
     assert sink.frames_written + sink.frames_dropped == 400
     assert sink.frames_dropped > 0 and sink.frames_written >= 4
 

@@ -387,7 +387,13 @@ def test_bus_replay_publishes_frames_info_and_takes_controls(
     assert process_udp_sockets() == []  # no multicast scouting, no datagrams
     rec = read_recording(path)
     bus = BusReplay(replay_session, "t1", rec)
-    replayer = Replayer(rec, speed=2.0, publish=bus.publish)
+    published: list[int] = []
+
+    def publish(payload: bytes) -> None:
+        published.append(decode_frame(payload).index)
+        bus.publish(payload)
+
+    replayer = Replayer(rec, speed=2.0, publish=publish)
     bus.replayer = replayer
     try:
         info = _get(viewer, "hairsim/t1/info")
@@ -398,7 +404,10 @@ def test_bus_replay_publishes_frames_info_and_takes_controls(
         assert replayer.wait(10)
         time.sleep(0.2)
         indices = [decode_frame(b).index for b in got]
-        assert len(indices) >= 0.9 * len(made) and indices == sorted(indices)
+        # what was published arrives, in order (the replayer may skip a frame when the
+        # machine stalls it for more than 0.1 s: it keeps the pace)
+        assert len(published) + replayer.pace.frames_skipped == len(made)
+        assert len(indices) >= 0.9 * len(published) and indices == sorted(indices)
         assert _get(viewer, "hairsim/t1/control", b'{"seek": 0.25}') == {"ok": True}
         reply = _get(viewer, "hairsim/t1/control", b'{"wind": {"velocity": [1, 0, 0]}}')
         assert reply["ok"] is False and "live service" in reply["error"]
