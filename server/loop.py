@@ -2,7 +2,7 @@
 
 The loop steps the simulation once per frame period (`Simulation.frame_dt` = dt x substeps,
 1/60 s by default), so simulated time keeps pace with wall time. A short hiccup (at most
-`catch_up_frames` periods) is made up by running the missed frames at once; when frames
+`catch_up_frames` periods, 0.1 s at 60 Hz) is made up by running the missed frames at once; when frames
 take longer than their period the loop does not try to catch up (no spiral of death): it
 starts each next frame at once and the real-time factor it reports drops below one.
 
@@ -246,7 +246,7 @@ class Loop:
         log_interval: float = 10.0,
         measure_interval: float = 1.0,
         paused_republish: float = 1.0,
-        catch_up_frames: int = 4,
+        catch_up_frames: int = 6,
         warm_up: bool = False,
     ) -> None:
         self.sim = sim
@@ -293,6 +293,7 @@ class Loop:
         self.frames = 0  # loop iterations
         self.frames_published = 0
         self.late_frames = 0  # iterations that ended after their deadline
+        self.skipped_periods = 0  # frame periods given up when too far behind
         self.errors = 0
         self.commands_accepted = 0
         self.commands_refused = 0
@@ -342,10 +343,12 @@ class Loop:
         record = edit.pop("record", None)
         if record is not None:
             reply = self._record({"record": record})
-            if not edit or not reply.get("ok", False):
-                if not reply.get("ok", False):
+            if not reply.get("ok", False):
+                with self._queue_lock:
                     self.commands_refused += 1
                     self.last_refusal = str(reply.get("error", ""))
+                return reply
+            if not edit:
                 return reply
         return {**reply, **self._enqueue(edit)}
 
@@ -353,8 +356,9 @@ class Loop:
         recorder = self.recorder
         if recorder is None:
             return {"ok": False, "error": "record: this server has no recorder"}
+        handler = getattr(recorder, "on_record", recorder)  # a callback or an object with one
         try:
-            reply = recorder(edit)
+            reply = handler(edit)
         except Exception as exc:
             log.exception("recorder failed on %s", edit)
             return {"ok": False, "error": f"record: {exc}"}
@@ -364,18 +368,21 @@ class Loop:
 
     def _enqueue(self, edit: dict[str, Any]) -> dict[str, Any]:
         with self._queue_lock:
-            if len(self._queue) >= self.max_queue:
-                return self.refuse(f"queue full: {self.max_queue} commands wait for the loop")
-            self._seq += 1
-            seq = self._seq
-            self._queue.append((seq, edit))
-        self.commands_accepted += 1
+            full = len(self._queue) >= self.max_queue
+            if not full:
+                self._seq += 1
+                seq = self._seq
+                self._queue.append((seq, edit))
+                self.commands_accepted += 1
+        if full:
+            return self.refuse(f"queue full: {self.max_queue} commands wait for the loop")
         return {"ok": True, "seq": seq}
 
     def refuse(self, reason: str) -> dict[str, Any]:
         """Count and log (rate-limited) a refused command; returns the reply to send."""
-        self.commands_refused += 1
-        self.last_refusal = reason
+        with self._queue_lock:
+            self.commands_refused += 1
+            self.last_refusal = reason
         self._refusals.refused(reason)
         return {"ok": False, "error": reason}
 
@@ -459,6 +466,7 @@ class Loop:
             else:
                 self.late_frames += 1
                 if now - deadline > self.catch_up_frames * self._period:
+                    self.skipped_periods += round((now - deadline) / self._period)
                     deadline = now  # too far behind: drop the backlog, never spiral
 
     def _drain(self) -> list[tuple[int, dict[str, Any]]]:
@@ -524,7 +532,7 @@ class Loop:
         (largest |l/L - 1|), max_speed [m/s], max_penetration [m] (measured every
         `measure_interval`), resets (non-finite strand resets), frame (index), time
         (simulated [s]), paused, dropped_frames (by all sinks), frames_published,
-        late_frames, control_seq (last applied command), commands_accepted,
+        late_frames, skipped_periods (periods given up when too far behind), control_seq (last applied command), commands_accepted,
         commands_refused, last_refusal, sinks, errors, info_seq, uptime_s.
         """
         with self._samples_lock:
@@ -564,6 +572,7 @@ class Loop:
             "dropped_frames": int(self.sinks.dropped),
             "frames_published": self.frames_published,
             "late_frames": self.late_frames,
+            "skipped_periods": self.skipped_periods,
             "control_seq": self._control_seq,
             "commands_accepted": self.commands_accepted,
             "commands_refused": self.commands_refused,

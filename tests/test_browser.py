@@ -123,7 +123,7 @@ def service(tmp_path_factory: pytest.TempPathFactory, errors: _Errors) -> Iterat
     session = open_session(listen=[endpoint])
     bus = Bus(loop, session, name=NAME, stats_interval=0.5)
     loop.start()
-    view = View(loop, port=0, max_rate=20.0)  # light on this machine's two cores
+    view = View(loop, port=0, max_rate=5.0)  # software WebGL renders ~5 frames/s here
     try:
         yield SimpleNamespace(
             loop=loop, sim=sim, view=view, bus=bus, session=session, endpoint=endpoint,
@@ -186,6 +186,13 @@ def scene_shot(page: Any) -> bytes:
     return page.screenshot(clip={"x": 0, "y": 0, "width": 440, "height": 600})
 
 
+def press(locator: Any, key: str) -> None:
+    """Focus an element and press a key, without playwright's actionability checks (they
+    wait for stable animation frames, which software WebGL makes slow)."""
+    locator.focus(timeout=10_000)
+    locator.page.keyboard.press(key)
+
+
 def tips(frame: Any, offsets: np.ndarray) -> np.ndarray:
     return np.asarray(frame.positions)[offsets[1:] - 1]
 
@@ -226,8 +233,7 @@ def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, page: Any) -> 
         sample = _wait(lambda: frames.latest(0.5), 15, "a frame on the bus")
         before = tips(decode_frame(sample.payload.to_bytes()), offsets)
         thumb, _ = slider(page, "Wind speed")
-        thumb.focus()
-        thumb.press("End")  # 30 m/s towards azimuth 270 deg: -y
+        press(thumb, "End")  # 30 m/s towards azimuth 270 deg: -y
         _wait(lambda: thumb.get_attribute("aria-valuenow") == "30", 5, "slider at 30")
         wind = _wait(
             lambda: (v := service.sim.control.wind_velocity)[1] < -29 and tuple(v),
@@ -249,13 +255,13 @@ def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, page: Any) -> 
 def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any) -> None:
     _, number = slider(page, "Damping")
     number.fill("1000000")
-    number.press("Enter")
+    press(number, "Enter")
     _wait(lambda: service.sim.spec.hair.damping == 50.0, 10, "damping clamped to 50")
     page.get_by_text("Damping clamped").first.wait_for(timeout=5_000)
     _wait(lambda: number.input_value() == "50", 5, "the input shows 50")
     _, gx = slider(page, "Drag")
     gx.fill("-3")
-    gx.press("Enter")
+    press(gx, "Enter")
     page.get_by_text("Drag clamped").first.wait_for(timeout=5_000)
     _wait(lambda: service.sim.spec.hair.drag == 0.0, 10, "drag clamped to 0")
     assert service.loop.running
@@ -264,26 +270,26 @@ def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any) -> None:
 def test_record_start_stop_and_a_refused_name(service: Any, page: Any) -> None:
     recordings = service.directory / "recordings"
     field = service.view.controls.record_name
-    page.get_by_text("Record", exact=True).first.click()  # the folder starts closed
+    page.get_by_text("Record", exact=True).first.dispatch_event("click")  # the folder starts closed
     name = (
         page.locator("label", has_text="File")
         .first.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
         .locator("input")
     )
     name.fill("from-the-page.mcap")
-    name.press("Enter")
+    press(name, "Enter")
     _wait(lambda: field.value == "from-the-page.mcap", 10, "the name reaches the server")
-    page.get_by_role("button", name="Start recording").click(timeout=5_000)
+    page.get_by_role("button", name="Start recording").dispatch_event("click", timeout=10_000)
     page.get_by_text("Recording to").first.wait_for(timeout=10_000)
     time.sleep(0.5)
-    page.get_by_role("button", name="Stop recording").click(timeout=5_000)
+    page.get_by_role("button", name="Stop recording").dispatch_event("click", timeout=10_000)
     page.get_by_text("Not recording").first.wait_for(timeout=10_000)
     assert (recordings / "from-the-page.mcap").stat().st_size > 0
     # A name the server refuses: the reason shows on the page.
     name.fill("../escape.mcap")
-    name.press("Enter")
+    press(name, "Enter")
     _wait(lambda: field.value == "../escape.mcap", 10, "the name reaches the server")
-    page.get_by_role("button", name="Start recording").click(timeout=5_000)
+    page.get_by_role("button", name="Start recording").dispatch_event("click", timeout=10_000)
     page.get_by_text("plain file name").first.wait_for(timeout=10_000)
     assert not (service.directory / "escape.mcap").exists()
 
@@ -294,16 +300,14 @@ def test_two_tabs_share_one_simulation(service: Any, browser: Any, page: Any) ->
     try:
         ta, _ = slider(a, "Turbulence")
         tb, _ = slider(b, "Turbulence")
-        ta.focus()
-        ta.press("End")
+        press(ta, "End")
         _wait(lambda: service.sim.control.turbulence == 1.0, 10, "turbulence 1 applied")
         _wait(lambda: tb.get_attribute("aria-valuenow") == "1", 10, "tab B shows tab A's change")
         # Both tabs on the same control, interleaved faster than the loop.
         frames_before = service.loop.frames
-        tb.focus()
         for i in range(10):
-            (ta if i % 2 else tb).press("ArrowLeft")
-        tb.press("Home")
+            press(ta if i % 2 else tb, "ArrowLeft")
+        press(tb, "Home")
         _wait(lambda: service.sim.control.turbulence == 0.0, 10, "the last value wins")
         _wait(lambda: ta.get_attribute("aria-valuenow") == "0", 10, "tab A shows the last value")
         _wait(lambda: service.loop.frames > frames_before + 30, 10, "the loop keeps running")
@@ -346,21 +350,20 @@ def test_replay_timeline_scrubs(service: Any, page: Any) -> None:
     replayer.start()
     client = open_session(mode="auto", connect=[service.endpoint])
     source = BusSource(client, "webreplay")
-    view = View(source, port=0)
+    view = View(source, port=0, max_rate=5.0)
     page.goto(view.url, timeout=30_000)  # the last test: the shared tab moves to the replay
     try:
         assert view.timeline is not None
         page.get_by_text("Replay", exact=True).first.wait_for(timeout=10_000)
-        page.get_by_role("button", name="Pause").first.click()
+        page.get_by_role("button", name="Pause").first.dispatch_event("click")
         _wait(lambda: replayer.paused, 10, "paused from the page")
         thumb, _ = slider(page, "Time [s]")
-        thumb.focus()
-        thumb.press("End")
+        press(thumb, "End")
         _wait(lambda: replayer.position > rec.duration - 0.05, 10, "seek to the end")
-        thumb.press("Home")
+        press(thumb, "Home")
         _wait(lambda: replayer.position < 0.05, 10, "seek to the start")
         for _ in range(20):
-            thumb.press("ArrowRight")
+            press(thumb, "ArrowRight")
         _wait(lambda: 0.01 < replayer.position < rec.duration - 0.05, 10, "seek forward")
         assert replayer.paused
         _wait(lambda: source.frames_received > 3, 10, "frames over the bus")

@@ -156,7 +156,8 @@ def test_loop_behind_reports_honest_rtf_and_does_not_spiral() -> None:
     assert 0.2 < stats["real_time_factor"] <= 0.42  # 1 / 2.5, less when sleeps overshoot
     assert stats["fps"] / 60.0 == pytest.approx(stats["real_time_factor"], rel=0.05)
     assert stats["late_frames"] > 10
-    assert burst <= 0.5 * 60 + 4 + 2  # back to 60 Hz at once: at most a 4-frame catch-up
+    assert burst <= 0.5 * 60 + 6 + 2  # back to 60 Hz at once: at most a 6-frame catch-up
+    assert stats["skipped_periods"] > 10
 
 
 def test_run_frames_is_deterministic(calm_path: Path) -> None:
@@ -429,3 +430,24 @@ def test_fanout_reports_a_sink_that_blocks(caplog: pytest.LogCaptureFixture) -> 
             fan.offer(frame, b"x")
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 1 and "sink blocking" in lines[0] and "must not block" in lines[0]
+
+
+def test_queue_limit_refuses_without_blocking(calm_path: Path) -> None:
+    loop = _loop(calm_path, max_queue=3)
+    replies = [loop.submit_command({"ping": True}) for _ in range(5)]
+    assert [r["ok"] for r in replies] == [True, True, True, False, False]
+    assert "queue full" in replies[-1]["error"]
+    loop.run_frames(1)
+    assert loop.last_frame is not None and loop.last_frame.control_seq == 3
+    assert loop.submit_command({"ping": True}) == {"ok": True, "seq": 4}
+
+
+def test_recorder_object_with_on_record(calm_path: Path) -> None:
+    class Rec:
+        def on_record(self, edit: dict[str, Any]) -> dict[str, Any]:
+            return {"ok": False, "error": "record.stop: not recording"}
+
+    loop = _loop(calm_path, recorder=Rec())  # type: ignore[arg-type]
+    reply = loop.submit_command({"record": {"stop": True}})
+    assert reply == {"ok": False, "error": "record.stop: not recording"}
+    assert loop.stats()["commands_refused"] == 1
