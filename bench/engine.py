@@ -76,6 +76,31 @@ def measure(integrator: str, dtype: str, threads: int, *, repeats: int, seconds:
     }
 
 
+def measure_scene(name: str, *, seconds: float) -> dict:
+    """A shipped scene after warm-up: ms per frame, real-time factor, and the share of
+    the frame spent in collision and length projection."""
+    from sim.scene import load_scene
+    from sim.simulation import Simulation
+
+    sim = Simulation(load_scene(name))
+    sim.warm_up()
+    frames = max(1, round(seconds / sim.frame_dt))
+    sim.stats.wall_seconds = sim.stats.collide_seconds = 0.0
+    for _ in range(frames):
+        sim.step_frame()
+    wall = sim.stats.wall_seconds
+    return {
+        "scene": name,
+        "strand_count": sim.model.strand_count,
+        "vertex_count": sim.model.vertex_count,
+        "integrator": sim.spec.simulation.integrator,
+        "ms_per_frame": 1e3 * wall / frames,
+        "real_time_factor": frames * sim.frame_dt / wall,
+        "collision_share": sim.stats.collide_seconds / wall,
+        "max_penetration": sim.measure()["max_penetration"],
+    }
+
+
 def compile_times() -> dict:
     """First-call time (import + build + first step of all three integrators) in a fresh
     process: with an empty Numba cache (cold compile) and again with that cache (warm)."""
@@ -109,6 +134,9 @@ def main(*, quick: bool = False, as_json: bool = False) -> int:
         results.append(
             measure(integ, dtype, th, repeats=3 if quick else 5, seconds=1.5 if quick else 6.0)
         )
+    for scene in ("head", "penguin"):
+        print(f"scene {scene} ...", file=sys.stderr, flush=True)
+        results.append(measure_scene(scene, seconds=2.0 if quick else 5.0))
     if not quick:
         print("compile times (fresh processes) ...", file=sys.stderr, flush=True)
         ct = compile_times()
@@ -118,7 +146,14 @@ def main(*, quick: bool = False, as_json: bool = False) -> int:
     else:
         print(f"{'integrator':>10} {'dtype':>8} {'threads':>7} {'M vertex-steps/s':>17}")
         for r in results:
-            if "integrator" in r:
+            if "scene" in r:
+                print(
+                    f"scene {r['scene']}: {r['ms_per_frame']:.1f} ms/frame, real-time factor "
+                    f"{r['real_time_factor']:.2f}, collision + constraints "
+                    f"{100 * r['collision_share']:.0f}% of the frame, max penetration "
+                    f"{r['max_penetration'] * 1e3:.2f} mm"
+                )
+            elif "integrator" in r:
                 print(
                     f"{r['integrator']:>10} {r['dtype']:>8} {r['threads']:>7} "
                     f"{r['vertex_steps_per_s'] / 1e6:>17.2f}"

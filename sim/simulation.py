@@ -62,6 +62,7 @@ class StepStats:
     max_push: float = 0.0  # [m] largest push-out in the last frame
     step_seconds: float = 0.0  # wall time of the last frame's substeps
     wall_seconds: float = 0.0  # wall time of all frames
+    collide_seconds: float = 0.0  # of which collision and length projection
     warnings: list[str] = field(default_factory=list)
 
 
@@ -363,6 +364,7 @@ class Simulation:
             self.solver.step(st, inputs, h)
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
             if collider is not None or project:
+                tc = time.perf_counter()
                 self.pos_before[:] = st.vertex_pos
                 for _ in range(sim.collision_iterations if collider is not None else 1):
                     if collider is not None:
@@ -381,6 +383,7 @@ class Simulation:
                     m.partition_vertex_offsets, self.pos_before, st.vertex_pos, 1.0 / h,
                     st.vertex_vel,
                 )  # fmt: skip
+                self.stats.collide_seconds += time.perf_counter() - tc
             bad = find_nonfinite_strands(
                 m.strand_offsets, m.partition_strand_offsets, st.vertex_pos, st.vertex_vel,
                 self._bad,

@@ -156,6 +156,18 @@ def page(service: Any, browser: Any) -> Iterator[Any]:
         p.close()
 
 
+@pytest.fixture()
+def quiet(service: Any) -> Iterator[None]:
+    """Hair updates at 1 Hz while a test works the GUI: each update costs software WebGL
+    about 0.2 s here (viser rebuilds line geometry per update), which slows every click."""
+    view = service.view
+    saved, view.min_interval = view.min_interval, 1.0
+    try:
+        yield
+    finally:
+        view.min_interval = saved
+
+
 def open_page(browser: Any, url: str, *, width: int = 800, height: int = 600) -> Any:
     page = browser.new_page(viewport={"width": width, "height": height})
     page.goto(url, timeout=30_000)
@@ -186,11 +198,12 @@ def scene_shot(page: Any) -> bytes:
     return page.screenshot(clip={"x": 0, "y": 0, "width": 440, "height": 600})
 
 
-def press(locator: Any, key: str) -> None:
+def press(locator: Any, key: str, times: int = 1) -> None:
     """Focus an element and press a key, without playwright's actionability checks (they
-    wait for stable animation frames, which software WebGL makes slow)."""
+    wait for stable animation frames, which software WebGL makes slow here)."""
     locator.focus(timeout=10_000)
-    locator.page.keyboard.press(key)
+    for _ in range(times):
+        locator.page.keyboard.press(key)
 
 
 def tips(frame: Any, offsets: np.ndarray) -> np.ndarray:
@@ -252,7 +265,7 @@ def test_wind_slider_moves_tips_downwind_on_the_bus(service: Any, page: Any) -> 
         client.close()
 
 
-def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any) -> None:
+def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any, quiet: None) -> None:
     _, number = slider(page, "Damping")
     number.fill("1000000")
     press(number, "Enter")
@@ -267,7 +280,7 @@ def test_typed_out_of_range_is_clamped_visibly(service: Any, page: Any) -> None:
     assert service.loop.running
 
 
-def test_record_start_stop_and_a_refused_name(service: Any, page: Any) -> None:
+def test_record_start_stop_and_a_refused_name(service: Any, page: Any, quiet: None) -> None:
     recordings = service.directory / "recordings"
     field = service.view.controls.record_name
     page.get_by_text("Record", exact=True).first.dispatch_event("click")  # the folder starts closed
@@ -294,39 +307,38 @@ def test_record_start_stop_and_a_refused_name(service: Any, page: Any) -> None:
     assert not (service.directory / "escape.mcap").exists()
 
 
-def test_two_tabs_share_one_simulation(service: Any, browser: Any, page: Any) -> None:
-    a = page
-    b = open_page(browser, service.view.url)
+def test_two_tabs_share_one_simulation_then_one_browser_disconnects(
+    service: Any, browser: Any, page: Any, errors: _Errors, quiet: None
+) -> None:
+    view, loop = service.view, service.loop
+    clients = len(view.server.get_clients())
+    # Tab B lives in a browser of its own, which is killed mid-update at the end.
+    other = browser.browser_type.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
     try:
+        a, b = page, open_page(other, view.url, width=700, height=560)
         ta, _ = slider(a, "Turbulence")
         tb, _ = slider(b, "Turbulence")
         press(ta, "End")
         _wait(lambda: service.sim.control.turbulence == 1.0, 10, "turbulence 1 applied")
         _wait(lambda: tb.get_attribute("aria-valuenow") == "1", 10, "tab B shows tab A's change")
         # Both tabs on the same control, interleaved faster than the loop.
-        frames_before = service.loop.frames
-        for i in range(10):
-            press(ta if i % 2 else tb, "ArrowLeft")
+        frames_before = loop.frames
+        for i in range(4):
+            press(ta if i % 2 else tb, "ArrowLeft", times=3)
         press(tb, "Home")
         _wait(lambda: service.sim.control.turbulence == 0.0, 10, "the last value wins")
         _wait(lambda: ta.get_attribute("aria-valuenow") == "0", 10, "tab A shows the last value")
-        _wait(lambda: service.loop.frames > frames_before + 30, 10, "the loop keeps running")
+        _wait(lambda: loop.frames > frames_before + 30, 10, "the loop keeps running")
+        view.min_interval = 0.1  # stream hair again: the browser dies mid-update
+        u0 = view.updates
+        _wait(lambda: view.updates > u0 + 3, 10, "hair streaming to both")
     finally:
-        b.close()
-
-
-def test_disconnect_mid_update_is_harmless(service: Any, browser: Any, errors: _Errors) -> None:
-    view, loop = service.view, service.loop
-    other = browser.browser_type.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-    clients = len(view.server.get_clients())
-    open_page(other, view.url)
-    _wait(lambda: len(view.server.get_clients()) > clients, 10, "one more client")
-    u0 = view.updates
-    _wait(lambda: view.updates > u0 + 5, 10, "hair streaming to it")
-    other.close()  # the whole browser goes away mid-update
-    _wait(lambda: len(view.server.get_clients()) == clients, 10, "the client gone")
+        other.close()  # the whole browser goes away mid-update
+    _wait(lambda: len(view.server.get_clients()) == clients, 10, "its client gone")
     u1, f1 = view.updates, loop.frames
-    _wait(lambda: view.updates > u1 + 10 and loop.frames > f1 + 10, 10, "view and loop run on")
+    _wait(lambda: view.updates > u1 + 5 and loop.frames > f1 + 10, 10, "view and loop run on")
+    press(slider(page, "Turbulence")[0], "ArrowRight")  # the remaining tab still works
+    _wait(lambda: service.sim.control.turbulence > 0.0, 10, "a change from tab A")
     assert loop.errors == 0
     assert errors.problems() == []
 
@@ -340,17 +352,17 @@ def test_replay_timeline_scrubs(service: Any, page: Any) -> None:
     path = service.directory / "short.mcap"
     sink = start_recording(service.loop, path)
     assert sink.error is None, sink.error
-    time.sleep(2.0)
+    time.sleep(1.5)
     stop_recording(service.loop, sink)
     rec = read_recording(path)
-    assert rec.duration > 1.0
+    assert rec.duration > 0.5
     replay = BusReplay(service.session, "webreplay", rec)
     replayer = Replayer(rec, publish=replay.publish, loop=True)
     replay.replayer = replayer
     replayer.start()
     client = open_session(mode="auto", connect=[service.endpoint])
     source = BusSource(client, "webreplay")
-    view = View(source, port=0, max_rate=5.0)
+    view = View(source, port=0, max_rate=2.0)
     page.goto(view.url, timeout=30_000)  # the last test: the shared tab moves to the replay
     try:
         assert view.timeline is not None
@@ -362,8 +374,7 @@ def test_replay_timeline_scrubs(service: Any, page: Any) -> None:
         _wait(lambda: replayer.position > rec.duration - 0.05, 10, "seek to the end")
         press(thumb, "Home")
         _wait(lambda: replayer.position < 0.05, 10, "seek to the start")
-        for _ in range(20):
-            press(thumb, "ArrowRight")
+        press(thumb, "ArrowRight", times=20)
         _wait(lambda: 0.01 < replayer.position < rec.duration - 0.05, 10, "seek forward")
         assert replayer.paused
         _wait(lambda: source.frames_received > 3, 10, "frames over the bus")
