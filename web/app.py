@@ -27,6 +27,8 @@ Everything binds to 127.0.0.1 unless asked otherwise; port 0 picks a free port
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import logging
 import math
@@ -39,6 +41,7 @@ import viser
 
 from sim.frame import Frame, decode_frame
 from web.controls import (
+    REBUILD_KEYS,
     CommandSender,
     Controls,
     apply_edit_to_settings,
@@ -181,7 +184,9 @@ class View:
 
         info = source.info()
         self.info = info
-        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        # viser prints a banner (and "Server stopped") itself: the CLI prints the URL.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
         self.port = int(self.server.get_port())
         self.host = host
         self.url = f"http://{host}:{self.port}"
@@ -214,7 +219,8 @@ class View:
             self._settings,
             base_position=tuple(float(v) for v in base.get("position", self._center)),
             gizmo_scale=self._gizmo_scale(info),
-            density_supported=_command_accepted({"hair": {"density": 1.0}}),
+            density_supported=_command_accepted({"hair": {"density": 1.0}})
+            and self._settings.get("base_kind") != "explicit",
             record_supported=_can_record(source),
             live=not self.replay,
         )
@@ -292,7 +298,7 @@ class View:
         verts = _as_array(surface.get("vertices"), np.float64, 3)
         if verts is None:
             return 0.15
-        return max(0.05, 0.6 * float(np.max(verts.max(axis=0) - verts.min(axis=0))))
+        return max(0.05, 0.35 * float(np.max(verts.max(axis=0) - verts.min(axis=0))))
 
     def _add_base(self, info: dict[str, Any]) -> None:
         """The base surface (base frame), one mesh per distinct face colour."""
@@ -391,9 +397,7 @@ class View:
         if reply.get("ok"):
             apply_edit_to_settings(self._settings, command)
             hair = command.get("hair")
-            if isinstance(hair, dict) and (
-                "color" in hair or "length" in hair or "segments" in hair
-            ):
+            if isinstance(hair, dict) and any(k in hair for k in ("color", *REBUILD_KEYS)):
                 self._info_stale.set()
         self.controls.on_result(command, reply, client)
 
@@ -508,7 +512,8 @@ class View:
             self.timeline.close()
         self._draw_thread.join(timeout=5.0)
         self._stats_thread.join(timeout=5.0)
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server.stop()
 
     def __enter__(self) -> View:
         return self
@@ -577,6 +582,7 @@ def settings_from_info(info: dict[str, Any], stats: dict[str, Any]) -> dict[str,
                     "scripted": spec.base.motion.kind != "none",
                 },
                 "scripted_motion": spec.base.motion.kind != "none",
+                "base_kind": spec.base.kind,
             }
     for key in ("integrator", "substeps", "dt", "paused"):
         if key in stats:

@@ -52,6 +52,10 @@ ResultFn = Callable[[dict[str, Any], dict[str, Any], "viser.ClientHandle | None"
 
 # Recent user input protects a control from being overwritten by a sync [s].
 SYNC_HOLD_S = 1.0
+# A warning stays in the status line at least this long [s].
+STATUS_HOLD_S = 5.0
+# Hair keys whose commands rebuild the hair (strands restart at rest).
+REBUILD_KEYS = ("length", "segments", "density")
 # Commands that rebuild the hair are sent at most this often [s].
 REBUILD_INTERVAL_S = 0.3
 
@@ -118,6 +122,7 @@ def settings_from_simulation(sim: Any) -> dict[str, Any]:
             "scripted": bool(c.base_scripted),
         },
         "scripted_motion": spec.base.motion.kind != "none",
+        "base_kind": spec.base.kind,
     }
 
 
@@ -236,7 +241,7 @@ class CommandSender:
 def _rebuild_wait(key: str, cmd: dict[str, Any], last: float, now: float) -> float:
     """Seconds a command must still wait (rebuilds are paced), <= 0 to send now."""
     hair = cmd.get("hair")
-    if isinstance(hair, dict) and ("length" in hair or "segments" in hair):
+    if isinstance(hair, dict) and any(k in hair for k in REBUILD_KEYS):
         return last + REBUILD_INTERVAL_S - now
     return 0.0
 
@@ -266,6 +271,7 @@ RANGES = {
     "drag": ControlRange("Drag", 0.0, 0.05),
     "length": ControlRange("Length", 0.02, 1.5),
     "segments": ControlRange("Segments", 2, 64),
+    "density": ControlRange("Density", 0.1, 3.0),
     "substeps": ControlRange("Substeps", 1, 64),
     "gravity": ControlRange("Gravity", -100.0, 100.0),
 }
@@ -304,6 +310,7 @@ class Controls:
     ) -> None:
         self.server = server
         self.live = live
+        self._sticky_until = 0.0
         self.sender = sender
         self.settings: dict[str, Any] = {}
         self._touched: dict[str, float] = {}
@@ -431,8 +438,8 @@ class Controls:
                 0.1,
                 1.0,
                 disabled=not density_supported,
-                hint="Strands per area relative to the scene's"
-                + ("" if density_supported else " (not in the server's command vocabulary yet)"),
+                hint="Strand count relative to the scene's (the roots are grown again)"
+                + ("" if density_supported else "; not available for this scene or server"),
             )
         self.stiffness.on_update(self._user(self._send_stiffness))
         self.damping.on_update(
@@ -626,7 +633,8 @@ class Controls:
         self._send(event, {"hair": {"color": srgb_to_linear(self.color.value)}}, key="hair.color")
 
     def _send_density(self, event: Any) -> None:
-        self._send(event, {"hair": {"density": float(self.density.value)}}, key="hair.density")
+        v = self._clamped(event, self.density, float(self.density.value), RANGES["density"])
+        self._send(event, {"hair": {"density": v}}, key="hair.density")
 
     def _send_integrator(self, event: Any) -> None:
         self._send(event, {"integrator": str(self.integrator.value)}, key="integrator")
@@ -659,7 +667,7 @@ class Controls:
     def notify(self, event_or_client: Any, title: str, body: str, *, color: str = "red") -> None:
         """A notification to the person who acted (if still connected) and the status line."""
         client = getattr(event_or_client, "client", event_or_client)
-        self.set_status(f"{title}: {body}", ok=color != "red")
+        self._warn(f"{title}: {body}", ok=color != "red")
         if client is None:
             return
         try:
@@ -668,7 +676,18 @@ class Controls:
             log.debug("notification not delivered: %s", exc)
 
     def set_status(self, text: str, *, ok: bool = True) -> None:
+        """Show a line at the top of the panel. A warning (ok False, or a clamp) stays
+        for a few seconds: routine "applied ..." lines do not overwrite it at once."""
+        now = time.monotonic()
+        if ok and now < self._sticky_until and not text.startswith("!"):
+            return
+        text = text.lstrip("!")
         self.status.content = f"**Status:** {'' if ok else '⚠ '}{_mark(text)}"
+
+    def _warn(self, text: str, *, ok: bool) -> None:
+        self._sticky_until = 0.0
+        self.set_status("!" + text, ok=ok)
+        self._sticky_until = time.monotonic() + STATUS_HOLD_S
 
     def on_result(
         self, command: dict[str, Any], reply: dict[str, Any], client: viser.ClientHandle | None
