@@ -310,7 +310,7 @@ def screenshot(scene: str, path: str, *, seconds: float = 12.0, width: int = 120
     sim.warm_up()
     loop = Loop(sim, name="shot")
     loop.start()
-    view = View(loop, port=0)
+    view = View(loop, port=0, max_rate=4.0)
     try:
         with sync_playwright() as p:
             browser = _launch(p)
@@ -318,14 +318,16 @@ def screenshot(scene: str, path: str, *, seconds: float = 12.0, width: int = 120
             page.goto(view.url)
             page.get_by_role("slider").first.wait_for(timeout=60_000)
             time.sleep(seconds)
+            loop.submit_command({"pause": True})  # hold still: software WebGL catches up
+            time.sleep(3.0)
             page.evaluate(
                 """() => { for (const b of document.querySelectorAll('button')) { let p = b;
                 for (let i = 0; i < 4 && p; i++) { p = p.parentElement;
                 if (p && p.textContent.includes('Software WebGL') && p.textContent.length < 400)
                 { b.click(); return; } } } }"""
             )
-            time.sleep(1.5)
-            page.screenshot(path=path)
+            time.sleep(2.0)
+            page.screenshot(path=path, timeout=180_000)
             browser.close()
     finally:
         view.close()

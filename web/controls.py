@@ -330,8 +330,8 @@ class Controls:
         with gui.add_folder("Wind", order=1):
             self.wind_speed = gui.add_slider(
                 "Wind speed [m/s]",
-                0.0,
-                30.0,
+                RANGES["wind_speed"].low,
+                RANGES["wind_speed"].high,
                 0.1,
                 _fit(speed, RANGES["wind_speed"]),
                 hint="Air speed of the wind; drag acts on hair moving relative to the air",
@@ -354,8 +354,8 @@ class Controls:
             )
             self.turbulence = gui.add_slider(
                 "Turbulence",
-                0.0,
-                1.0,
+                RANGES["turbulence"].low,
+                RANGES["turbulence"].high,
                 0.01,
                 _fit(float(s.get("wind", {}).get("turbulence", 0.0)), RANGES["turbulence"]),
                 hint="Gust strength, relative to the wind speed (at least 1 m/s)",
@@ -370,8 +370,8 @@ class Controls:
                 "Gravity [m/s²]",
                 _fit3(g, RANGES["gravity"]),
                 step=0.01,
-                min=(-100.0,) * 3,
-                max=(100.0,) * 3,
+                min=(RANGES["gravity"].low,) * 3,
+                max=(RANGES["gravity"].high,) * 3,
                 hint="Gravitational acceleration, world frame (z is up)",
             )
             self.gravity_off = gui.add_button("Zero gravity", hint="Set gravity to 0")
@@ -387,24 +387,24 @@ class Controls:
             ei = float(hair.get("bend_stiffness", 4e-9))
             self.stiffness = gui.add_slider(
                 "Stiffness log₁₀ EI [N m²]",
-                -11.0,
-                -3.0,
+                RANGES["stiffness"].low,
+                RANGES["stiffness"].high,
                 0.05,
                 _fit(round(math.log10(ei), 2) if ei > 0 else -11.0, RANGES["stiffness"]),
                 hint="Bending stiffness EI of a strand (log10): a human hair is ~4e-9 (-8.4)",
             )
             self.damping = gui.add_slider(
                 "Damping [1/s]",
-                0.0,
-                50.0,
+                RANGES["damping"].low,
+                RANGES["damping"].high,
                 0.05,
                 _fit(float(hair.get("damping", 0.0)), RANGES["damping"]),
                 hint="Velocity damping: force = -damping x mass x velocity",
             )
             self.drag = gui.add_slider(
                 "Drag [N s/m²]",
-                0.0,
-                0.05,
+                RANGES["drag"].low,
+                RANGES["drag"].high,
                 0.0001,
                 _fit(float(hair.get("drag", 1e-4)), RANGES["drag"]),
                 hint="Air resistance per metre of hair, relative to the moving air",
@@ -417,25 +417,25 @@ class Controls:
             gui.add_markdown("*Rebuild the hair (strands restart at rest):*")
             self.length = gui.add_slider(
                 "Length [m]",
-                0.02,
-                1.5,
+                RANGES["length"].low,
+                RANGES["length"].high,
                 0.01,
                 _fit(float(hair.get("length", 0.3)), RANGES["length"]),
                 hint="Default strand length; per-root variation is kept in proportion",
             )
             self.segments = gui.add_slider(
                 "Segments",
-                2,
-                64,
+                int(RANGES["segments"].low),
+                int(RANGES["segments"].high),
                 1,
                 int(_fit(float(hair.get("segments", 16)), RANGES["segments"])),
                 hint="Simulated segments per strand",
             )
             self.density = gui.add_slider(
                 "Density",
-                0.1,
-                2.0,
-                0.1,
+                RANGES["density"].low,
+                RANGES["density"].high,
+                0.05,
                 1.0,
                 disabled=not density_supported,
                 hint="Strand count relative to the scene's (the roots are grown again)"
@@ -467,8 +467,8 @@ class Controls:
             )
             self.substeps = gui.add_slider(
                 "Substeps",
-                1,
-                64,
+                int(RANGES["substeps"].low),
+                int(RANGES["substeps"].high),
                 1,
                 int(_fit(float(s.get("substeps", 1)), RANGES["substeps"])),
                 hint="Solver steps per frame",
