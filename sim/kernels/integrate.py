@@ -213,39 +213,26 @@ def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):
 
 @njit(cache=True, fastmath=True)
 def _solve_stretch_direct(
-    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, lam, diag, upper, rhs
-):  # outputs: pos, lam; scratch tangent, diag, upper, rhs (per vertex, strand a..b-1)
+    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, length, lam, diag, upper, rhs
+):  # outputs: pos, lam; scratch tangent, length, diag, upper, rhs (strand a..b-1)
     """All stretch constraints of a strand at once: one Newton step of the XPBD system
-    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain, solved by the
-    Thomas algorithm. Gauss-Seidel needs O(n) sweeps to pass a tension along a strand;
-    this needs one."""
-    m = b - 1 - a
-    if m <= 0:
+    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain (neighbours
+    couple through their shared vertex: -w_{j+1} t_j . t_{j+1}), solved by the Thomas
+    algorithm. Gauss-Seidel needs O(n) sweeps to pass a tension along a strand; this
+    needs one."""
+    if b - 1 - a <= 0:
         return
+    compute_edges(pos, a, b, tangent, length)
     for j in range(a, b - 1):
-        ex = pos[j + 1, 0] - pos[j, 0]
-        ey = pos[j + 1, 1] - pos[j, 1]
-        ez = pos[j + 1, 2] - pos[j, 2]
-        l = math.sqrt(ex * ex + ey * ey + ez * ez)
-        inv = 1.0 / l if l > 1e-30 else 0.0
-        tangent[j, 0] = ex * inv
-        tangent[j, 1] = ey * inv
-        tangent[j, 2] = ez * inv
         alpha = inv_h2 / stretch_k[j]
         diag[j] = inv_mass[j] + inv_mass[j + 1] + alpha
-        rhs[j] = -(l - rest_length[j]) - alpha * lam[j]
+        rhs[j] = -(length[j] - rest_length[j]) - alpha * lam[j]
         if j + 1 < b - 1:
             upper[j] = -inv_mass[j + 1] * (
-                tangent[j, 0] * (pos[j + 2, 0] - pos[j + 1, 0])
-                + tangent[j, 1] * (pos[j + 2, 1] - pos[j + 1, 1])
-                + tangent[j, 2] * (pos[j + 2, 2] - pos[j + 1, 2])
+                tangent[j, 0] * tangent[j + 1, 0]
+                + tangent[j, 1] * tangent[j + 1, 1]
+                + tangent[j, 2] * tangent[j + 1, 2]
             )
-            nl = math.sqrt(
-                (pos[j + 2, 0] - pos[j + 1, 0]) ** 2
-                + (pos[j + 2, 1] - pos[j + 1, 1]) ** 2
-                + (pos[j + 2, 2] - pos[j + 1, 2]) ** 2
-            )
-            upper[j] = upper[j] / nl if nl > 1e-30 else 0.0
     # Thomas: forward elimination (symmetric tridiagonal), then back substitution
     for j in range(a + 1, b - 1):
         w = upper[j - 1] / diag[j - 1]
@@ -331,7 +318,7 @@ def step_pbd(
             first_bend = a if clamped else a + 1
             for _ in range(iterations):
                 _solve_stretch_direct(
-                    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent,
+                    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, length,
                     lam_stretch, diag, upper, rhs,
                 )  # fmt: skip
                 for j in range(a, b - 1):
