@@ -10,8 +10,10 @@ headless Debian chromium (software WebGL, flags of DESIGN §6) opens the page. A
 script counts, inside the page, the websocket messages and bytes that arrive and the
 animation frames drawn (requestAnimationFrame). Reported: hair updates per second
 arriving in the page (messages at least half the size of one update), bytes per update,
-the rendered frame rate, and the server-side cost of one update (spline sampling,
-segments, colours when due, viser's copies, as measured around `View.draw`).
+the rendered frame rate, and the server-side cost of one update: the wall time of
+`View.draw` (spline sampling, segments, colours when due, viser's copies) and the
+Python process's CPU time per update (that plus viser's serialisation and socket
+writes on its event-loop thread).
 
 Part 2, loop slowdown: the real `server.loop.Loop` on the same scene, measured alone,
 with a view attached (no page), and with the view and one page, for SECONDS each;
@@ -93,6 +95,11 @@ COUNTER_JS = """
 """
 
 
+def counter_js(big_bytes: int) -> str:
+    """The page's counter script; socket messages of at least `big_bytes` count as hair."""
+    return COUNTER_JS.replace("${BIG_BYTES}", str(int(big_bytes)))
+
+
 def bench_scene_text(strands: int, vertices: int) -> str:
     """The head scene with `strands` strands of `vertices` masses."""
     from sim.scene import SCENES_DIR
@@ -109,7 +116,9 @@ def make_simulation(strands: int, vertices: int) -> Any:
     from sim.simulation import Simulation
 
     text = bench_scene_text(strands, vertices)
-    spec = parse_scene(tomllib.loads(text), name="bench", source=SCENES_DIR / "head.toml", text=text)
+    spec = parse_scene(
+        tomllib.loads(text), name="bench", source=SCENES_DIR / "head.toml", text=text
+    )
     sim = Simulation(spec)
     sim.warm_up()
     return sim
@@ -202,13 +211,17 @@ def measure_view(
         with sync_playwright() as p:
             browser = _launch(p)
             page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
-            page.add_init_script(COUNTER_JS.replace("${BIG_BYTES}", str(update_bytes // 2)))
+            page.add_init_script(counter_js(update_bytes // 2))
             page.goto(view.url)
-            page.wait_for_function("() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000)
+            page.wait_for_function(
+                "() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000
+            )
             time.sleep(2.0)  # past the initial scene
             a = _page_counts(page)
             u0, s0, w0 = view.updates, view.update_seconds, time.perf_counter()
+            c0 = time.process_time()
             time.sleep(seconds)
+            c1 = time.process_time()
             u1, s1, w1 = view.updates, view.update_seconds, time.perf_counter()
             b = _page_counts(page)
             browser.close()
@@ -227,6 +240,8 @@ def measure_view(
         "offered_per_s": 60.0,
         "sent_per_s": (u1 - u0) / (w1 - w0),
         "server_ms_per_update": 1e3 * (s1 - s0) / max(u1 - u0, 1),
+        "process_cpu_ms_per_update": 1e3 * (c1 - c0) / max(u1 - u0, 1),
+        "process_cpu_cores": (c1 - c0) / (w1 - w0),
         "points_bytes_per_update": update_bytes,
         "page_hair_updates_per_s": hair / span,
         "page_points_bytes_per_update": (b["bytes"] - a["bytes"]) / max(hair, 1),
@@ -242,12 +257,13 @@ def measure_view(
 
 def _loop_rate(loop: Any, seconds: float) -> dict[str, float]:
     f0, t0 = loop.frames, time.perf_counter()
-    s0 = loop.sim.stats.wall_seconds
+    s0, c0 = loop.sim.stats.wall_seconds, time.process_time()
     time.sleep(seconds)
     f1, t1 = loop.frames, time.perf_counter()
-    s1 = loop.sim.stats.wall_seconds
+    s1, c1 = loop.sim.stats.wall_seconds, time.process_time()
     return {
         "fps": (f1 - f0) / (t1 - t0),
+        "process_cpu_cores": (c1 - c0) / (t1 - t0),
         "ms_per_frame": 1e3 * (s1 - s0) / max(f1 - f0, 1),
         "slow_offers": int(loop.sinks.slow_offers),
     }
@@ -274,7 +290,7 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
             with sync_playwright() as p:
                 browser = _launch(p)
                 page = browser.new_page(viewport={"width": 1000, "height": 700})
-                page.add_init_script(COUNTER_JS)
+                page.add_init_script(counter_js(1_000_000))
                 page.goto(view.url)
                 page.wait_for_function(
                     "() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000
@@ -297,7 +313,9 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
     return out
 
 
-def screenshot(scene: str, path: str, *, seconds: float = 12.0, width: int = 1200, height: int = 800) -> None:
+def screenshot(
+    scene: str, path: str, *, seconds: float = 12.0, width: int = 1200, height: int = 800
+) -> None:
     """A picture of SCENE in the page (the panel open, the WebGL notice closed)."""
     from playwright.sync_api import sync_playwright
 
@@ -342,7 +360,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--skip-loop", action="store_true", help="part 1 only")
     ap.add_argument(
-        "--viewport", type=int, nargs=2, default=(1000, 700), metavar=("W", "H"),
+        "--viewport",
+        type=int,
+        nargs=2,
+        default=(1000, 700),
+        metavar=("W", "H"),
         help="page size in pixels (software WebGL cost grows with it)",
     )
     ap.add_argument("--json", action="store_true")
@@ -356,8 +378,11 @@ def main(argv: list[str] | None = None) -> int:
             args.strands, args.vertices, args.seconds, args.spline_factor, tuple(args.viewport)
         )
     }
+    print(json.dumps(results["view"]), file=sys.stderr, flush=True)
     if not args.skip_loop:
-        results["loop"] = measure_loop(args.strands, args.vertices, args.seconds, args.spline_factor)
+        results["loop"] = measure_loop(
+            args.strands, args.vertices, args.seconds, args.spline_factor
+        )
     if args.json:
         print(json.dumps(results))
     else:

@@ -233,6 +233,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     bus = Bus(loop, session, name="webunit", stats_interval=0.3)
     loop.start()
     view = start_view(loop, port=0, spline_factor=2)
+    view.idle_when_unwatched = False  # no browser here: draw anyway
     try:
         yield SimpleNamespace(loop=loop, sim=sim, view=view, endpoint=endpoint, session=session)
     finally:
@@ -241,6 +242,29 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         bus.close()
         loop.stop()
         session.close()
+
+
+def test_unwatched_view_draws_nothing(served: Any) -> None:
+    from web.app import View
+
+    class Source:
+        sinks = served.loop.sinks
+
+        def info(self) -> dict[str, Any]:
+            return served.loop.info()
+
+        def stats(self) -> dict[str, Any]:
+            return served.loop.stats()
+
+        def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+            return served.loop.submit_command(obj)
+
+    view = View(Source(), port=0)
+    try:
+        _wait(lambda: view._sink.offered > 10, 10, "frames offered")
+        assert view.updates == 0 and view._parked is not None
+    finally:
+        view.close()
 
 
 def test_view_binds_loopback_on_a_free_port_and_draws(served: Any) -> None:
@@ -361,7 +385,7 @@ def test_attach_over_zenoh(served: Any) -> None:
 
     client_session = open_session(mode="auto", connect=[served.endpoint])
     source = BusSource(client_session, "webunit", timeout=5.0)
-    view = View(source, port=0, max_rate=10)
+    view = View(source, port=0, max_rate=10, idle_when_unwatched=False)
     try:
         assert source.info()["strand_count"] == served.sim.model.strand_count
         _wait(lambda: view.updates > 3, 15, "frames over the bus drawn")

@@ -54,6 +54,8 @@ __all__ = ["BusSource", "View", "register", "start_view"]
 
 log = logging.getLogger("hairsim.web")
 
+# [s] longest wait for the pages to take the previous hair update before the next.
+CATCH_UP_TIMEOUT_S = 0.5
 DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the camera
 
 
@@ -81,6 +83,11 @@ class _LatestFrame:
         if frame is not None:
             self.taken += 1
         return frame
+
+    @property
+    def pending(self) -> bool:
+        """A frame waits to be taken."""
+        return self._frame is not None
 
     @property
     def dropped(self) -> int:
@@ -141,6 +148,7 @@ class View:
         thickness: hair line thickness [pixels] (screen units: a strand never thins below
             its colour's full strength, which thin world-unit lines do against the background).
         max_rate: hair updates per second at most (the newest frame is drawn).
+        idle_when_unwatched: draw nothing while no page is connected.
 
     Attributes:
         url: the page's address, ``http://host:port``.
@@ -161,6 +169,7 @@ class View:
         shade_interval: float = 0.5,
         thickness: float = 2.0,
         max_rate: float = 60.0,
+        idle_when_unwatched: bool = True,
     ) -> None:
         if spline_factor < 1:
             raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
@@ -172,6 +181,9 @@ class View:
         if not max_rate > 0:
             raise ValueError(f"max_rate must be > 0, got {max_rate}")
         self.min_interval = 1.0 / float(max_rate)
+        self.idle_when_unwatched = bool(idle_when_unwatched)
+        self._parked: Frame | None = None
+        self._last_message_id: int | None = None
         self._closed = threading.Event()
         self._info_stale = threading.Event()
         self._eye = DEFAULT_CAMERA_DIR / np.linalg.norm(DEFAULT_CAMERA_DIR)
@@ -386,6 +398,9 @@ class View:
             client.camera.on_update(moved)
         except Exception as exc:
             log.debug("camera callback not attached: %s", exc)
+        parked, self._parked = self._parked, None
+        if parked is not None and not self._slot.pending:
+            self._slot.put(parked)  # the newest frame, drawn for the new page
 
     # -- commands ----------------------------------------------------------------------
     def _submit(self, command: dict[str, Any]) -> dict[str, Any]:
@@ -403,13 +418,25 @@ class View:
 
     # -- drawing -----------------------------------------------------------------------
     def _draw_loop(self) -> None:
+        """Draw the newest frame whenever the pages have taken the previous update.
+
+        viser keeps one unsent value per property (newer replaces older), so sending
+        faster than a page reads only burns CPU here: the loop waits until every
+        client's send cursor has passed the last hair update (bounded by
+        `CATCH_UP_TIMEOUT_S`), then takes the newest frame. With no page open it
+        parks the newest frame and draws it when a page connects.
+        """
         last = -1e9
         while not self._closed.is_set():
             wait = last + self.min_interval - time.monotonic()
             if wait > 0 and self._closed.wait(wait):
                 return
+            self._wait_for_clients()
             frame = self._slot.take(timeout=0.25)
             if frame is None or self._closed.is_set():
+                continue
+            if self.idle_when_unwatched and not self.server.get_clients():
+                self._parked = frame  # nobody looks: draw it when someone does
                 continue
             last = time.monotonic()
             try:
@@ -423,6 +450,25 @@ class View:
                         self._draw_errors,
                         exc,
                     )
+
+    def _send_cursor_lag(self) -> int:
+        """Messages between the last hair update and the slowest page's send cursor
+        (0: every page has taken it). Reads viser's broadcast buffer, a private
+        structure: anything unexpected counts as caught up."""
+        try:
+            buffer = self.server._websock_server._broadcast_buffer  # type: ignore[attr-defined]
+            cursors = list(buffer.generator_cursors.values())
+        except Exception:
+            return 0
+        if not cursors or self._last_message_id is None:
+            return 0
+        return max(0, self._last_message_id - min(cursors))
+
+    def _wait_for_clients(self) -> None:
+        end = time.monotonic() + CATCH_UP_TIMEOUT_S
+        while self._send_cursor_lag() > 0 and time.monotonic() < end:
+            if self._closed.wait(0.002):
+                return
 
     def draw(self, frame: Frame) -> None:
         """Send one frame's hair (and base pose) to the page."""
@@ -460,6 +506,11 @@ class View:
                 self._frames_carry_pose = True
                 self._base_frame.position, self._base_frame.wxyz = pose
         self.server.flush()
+        try:
+            buffer = self.server._websock_server._broadcast_buffer  # type: ignore[attr-defined]
+            self._last_message_id = int(buffer.message_counter) - 1
+        except Exception:
+            self._last_message_id = None
         self.updates += 1
         self.update_seconds += time.perf_counter() - t0
         self._ups_window.append(now)
