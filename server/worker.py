@@ -64,11 +64,12 @@ __all__ = [
 
 log = logging.getLogger("hairsim.worker")
 
-PART_MAGIC = b"HSP1"
-# magic, header length, seq, frame index, time, first partition, end partition (exclusive),
-# partition count, itemsize, vertex start, vertex count, model vertex count, resets, steps,
-# base position (3), base quaternion (4), max_stretch, max_speed, max_penetration
-_PART = struct.Struct("<4sIQQdHHHHIIIIQ3d4d3d")
+PART_MAGIC = b"HSP2"
+# magic, header length, coordinator session (16 ASCII bytes), seq, frame index, time, first
+# partition, end partition (exclusive), partition count, itemsize, vertex start, vertex count,
+# model vertex count, resets, steps, base position (3), base quaternion (4), max_stretch,
+# max_speed, max_penetration
+_PART = struct.Struct("<4sI16sQQdHHHHIIIIQ3d4d3d")
 _ITEM_DTYPES = {4: np.dtype("<f4"), 8: np.dtype("<f8")}
 
 
@@ -157,6 +158,7 @@ class Part:
     base_quat: np.ndarray  # (4,) w, x, y, z
     measures: tuple[float, float, float]  # max_stretch, max_speed, max_penetration (NaN: none)
     positions: np.ndarray  # [m] (vertex_count, 3), model dtype
+    session: str = ""  # the coordinator session whose tick this answers
 
 
 def encode_part(
@@ -165,8 +167,10 @@ def encode_part(
     *,
     seq: int,
     measures: tuple[float, float, float] | None = None,
+    session: str = "",
 ) -> bytes:
-    """The part message of `frame` (a frame of `sim`): header, then its vertices raw."""
+    """The part message of `frame` (a frame of `sim`) for tick `seq` of coordinator
+    `session`: header, then its vertices raw."""
     a, b = sim.vertex_range
     first, end = sim.partition_range
     positions = np.ascontiguousarray(frame.positions[a:b])
@@ -177,6 +181,7 @@ def encode_part(
     header = _PART.pack(
         PART_MAGIC,
         _PART.size,
+        session.encode("ascii", "replace")[:16].ljust(16, b"\0"),
         int(seq),
         int(frame.index),
         float(frame.time),
@@ -203,11 +208,13 @@ def decode_part(data: bytes) -> Part:
     if len(data) < _PART.size or data[:4] != PART_MAGIC:
         raise ValueError(f"not a part message ({len(data)} bytes, magic {data[:4]!r})")
     fields = _PART.unpack_from(data, 0)
-    (_, header_len, seq, index, t, first, end, pcount, itemsize, start, count, vtotal) = fields[:12]
-    resets, steps = fields[12], fields[13]
-    base_pos = np.array(fields[14:17])
-    base_quat = np.array(fields[17:21])
-    measures = (float(fields[21]), float(fields[22]), float(fields[23]))
+    (_, header_len, raw_session, seq, index, t, first, end, pcount, itemsize, start, count,
+     vtotal) = fields[:13]  # fmt: skip
+    resets, steps = fields[13], fields[14]
+    base_pos = np.array(fields[15:18])
+    base_quat = np.array(fields[18:22])
+    measures = (float(fields[22]), float(fields[23]), float(fields[24]))
+    session = raw_session.rstrip(b"\0").decode("ascii", "replace")
     dtype = _ITEM_DTYPES.get(itemsize)
     if dtype is None or header_len < _PART.size:
         raise ValueError(f"part: bad itemsize {itemsize} or header length {header_len}")
@@ -229,6 +236,7 @@ def decode_part(data: bytes) -> Part:
         base_quat=base_quat,
         measures=measures,
         positions=positions.reshape(count, 3),
+        session=session,
     )
 
 
@@ -254,6 +262,7 @@ class Worker:
         self.fingerprint = scene_fingerprint(spec)
         self.sim = SimulationPartial(spec, first, end)
         self.sim.warm_up()
+        self._warm_other_integrators()
         self.coordinator: str | None = None
         self.last_seq = 0
         self.last_part: bytes | None = None
@@ -271,6 +280,20 @@ class Worker:
             self.keys.tick, lambda s: self._ticks.put(s.payload.to_bytes())
         )
         self._announce = session.declare_queryable(self.keys.worker(first), self._on_announce)
+
+    def _warm_other_integrators(self) -> None:
+        """Compile the kernels of the integrators this scene does not start with, now: an
+        ``integrator`` command must not stall a tick for a cold compile (seconds on a loaded
+        machine, longer than the coordinator waits)."""
+        current = self.spec.simulation.integrator
+        for integrator in ("implicit", "pbd", "explicit"):
+            if integrator == current:
+                continue
+            try:
+                spec = self.spec.with_simulation(integrator=integrator)
+                SimulationPartial(spec, self.first, self.end).warm_up()
+            except Exception:  # only a head start: a failure here costs time later, no more
+                log.debug("warm-up of %s kernels failed", integrator, exc_info=True)
 
     def describe(self) -> dict[str, Any]:
         """What the worker/<k> queryable answers."""
@@ -337,7 +360,7 @@ class Worker:
         if tick.get("measure"):
             m = self.sim.measure()
             measures = (m["max_stretch"], m["max_speed"], m["max_penetration"])
-        part = encode_part(self.sim, frame, seq=seq, measures=measures)
+        part = encode_part(self.sim, frame, seq=seq, measures=measures, session=session)
         self._part_pub.put(part)
         self.last_seq, self.last_part = seq, part
         self.ticks += 1
@@ -395,6 +418,8 @@ class SimulationDistributed:
         self.seq = 0
         # a tick sent whose parts are missing: (seq, message, its edits)
         self._pending: tuple[int, bytes, list[dict[str, Any]]] | None = None
+        self._gathered: dict[int, Part] = {}  # parts of tick `_gathered_seq` received so far
+        self._gathered_seq = 0
         self._edits: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self._parts: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._measures = {"max_stretch": 0.0, "max_speed": 0.0, "max_penetration": 0.0}
@@ -514,11 +539,15 @@ class SimulationDistributed:
 
     def _collect(self, seq: int, payload: bytes) -> dict[int, Part]:
         P = self.local.model.partition_count
+        # Parts gathered so far for this tick, kept across re-sends (and across calls, see
+        # `step_frame`): a worker that answered need not answer again within the next try,
+        # and a part of another tick or another coordinator's session is never taken.
+        parts = self._gathered if self._gathered_seq == seq else {}
+        self._gathered, self._gathered_seq = parts, seq
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retried_ticks += 1
             self._tick_pub.put(payload)
-            parts: dict[int, Part] = {}
             deadline = time.monotonic() + self.timeout
             while True:
                 at = 0
@@ -538,7 +567,7 @@ class SimulationDistributed:
                     part = decode_part(data)
                 except ValueError:
                     continue
-                if part.seq == seq:
+                if part.seq == seq and part.session == self.session_id:
                     parts[part.first] = part
             self.missing = [p for p in range(P) if not any(
                 q.first <= p < q.end for q in parts.values()

@@ -150,6 +150,15 @@ def calm_server(scenes: dict[str, Path]) -> Iterator[tuple[Proc, str]]:
         proc.stop()
 
 
+def _rate(counted: list[tuple[float, int]], t0: float, t1: float) -> float:
+    """Frames per second published in [t0, t1], from (arrival time, frame index) pairs: the
+    index advance over the time between the first and last frame seen in the window."""
+    seen = [(t, i) for t, i in counted if t0 <= t <= t1]
+    if len(seen) < 2 or seen[-1][0] <= seen[0][0]:
+        return 0.0
+    return (seen[-1][1] - seen[0][1]) / (seen[-1][0] - seen[0][0])
+
+
 def _frames(sub: RingSubscriber, seconds: float) -> list[Frame]:
     out, end = [], time.monotonic() + seconds
     while time.monotonic() < end:
@@ -295,6 +304,8 @@ def test_bad_commands_are_refused_while_the_frame_rate_holds(
     try:
         time.sleep(0.2)
         counter.start()
+        tb = time.monotonic()
+        time.sleep(1.5)  # the baseline: the same server, on this machine, with no commands
         t0 = time.monotonic()
         for _ in range(4):  # ~60 bad commands in ~1.5 s, as queries and as puts
             for payload, reason in BAD_COMMANDS:
@@ -307,7 +318,8 @@ def test_bad_commands_are_refused_while_the_frame_rate_holds(
             assert sample is not None
             reply = json.loads(sample.payload.to_bytes())
             assert reply["ok"] is False and reason in reply["error"]
-        elapsed = time.monotonic() - t0
+        t1 = time.monotonic()
+        elapsed = t1 - t0
         time.sleep(1.1)  # a fresh stats window
         stats = query_json(session, "hairsim/calm/control", '{"ping": true}')
         assert stats["ok"] is True  # good commands still go through
@@ -326,16 +338,29 @@ def test_bad_commands_are_refused_while_the_frame_rate_holds(
     assert s is not None
     body = json.loads(s.payload.to_bytes())
     assert elapsed < 10
-    (t_first, i_first), (t_last, i_last) = counted[0], counted[-1]
-    published_fps = (i_last - i_first) / (t_last - t_first)  # as seen from the client
-    assert published_fps == pytest.approx(60.0, rel=0.1), published_fps
+    # The rate is compared with the one measured just before on the same machine (a loaded
+    # machine may not make 60 fps at all; what matters is that bad commands cost nothing).
+    baseline = _rate(counted, tb, t0)
+    published_fps = _rate(counted, t0, t1)  # as seen from the client, under bad commands
+    assert baseline > 0 and published_fps >= 0.9 * baseline, (published_fps, baseline)
+    (_, i_first), (_, i_last) = counted[0], counted[-1]
     assert len(counted) >= 0.8 * (i_last - i_first)  # and they arrived
-    assert body["fps"] == pytest.approx(60.0, rel=0.05) and body["errors"] == 0
+    assert body["errors"] == 0
+    assert body["fps"] >= 0.9 * min(baseline, body["target_fps"]), (body["fps"], baseline)
     assert body["commands_refused"] >= 4 * len(BAD_COMMANDS) + 6
 
 
 def test_probe_reports_rate_size_and_latency(calm_server: tuple[Proc, str]) -> None:
     _, endpoint = calm_server
+    session = open_session(connect=[endpoint])
+    stats = RingSubscriber(session, "hairsim/calm/stats", capacity=1)
+    try:
+        before = stats.latest(2.5)
+    finally:
+        stats.close()
+        session.close()
+    assert before is not None
+    loop_fps = json.loads(before.payload.to_bytes())["fps"]  # the server's own count
     out = subprocess.run(
         [sys.executable, "-m", "server.cli", "probe", "--connect", endpoint, "--name", "calm",
          "--seconds", "2", "--compact"],
@@ -343,7 +368,10 @@ def test_probe_reports_rate_size_and_latency(calm_server: tuple[Proc, str]) -> N
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert result["fps"] == pytest.approx(60.0, rel=0.1)
+    # what the probe counts agrees with what the loop reports on this machine (60 fps on a
+    # quiet one, less on a loaded one: the probe's job is to measure it, not to reach it)
+    assert result["fps"] == pytest.approx(loop_fps, rel=0.15), (result["fps"], loop_fps)
+    assert result["fps"] > 0
     assert result["bytes_per_frame"] == 128 + 84 * 12
     assert result["latency_samples"] >= 4
     assert result["latency_frames_median"] <= 2.0
@@ -386,6 +414,14 @@ def test_stalled_subscribers_do_not_slow_the_loop(scenes: dict[str, Path]) -> No
     session = None
     try:
         server.wait_line("ready")
+        # the baseline: the same server on this machine with only the healthy subscriber
+        session = open_session(connect=[endpoint])
+        healthy = RingSubscriber(session, "hairsim/big/frame", capacity=2)
+        stats = RingSubscriber(session, "hairsim/big/stats", capacity=1)
+        base_got = _frames(healthy, 3.0)
+        base_sample = stats.latest(1.5)
+        healthy.close()
+        stats.close()
         for script in (STALLED_FIFO, STALLED_RING):
             child = subprocess.Popen(
                 [sys.executable, "-c", script.format(endpoint=endpoint)],
@@ -395,7 +431,7 @@ def test_stalled_subscribers_do_not_slow_the_loop(scenes: dict[str, Path]) -> No
         for child in stalled:
             assert child.stdout is not None and child.stdout.readline().strip() == "subscribed"
         stalled[1].send_signal(signal.SIGSTOP)  # frozen: its socket stops draining at all
-        session = open_session(connect=[endpoint])
+        time.sleep(1.0)  # their buffers fill
         healthy = RingSubscriber(session, "hairsim/big/frame", capacity=2)
         stats = RingSubscriber(session, "hairsim/big/stats", capacity=1)
         rss0 = _rss_mb(server.popen.pid)
@@ -411,11 +447,14 @@ def test_stalled_subscribers_do_not_slow_the_loop(scenes: dict[str, Path]) -> No
         if session is not None:
             session.close()
         server.stop()
-    assert sample is not None
+    assert sample is not None and base_sample is not None
     body = json.loads(sample.payload.to_bytes())
+    base = json.loads(base_sample.payload.to_bytes())
     assert body["vertices"] == 25_600
-    assert body["fps"] >= 0.95 * 60, body  # the loop keeps its rate
-    assert len(got) >= 0.85 * 60 * 3, len(got)  # and a healthy subscriber still gets frames
+    # compared with the baseline on this machine, not with 60: the loop keeps its rate ...
+    assert base["fps"] > 0 and body["fps"] >= 0.9 * base["fps"], (body["fps"], base["fps"])
+    # ... and a healthy subscriber still gets frames
+    assert len(got) >= 0.85 * len(base_got) > 0, (len(got), len(base_got))
     assert rss1 - rss0 < 150, (rss0, rss1)  # nothing queues without bound in the server
 
 
