@@ -25,7 +25,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
     """Unit tangent (V, 3) and length (V,) of each segment j in a..b-2."""
     for j in range(a, b - 1):
@@ -40,7 +40,7 @@ def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
         length[j] = n
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  # outputs: force
     """Hooke springs along each segment: f_{j+1} = -k (l - L) t, f_j = -f_{j+1}."""
     for j in range(a, b - 1):
@@ -59,7 +59,7 @@ def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  #
 ANGLE_FACTOR_MAX = 10.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def angle_factor(d):
     """psi / sin(psi) for a kink |t_i - t_{i-1}| = d = 2 sin(psi / 2).
 
@@ -75,14 +75,14 @@ def angle_factor(d):
     return psi / sp
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _project_div(tx, ty, tz, inv_l, gx, gy, gz):
     """(I - t t^T) g / l."""
     d = tx * gx + ty * gy + tz * gz
     return (gx - d * tx) * inv_l, (gy - d * ty) * inv_l, (gz - d * tz) * inv_l
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def add_bend_forces(
     tangent, length, bend_k, bend_target, root_dir, clamped, a, b, force
 ):  # outputs: force
@@ -130,7 +130,7 @@ def add_bend_forces(
             force[i, 2] += qz
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force):  # outputs: force
     """Gravity m g, air drag -c_d (v - v_air) and damping -c_m v on every vertex."""
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
@@ -143,7 +143,7 @@ def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
         force[i, 2] += m * gz - cd * (vel[i, 2] - air_vel[i, 2]) - cm * vel[i, 2]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def transport_bend_targets(
     tangent, bend_rest, root_frame, clamped, a, b, bend_target
 ):  # outputs: bend_target
@@ -177,7 +177,7 @@ def transport_bend_targets(
     bend_target[b - 1, 2] = 0.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     """Parallel transport of u (perpendicular to t) onto the new tangent n."""
     d = 1.0 + tx * nx + ty * ny + tz * nz
@@ -198,7 +198,7 @@ def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     return ux / m, uy / m, uz / m
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs: bend_rest
     """Inverse of transport_bend_targets on a rest shape: the components (a, b, c) of
     t_i - t_{i-1} in the transported frame (t_{i-1}, u1, u2), so the rest shape has zero
@@ -226,7 +226,7 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
         bend_rest[i, 2] = dx * vx + dy * vy + dz * vz
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def measure_bend_rest_all(
     rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest
 ):

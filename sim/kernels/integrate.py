@@ -24,7 +24,7 @@ from sim.kernels.forces import (
 __all__ = ["step_explicit", "step_pbd", "strand_forces"]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def strand_forces(
     pos,
     vel,
@@ -60,7 +60,7 @@ def strand_forces(
     add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+@njit(cache=True, parallel=True)
 def step_explicit(
     strand_offsets,
     partition_strand_offsets,
@@ -106,7 +106,7 @@ def step_explicit(
                 pos[a, k] = root_pos[s, k]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     """Solve the symmetric 3x3 system S x = r by cofactors."""
     c00 = s11 * s22 - s12 * s12
@@ -125,7 +125,7 @@ def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     return x0, x1, x2
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _edge(pos, j):
     ex = pos[j + 1, 0] - pos[j, 0]
     ey = pos[j + 1, 1] - pos[j, 1]
@@ -135,7 +135,7 @@ def _edge(pos, j):
     return ex * inv, ey * inv, ez * inv, inv
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):
     # outputs: pos, lam
     """XPBD vector constraint C = t_i - t_{i-1} - r_i (3 rows) at vertex i.
@@ -211,7 +211,7 @@ def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):
         pos[i + 1, 2] += wn * (b02 * d0 + b12 * d1 + b22 * d2)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _solve_stretch_direct(
     pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, length, lam, diag, upper, rhs
 ):  # outputs: pos, lam; scratch tangent, length, diag, upper, rhs (strand a..b-1)
@@ -251,7 +251,7 @@ def _solve_stretch_direct(
             pos[j + 1, k] += wb * d * tangent[j, k]
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+@njit(cache=True, parallel=True)
 def step_pbd(
     strand_offsets,
     partition_strand_offsets,
