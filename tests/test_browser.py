@@ -22,14 +22,12 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import playwright.sync_api as playwright_sync
 import pytest
 
-playwright_sync = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium")
-pytestmark = [
-    pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed"),
-    pytest.mark.timeout(120),
-]
+CHROMIUM = shutil.which("chromium")  # Debian chromium, installed by scripts/test
+assert CHROMIUM is not None, "Debian chromium is not installed: run bash scripts/test"
+pytestmark = [pytest.mark.timeout(120)]
 
 CHROMIUM_ARGS = [
     "--headless",

@@ -67,7 +67,7 @@ def _find_data() -> Path:
 
 
 BUNNY = _find_data() / "bunny.obj"
-pytestmark = pytest.mark.skipif(not BUNNY.is_file(), reason="shared/data/bunny.obj missing")
+assert BUNNY.is_file(), f"{BUNNY} missing: the tests need ../shared/data beside the checkout"
 
 SCALE = 0.13  # bunny.obj is about 1.55 wide: this makes it about 0.2 m
 MARGIN = 1e-3  # [m]

@@ -24,7 +24,7 @@ from sim.bases.groom import (
 RATBOY = Path(__file__).resolve().parents[2] / "shared" / "data" / "Ratboy_mohawk.tfx"
 if not RATBOY.exists():  # a checkout next to shared/ or with shared/ inside
     RATBOY = Path(__file__).resolve().parents[1] / "shared" / "data" / "Ratboy_mohawk.tfx"
-needs_ratboy = pytest.mark.skipif(not RATBOY.exists(), reason="shared/data/Ratboy_mohawk.tfx")
+assert RATBOY.exists(), f"{RATBOY} missing: the tests need ../shared/data beside the checkout"
 
 LENGTH_RTOL = 0.01  # resampled strand length vs the original
 
@@ -45,7 +45,6 @@ def _max_turn_deg(points: np.ndarray) -> float:
 # ------------------------------------------------------------------ .tfx
 
 
-@needs_ratboy
 def test_ratboy_counts_and_bounds(ratboy: Groom) -> None:
     assert ratboy.strand_count == 2226
     assert ratboy.point_count == 2226 * 32
@@ -61,7 +60,6 @@ def test_ratboy_counts_and_bounds(ratboy: Groom) -> None:
     )
 
 
-@needs_ratboy
 def test_ratboy_to_metres_z_up(ratboy: Groom) -> None:
     g = scale(to_z_up(ratboy), 0.01)
     assert isinstance(g, Groom)
@@ -75,7 +73,6 @@ def test_ratboy_to_metres_z_up(ratboy: Groom) -> None:
     assert np.array_equal(arr, [[1.0, -3.0, 2.0]])
 
 
-@needs_ratboy
 @pytest.mark.parametrize("segments", [31, 32])
 def test_ratboy_resample_keeps_root_tip_length(ratboy: Groom, segments: int) -> None:
     points, offsets = resample_strands(ratboy.points, ratboy.strand_offsets, segments)
@@ -105,14 +102,12 @@ def test_ratboy_resample_keeps_root_tip_length(ratboy: Groom, segments: int) -> 
     assert np.all(seg <= (old / segments)[:, None] * (1 + 1e-9))
 
 
-@needs_ratboy
 def test_ratboy_resample_fine_all_within_tolerance(ratboy: Groom) -> None:
     points, offsets = resample_strands(ratboy.points, ratboy.strand_offsets, 128)
     old = strand_lengths(ratboy.points, ratboy.strand_offsets)
     assert np.abs(strand_lengths(points, offsets) / old - 1).max() < 0.2 * LENGTH_RTOL
 
 
-@needs_ratboy
 def test_resample_min_length_drops_and_counts(ratboy: Groom) -> None:
     lengths = strand_lengths(ratboy.points, ratboy.strand_offsets)
     points, offsets = resample_strands(ratboy.points, ratboy.strand_offsets, 16, min_length=5.0)
@@ -187,7 +182,6 @@ def test_hair_round_trip_bit_exact(
     assert first.read_bytes() == second.read_bytes()
 
 
-@needs_ratboy
 def test_hair_round_trip_ratboy(tmp_path: Path, ratboy: Groom) -> None:
     path = tmp_path / "ratboy.hair"
     write_hair(path, ratboy)
@@ -228,7 +222,6 @@ def test_hair_errors(tmp_path: Path) -> None:
 # ------------------------------------------------------------- .tfx errors
 
 
-@needs_ratboy
 def test_tfx_errors(tmp_path: Path) -> None:
     good = RATBOY.read_bytes()
 

@@ -36,7 +36,7 @@ SUZANNE = DATA / "suzanne.obj"
 BUNNY = DATA / "bunny.obj"
 ROBOT = DATA / "RobotExpressive.glb"
 
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared/data meshes not present")
+assert DATA.is_dir(), f"{DATA} missing: the tests need ../shared/data beside the checkout"
 
 
 @pytest.fixture(scope="module")
