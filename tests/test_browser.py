@@ -13,7 +13,6 @@ from __future__ import annotations
 import io
 import logging
 import shutil
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,6 +23,8 @@ from typing import Any
 import numpy as np
 import playwright.sync_api as playwright_sync
 import pytest
+
+from tests.processes import free_port as _free_port
 
 CHROMIUM = shutil.which("chromium")  # Debian chromium, installed by scripts/test
 assert CHROMIUM is not None, "Debian chromium is not installed: run bash scripts/test"
@@ -40,12 +41,6 @@ CHROMIUM_ARGS = [
 ]
 HAIR_RGB = (0.9, 0.25, 0.0)  # linear; drawn orange, a colour nothing else on the page has
 NAME = "webtest"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait(predicate: Callable[[], Any], timeout: float, what: str, poll: float = 0.05) -> Any:

@@ -30,14 +30,9 @@ from server.loop import Loop
 from sim.frame import decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
+from tests.processes import free_port as _free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _listening_tcp(pid: int | str = "self") -> list[tuple[str, int]]:

@@ -8,10 +8,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import queue
 import re
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -29,9 +27,8 @@ from server.loop import Loop
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
-
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
+from tests.processes import ENV, ROOT, Proc
+from tests.processes import free_port as _free_port
 
 CALM = """
 [simulation]
@@ -73,62 +70,6 @@ kind = "explicit"
 roots = [{roots}]
 directions = [[0.0, 0.0, -1.0]]
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Proc:
-    """A `python -m server.cli ...` child whose output lines are collected by a thread."""
-
-    def __init__(self, *args: str) -> None:
-        self.args = args
-        self.popen = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", *args],
-            cwd=ROOT,
-            env=ENV,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._q: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.popen.stdout is not None
-        for line in self.popen.stdout:
-            self.lines.append(line.rstrip("\n"))
-            self._q.put(line)
-        self._q.put(None)
-
-    def wait_line(self, prefix: str, timeout: float = 40.0) -> str:
-        deadline = time.monotonic() + timeout
-        for line in self.lines:
-            if line.startswith(prefix):
-                return line
-        while time.monotonic() < deadline:
-            try:
-                line = self._q.get(timeout=max(deadline - time.monotonic(), 0.01))
-            except queue.Empty:
-                break
-            if line is None:
-                break
-            if line.startswith(prefix):
-                return line
-        raise AssertionError(f"{self.args}: no line {prefix!r}; output:\n" + "\n".join(self.lines))
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,6 +20,7 @@ import numpy as np
 import pytest
 
 from sim.kernels.spline import sample_strands, strand_segments
+from tests.processes import free_port as _free_port
 from web.controls import (
     CommandSender,
     ControlRange,
@@ -42,12 +42,6 @@ def _wait(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
             return value
         time.sleep(0.02)
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # -- drawing ----------------------------------------------------------------------------

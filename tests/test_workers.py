@@ -8,13 +8,7 @@ the part message, discovery problems, and a stalled worker's tick retried withou
 
 from __future__ import annotations
 
-import os
-import queue
 import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,9 +31,8 @@ from server.worker import (
 from sim.frame import Frame, decode_frame, encode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
-
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
+from tests import processes
+from tests.processes import free_port as _free_port
 
 # A nodding ellipsoid head (collisions in a moving frame), float64, 40 strands.
 NODDING = """
@@ -87,59 +80,8 @@ COMMANDS: dict[int, dict[str, Any]] = {
 FRAMES = 28
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Proc:
-    """A `python -m server.cli ...` child; output lines collected by a thread."""
-
-    def __init__(self, *args: str) -> None:
-        self.args = args
-        self.popen = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", *args],
-            cwd=ROOT,
-            env=ENV,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._q: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.popen.stdout is not None
-        for line in self.popen.stdout:
-            self.lines.append(line.rstrip("\n"))
-            self._q.put(line)
-        self._q.put(None)
-
-    def wait_line(self, prefix: str, timeout: float = 40.0) -> str:
-        deadline = time.monotonic() + timeout
-        if any(line.startswith(prefix) for line in self.lines):
-            return next(line for line in self.lines if line.startswith(prefix))
-        while time.monotonic() < deadline:
-            try:
-                line = self._q.get(timeout=max(deadline - time.monotonic(), 0.01))
-            except queue.Empty:
-                break
-            if line is None:
-                break
-            if line.startswith(prefix):
-                return line
-        raise AssertionError(f"{self.args}: no line {prefix!r}; output:\n" + "\n".join(self.lines))
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
+class Proc(processes.Proc):
+    stop_signal = signal.SIGTERM
 
 
 class Collect:

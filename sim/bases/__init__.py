@@ -7,7 +7,7 @@ the surface to draw.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -98,7 +98,6 @@ class Base:
     surface_faces: np.ndarray | None = None  # (F, 3)
     surface_colors: np.ndarray | None = None  # (F, 3) per-face colour 0..1
     strands: tuple[np.ndarray, np.ndarray] | None = None  # groom: (points, offsets), base frame
-    notes: list[str] = field(default_factory=list)
 
 
 def _defaults(hair: HairSpec, count: int) -> dict[str, np.ndarray]:
@@ -208,21 +207,15 @@ def _build_mesh_base(
     from sim.bases.mesh import (
         MeshError,
         check_closed,
-        expand_mesh,
         load_mesh,
         sample_mesh_roots,
     )
 
     assert base.path is not None
     try:
-        mesh = load_mesh(base.path)
+        mesh = load_mesh(base.path, scale=base.scale)
     except MeshError as exc:
         raise SceneError(f"base.path: {exc}") from exc
-    if base.scale != 1.0:
-        from dataclasses import replace
-
-        mesh = replace(mesh, vertices=mesh.vertices * base.scale)
-    notes: list[str] = []
     weights: dict[str, float] | None = None
     if base.hair_materials is not None:
         weights = {
@@ -253,15 +246,11 @@ def _build_mesh_base(
     if base.collision != "none":
         if base.collision_path is not None:
             try:
-                cmesh = load_mesh(base.collision_path)
+                cmesh = load_mesh(base.collision_path, scale=base.scale)
             except MeshError as exc:
                 raise SceneError(f"base.collision_path: {exc}") from exc
-            if base.scale != 1.0:
-                from dataclasses import replace
-
-                cmesh = replace(cmesh, vertices=cmesh.vertices * base.scale)
         else:
-            cmesh = expand_mesh(mesh, 0.0)
+            cmesh = mesh  # the visual surface; the scene's margin keeps hair off it
         try:
             check_closed(cmesh)
         except MeshError as exc:
@@ -285,5 +274,4 @@ def _build_mesh_base(
         surface_vertices=mesh.vertices,
         surface_faces=mesh.faces,
         surface_colors=mesh.material_colors[mesh.face_material],
-        notes=notes,
     )
