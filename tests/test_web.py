@@ -412,3 +412,34 @@ def test_cli_view_errors(served: Any, capsys: pytest.CaptureFixture[str]) -> Non
     with pytest.raises(SystemExit):
         main(["view", "--help"])
     assert "--connect" in capsys.readouterr().out
+
+
+def test_share_tunnel_is_off(
+    served: Any, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A page's share request (viser would open a public tunnel) is refused, no tunnel is
+    made, and every page is told to hide the share button."""
+    import viser._viser
+    from viser import _messages
+
+    opened: list[tuple] = []
+
+    def tunnel(*args: Any, **kwargs: Any) -> None:
+        opened.append(args)
+        raise AssertionError("a share tunnel was opened")
+
+    monkeypatch.setattr(viser._viser, "ViserTunnel", tunnel)
+    ws = served.view.server._websock_server
+    handlers = ws._incoming_handlers[_messages.ShareUrlRequest]
+    assert handlers, "viser dispatches share requests"
+    with caplog.at_level("WARNING", logger="hairsim.web"):
+        for cb in handlers:  # as a page's request arrives
+            cb(0, _messages.ShareUrlRequest())
+        _wait(lambda: "refused a share-tunnel request" in caplog.text, 5, "the refusal")
+    assert opened == [] and served.view.server._share_tunnel is None
+    themes = [
+        m
+        for m in ws.get_message_buffer().message_from_id.values()
+        if isinstance(m, _messages.ThemeConfigurationMessage)
+    ]
+    assert themes and all(not m.show_share_button for m in themes)

@@ -134,6 +134,19 @@ def _as_array(value: Any, dtype: Any, width: int) -> np.ndarray | None:
     return a.reshape(-1, width)
 
 
+def _lock_share_tunnel(server: Any) -> None:
+    """No share tunnel: hide the page's share button and refuse the tunnel request.
+
+    viser opens a public tunnel to its share backend when any page sends a share
+    request; hairsim never exposes the view beyond the address it binds."""
+    server.gui.configure_theme(show_share_button=False)
+
+    def refuse(verbose: bool = True) -> None:
+        log.warning("refused a share-tunnel request: the view is served on its bind address only")
+
+    server.request_share_url = refuse
+
+
 class View:
     """A viser page showing one source's base and hair, with controls and stats.
 
@@ -201,6 +214,7 @@ class View:
             self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
         self.port = int(self.server.get_port())
         self.host = host
+        _lock_share_tunnel(self.server)
         self.url = f"http://{host}:{self.port}"
         self.server.scene.set_up_direction("+z")
         self.server.scene.world_axes.visible = False
