@@ -41,6 +41,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import sys
 import threading
@@ -996,7 +997,7 @@ class RecordControl:
         if not name.endswith(".mcap"):
             name += ".mcap"
         path = self.directory / name
-        if path.exists():
+        if os.path.lexists(path):  # a dangling symlink too: it would write outside the folder
             return {"ok": False, "error": f"record.start: {path} exists; choose another name"}
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
