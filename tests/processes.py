@@ -24,6 +24,28 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def listening_sockets(pid: int) -> list[tuple[str, int]]:
+    """(IPv4 address as dotted quad or IPv6 hex, port) of each TCP socket `pid` listens on."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(int(target[8:-1]))
+    listening = []
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and int(f[9]) in inodes:  # state LISTEN, our socket
+                address, port = f[1].split(":")
+                if table == "tcp":
+                    address = socket.inet_ntoa(bytes.fromhex(address)[::-1])
+                listening.append((address, int(port, 16)))
+    return listening
+
+
 class Proc:
     """A `python -m server.cli ...` child; output lines collected by a thread."""
 

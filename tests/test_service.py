@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import signal
 import subprocess
@@ -27,7 +26,7 @@ from server.loop import Loop
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
-from tests.processes import ENV, ROOT, Proc
+from tests.processes import ENV, ROOT, Proc, listening_sockets
 from tests.processes import free_port as _free_port
 
 CALM = """
@@ -408,21 +407,8 @@ def test_serve_opens_no_udp_socket_and_listens_on_loopback_only(
     proc, endpoint = calm_server
     pid = proc.popen.pid  # python -m server.cli itself, no wrapper process
     assert process_udp_sockets(pid) == []
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(int(target[8:-1]))
-    listening = []
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            f = line.split()
-            if f[3] == "0A" and int(f[9]) in inodes:
-                listening.append((f[1].split(":")[0], int(f[1].split(":")[1], 16)))
-    assert listening == [("0100007F", int(endpoint.rsplit(":", 1)[1]))], listening
+    listening = listening_sockets(pid)
+    assert listening == [("127.0.0.1", int(endpoint.rsplit(":", 1)[1]))], listening
 
 
 def test_sigint_stops_serve_within_a_second(calm_server: tuple[Proc, str]) -> None:
