@@ -1,0 +1,209 @@
+"""Load: eight browser tabs and eight Zenoh subscribers (one stalled) on the default scene.
+
+    uv run python -m bench.load [--scene head] [--seconds 10] [--cycles 2] [--tabs 8]
+                                [--subscribers 8] [--nice 19] [--json]
+
+SCENE runs as `hairsim serve` runs it: a `server.loop.Loop` published by a `server.bus.Bus`
+on a loopback peer session, with the browser view (`web.app.start_view`) in the same
+process. Phases of --seconds alternate, --cycles times: *solo* (no page, no subscriber)
+and *loaded* (--tabs pages of one headless Chromium showing the view, and --subscribers
+processes reading every frame they get from a ring channel; the last one is stopped with
+SIGSTOP once subscribed, so it stalls with its socket full). The figure is the loop's
+median frame rate loaded against solo (target, issue 8: at least 95 %).
+
+On this 2-core machine the clients share the cores with the loop, which runs flat out
+when the scene cannot keep real time. --nice (default 19) runs the browser and the
+subscribers at that niceness, standing for clients on other machines: what is left is
+what the clients cost the server itself (view updates, websocket and Zenoh sends, a
+stalled peer). --nice 0 measures the clients competing for the same cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+from bench.bench_service import SUBSCRIBER, _free_port, _tell
+from bench.bench_view import CHROMIUM_ARGS
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET = 0.95
+
+
+def _rate(loop: Any, seconds: float) -> float:
+    f0, t0 = loop.frames, time.perf_counter()
+    time.sleep(seconds)
+    return (loop.frames - f0) / (time.perf_counter() - t0)
+
+
+def _chromium_wrapper(directory: Path, nice: int) -> str:
+    """An executable that starts Debian chromium at niceness `nice` (playwright runs it)."""
+    import shutil
+
+    exe = shutil.which("chromium")
+    if exe is None:
+        raise SystemExit("bench.load: Debian chromium not found (apt-get install chromium)")
+    wrapper = directory / "chromium-nice"
+    wrapper.write_text(f'#!/bin/sh\nexec nice -n {int(nice)} {exe} "$@"\n')
+    wrapper.chmod(0o755)
+    return str(wrapper)
+
+
+def _open_tabs(browser: Any, url: str, tabs: int, timeout: float) -> tuple[list[Any], int]:
+    """`tabs` pages on the view; how many show hair (a hair node drawn) within `timeout`."""
+    pages = []
+    for _ in range(tabs):
+        page = browser.new_page(viewport={"width": 800, "height": 600})
+        page.goto(url, wait_until="domcontentloaded", timeout=timeout * 1000)
+        pages.append(page)
+    shown = 0
+    deadline = time.monotonic() + timeout
+    for page in pages:
+        try:
+            left = max(1.0, deadline - time.monotonic())
+            page.wait_for_function(
+                "() => document.querySelector('canvas') !== null", timeout=left * 1000
+            )
+            shown += 1
+        except Exception:  # a starved tab: counted, the load still applies
+            pass
+    return pages, shown
+
+
+def run(
+    scene: str, seconds: float, cycles: int, tabs: int, subscribers: int, nice: int
+) -> dict[str, Any]:
+    from playwright.sync_api import sync_playwright
+
+    from server.bus import Bus, open_session
+    from server.loop import Loop
+    from sim.scene import load_scene
+    from sim.simulation import Simulation
+    from web.app import start_view
+
+    sim = Simulation(load_scene(scene))
+    sim.warm_up()
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    session = open_session(listen=[endpoint])
+    loop = Loop(sim)
+    bus = Bus(loop, session)
+    view = start_view(loop, port=0)
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    command = ["nice", "-n", str(nice), sys.executable, "-c", textwrap.dedent(SUBSCRIBER)]
+    children = [
+        subprocess.Popen(
+            [*command, endpoint, bus.keys.frame],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(subscribers)
+    ]
+    for child in children:
+        assert child.stdout is not None
+        child.stdout.readline()  # "ready": started, not subscribed
+    stalled = children[-1] if children else None
+    solo: list[float] = []
+    loaded: list[float] = []
+    shown: list[int] = []
+    received: list[list[float]] = []
+    dropped0 = bus.sink.dropped
+    try:
+        loop.start()
+        time.sleep(2.0)
+        with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=_chromium_wrapper(Path(tmp), nice),
+                args=CHROMIUM_ARGS,
+                headless=True,
+            )
+            for cycle in range(cycles):
+                print(f"load: cycle {cycle + 1}/{cycles} solo", file=sys.stderr, flush=True)
+                solo.append(_rate(loop, seconds))
+                print(f"load: cycle {cycle + 1}/{cycles} loaded", file=sys.stderr, flush=True)
+                pages, n = _open_tabs(browser, view.url, tabs, timeout=60.0)
+                shown.append(n)
+                _tell(children[:-1], "on")
+                if stalled is not None:
+                    _tell([stalled], "on")
+                    stalled.send_signal(signal.SIGSTOP)
+                time.sleep(1.0)  # subscriptions and pages settle
+                loaded.append(_rate(loop, seconds))
+                if stalled is not None:
+                    stalled.send_signal(signal.SIGCONT)
+                counts = [json.loads(a) for a in _tell(children, "off")]
+                received.append([c["frames"] / (seconds + 1.0) for c in counts])
+                for page in pages:
+                    page.close()
+                time.sleep(1.0)
+            browser.close()
+    finally:
+        view.close()
+        loop.stop()
+        bus.close()
+        for child in children:
+            try:
+                child.send_signal(signal.SIGCONT)
+                child.communicate("quit\n", timeout=5)
+            except (subprocess.TimeoutExpired, ValueError, OSError):
+                child.kill()
+        session.close()
+    fps_solo, fps_loaded = statistics.median(solo), statistics.median(loaded)
+    return {
+        "scene": sim.spec.name,
+        "strands": sim.model.strand_count,
+        "vertices": sim.model.vertex_count,
+        "tabs": tabs,
+        "tabs_showing_the_scene": shown,
+        "subscribers": subscribers,
+        "stalled_subscribers": 1 if subscribers else 0,
+        "nice": nice,
+        "seconds": seconds,
+        "cycles": cycles,
+        "fps_solo": solo,
+        "fps_loaded": loaded,
+        "fps_solo_median": fps_solo,
+        "fps_loaded_median": fps_loaded,
+        "held_fraction": fps_loaded / fps_solo if fps_solo > 0 else 0.0,
+        "target_fraction": TARGET,
+        "subscriber_fps": [statistics.median(col) for col in zip(*received, strict=True)],
+        "bus_frames_dropped": bus.sink.dropped
+        - dropped0,  # replaced before the Zenoh put took them
+        "view_updates": view.updates,
+        "load_average": os.getloadavg(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="head")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--cycles", type=int, default=2)
+    p.add_argument("--tabs", type=int, default=8)
+    p.add_argument("--subscribers", type=int, default=8)
+    p.add_argument("--nice", type=int, default=19)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    r = run(args.scene, args.seconds, args.cycles, args.tabs, args.subscribers, args.nice)
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        for key, value in r.items():
+            print(f"{key:24s} {value}")
+    return 0 if r["held_fraction"] >= TARGET else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
