@@ -135,6 +135,7 @@ def run(
                 print(f"load: cycle {cycle + 1}/{cycles} loaded", file=sys.stderr, flush=True)
                 pages, n = _open_tabs(browser, view.url, tabs, timeout=60.0)
                 shown.append(n)
+                print(f"load: {n}/{tabs} tabs show the page", file=sys.stderr, flush=True)
                 _tell(children[:-1], "on")
                 if stalled is not None:
                     _tell([stalled], "on")
@@ -145,6 +146,7 @@ def run(
                     stalled.send_signal(signal.SIGCONT)
                 counts = [json.loads(a) for a in _tell(children, "off")]
                 received.append([c["frames"] / (seconds + 1.0) for c in counts])
+                print(f"load: {loaded[-1]:.1f} fps loaded, {solo[-1]:.1f} solo", file=sys.stderr, flush=True)
                 for page in pages:
                     page.close()
                 time.sleep(1.0)
