@@ -11,8 +11,11 @@ channel: a slow reader drops, never queues) is decoded and checked finite.
 
 What holds (issue 8): no non-finite position in any frame seen, memory growth below 5 %
 (RSS at the end against RSS once warm: after max(20 s, 15 % of the run)), and a steady
-frame rate (every 10-second window's median within 25 % of the whole run's median once
-warm). CI runs a 2-minute soak (tests/test_soak.py); the 30-minute one is this script.
+frame rate: the last third of the run's median frame rate within 25 % of the first
+third's, and the server's CPU time per frame in every 10-second window within 25 % of its
+median (CPU per frame is what a leak or a growing queue would raise; wall-clock frame
+rate also moves with whatever else the shared machine runs, so its windows are reported
+but not judged). CI runs a 2-minute soak (tests/test_soak.py); the 30-minute one is this script.
 """
 
 from __future__ import annotations
@@ -44,6 +47,12 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process `pid` so far [s] (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_bytes(pid: int) -> int:
@@ -178,6 +187,7 @@ def soak(
             sample = {
                 "t": now - t0,
                 "rss": rss_bytes(child.popen.pid),
+                "cpu": cpu_seconds(child.popen.pid),
                 "frames_seen": checker.frames,
             }
             stats = _latest_stats(stats_sub, stats)
@@ -229,14 +239,23 @@ def _summary(
     growth = rss_end / rss_warm - 1.0
     fps = [s.get("fps", 0.0) for s in warm]
     median = statistics.median(fps) if fps else 0.0
-    windows = []
+    windows, cpu_windows = [], []  # per WINDOW_S: median fps, CPU ms per frame
     start = warm[0]["t"]
     while start < samples[-1]["t"]:
-        w = [s.get("fps", 0.0) for s in warm if start <= s["t"] < start + WINDOW_S]
+        w = [s for s in warm if start <= s["t"] < start + WINDOW_S]
         if len(w) >= 3:
-            windows.append(statistics.median(w))
+            windows.append(statistics.median(s.get("fps", 0.0) for s in w))
+            frames = w[-1].get("frame", 0) - w[0].get("frame", 0)
+            if frames > 0:
+                cpu_windows.append(1e3 * (w[-1]["cpu"] - w[0]["cpu"]) / frames)
         start += WINDOW_S
     worst = max((abs(w / median - 1.0) for w in windows), default=0.0) if median > 0 else 1.0
+    third = max(1, len(fps) // 3)
+    trend = statistics.median(fps[-third:]) / statistics.median(fps[:third]) if median else 0.0
+    cpu_median = statistics.median(cpu_windows) if cpu_windows else 0.0
+    cpu_worst = (
+        max((abs(c / cpu_median - 1.0) for c in cpu_windows), default=1.0) if cpu_median else 1.0
+    )
     last = samples[-1]
     span = (checker.last - checker.first + 1) if checker.first is not None else 0
     result = {
@@ -261,12 +280,17 @@ def _summary(
         "fps_max": max(fps, default=0.0),
         "fps_window_medians": windows,
         "fps_worst_window_deviation": worst,
+        "fps_trend": trend,  # median of the last third of the run against the first
+        "cpu_ms_per_frame_median": cpu_median,
+        "cpu_ms_per_frame_windows": cpu_windows,
+        "cpu_worst_window_deviation": cpu_worst,
         "exit_code": rc,
     }
     result["held"] = bool(
         checker.nonfinite == 0
         and growth < GROWTH_LIMIT
-        and worst <= STEADY_BAND
+        and cpu_worst <= STEADY_BAND
+        and trend >= 1.0 - STEADY_BAND
         and refused == 0
         and rc == 0
     )
@@ -291,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         for key in (
             "wind_changes", "frames_served", "frames_seen", "nonfinite_frames",
             "nonfinite_resets", "rss_warm_mib", "rss_end_mib", "memory_growth", "fps_median",
-            "fps_min", "fps_max", "fps_worst_window_deviation", "held",
+            "fps_min", "fps_max", "fps_worst_window_deviation", "fps_trend",
+            "cpu_ms_per_frame_median", "cpu_worst_window_deviation", "held",
         ):  # fmt: skip
             print(f"{key:28s} {result[key]}")
     return 0 if result["held"] else 1

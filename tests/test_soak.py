@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.soak import GROWTH_LIMIT, soak
+from bench.soak import GROWTH_LIMIT, STEADY_BAND, soak
 
 SECONDS = 120.0
 
@@ -22,6 +22,8 @@ def test_two_minute_soak_of_the_default_scene() -> None:
     # float32 rounding (positions ~1.6 m from the origin resolve ~2e-7 m, ~1e-5 of a segment)
     assert r["max_stretch"] < 0.01 + 1e-4, r
     assert r["memory_growth"] < GROWTH_LIMIT, r
-    # steady: no 10-second window's median frame rate strays far from the run's median
-    # (the stated band is 25 %; the test allows twice that for a noisy shared machine)
-    assert r["fps_median"] > 0 and r["fps_worst_window_deviation"] < 0.5, r
+    # steady: the server's CPU time per frame keeps within the stated 25 % in every
+    # 10-second window, and the frame rate does not sink over the run (loosely: wall-clock
+    # rates on a shared machine also move with other jobs)
+    assert r["cpu_worst_window_deviation"] < STEADY_BAND, r
+    assert r["fps_median"] > 0 and r["fps_trend"] > 0.5, r
