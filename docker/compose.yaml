@@ -1,5 +1,7 @@
 # hairsim on a Zenoh router: a router, the server (assembling frames from two workers),
-# two workers (partitions 0-3 and 4-7) and a recorder writing to the "recordings" volume.
+# two workers (partitions 0-3 and 4-7) and a recorder that records the server from the bus
+# into the "recordings" volume. Everyone reconnects by itself if the router restarts, and a
+# restarted worker is resumed from the server's checkpoint (docs/SERVICE.md).
 #   docker compose -f docker/compose.yaml up --build
 # Clients on the host: hairsim probe --connect tcp/127.0.0.1:7447 --name head
 # tests/test_service.py parses this file and runs its commands directly (no Docker engine).
@@ -64,8 +66,13 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     image: hairsim:latest
-    command: ["hairsim", "record", "head", "--seconds", "30", "--out", "/recordings/head.mcap"]
+    # records the server from the bus (frames, applied controls, stats) for 10 minutes;
+    # it waits for the server, and keeps recording across a router restart
+    command: ["hairsim", "record", "--connect", "tcp/router:7447", "--name", "head", "--seconds", "600", "--out", "/recordings/head.mcap"]
     volumes: ["recordings:/recordings"]
+    depends_on:
+      router:
+        condition: service_healthy
     healthcheck:
       disable: true
     restart: "no"

@@ -8,15 +8,24 @@ Key expressions, all under ``hairsim/<name>/`` (DESIGN §4):
     control        queryable: a get whose payload is a JSON command -> the JSON reply;
                    a put of a JSON command is answered on control/reply
     control/reply  one JSON reply per command that arrived as a put
+    control/applied  one JSON object per command as applied: {"seq", "frame", "edit"}
+                   (what a recorder on the bus records; see docs/RECORDING.md)
     tick           (workers) the coordinator's per-frame step order, JSON
     part/<k>       (workers) the partial frame of the worker whose first partition is k
     worker/<k>     (workers) queryable: a worker announces its partitions and scene
+    checkpoint/<k> (workers) worker k's state every few ticks, kept by the coordinator
+    resume/<k>     (workers) a checkpoint and the ticks since, for a worker that rejoins
 
 Sessions (DESIGN §5-§6): peer mode by default, multicast scouting and gossip off, only the
 endpoints given (``tcp/127.0.0.1:<port>``), so no UDP socket is opened and nothing binds
 beyond what the user asked for. A process that only connects (no listen endpoint) runs in
 client mode by default ("auto"): a Zenoh router forwards between its clients but, with
 gossip off, not between peers, and a peer also serves the clients connected to it.
+
+Reconnection: Zenoh itself retries a lost --connect endpoint (a router restarted on the same
+port) every `RETRY_PERIOD_MS` (0.25 s, doubling to 1 s at most), and re-declares every
+subscriber, publisher and queryable on the new link; nothing above this module reconnects.
+`LinkWatch` logs each loss and recovery and counts them.
 """
 
 from __future__ import annotations
@@ -41,9 +50,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
+    "RETRY_PERIOD_MS",
     "Bus",
     "BusError",
     "Keys",
+    "LinkWatch",
     "RingSubscriber",
     "check_endpoint",
     "check_name",
@@ -59,6 +70,10 @@ log = logging.getLogger("hairsim.bus")
 KEY_ROOT = "hairsim"
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 Mode = Literal["peer", "client", "router"]
+RETRY_PERIOD_MS = (250, 1000)
+"""[ms] first and largest wait between Zenoh's tries of a --connect endpoint it lost (or
+cannot reach yet); the wait doubles in between. Zenoh's own defaults (1 s to 4 s) would
+leave a router restart unnoticed for up to 4 s."""
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 _ENDPOINT = re.compile(r"^(tcp|tls|quic|ws|unixsock-stream)/\S+$")
@@ -108,17 +123,28 @@ def session_settings(
 
     Multicast scouting is always off (no UDP socket, no datagrams to other hosts); gossip
     is off unless asked for; the endpoints are exactly those given (none by default, so a
-    peer that is given no --listen does not listen at all).
+    peer that is given no --listen does not listen at all). With --connect endpoints,
+    ``connect/retry`` makes Zenoh retry a lost endpoint every 0.25 s to 1 s
+    (`RETRY_PERIOD_MS`), for as long as the session lives: a restarted router is rejoined
+    within a second of it listening again.
     """
     listen = [check_endpoint(e) for e in listen]
     connect = [check_endpoint(e) for e in connect]
-    return {
+    settings: dict[str, Any] = {
         "mode": resolve_mode(mode, listen, connect),
         "listen/endpoints": listen,
         "connect/endpoints": connect,
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": bool(gossip),
     }
+    if connect:
+        first, largest = RETRY_PERIOD_MS
+        settings["connect/retry"] = {
+            "period_init_ms": first,
+            "period_max_ms": largest,
+            "period_increase_factor": 2.0,
+        }
+    return settings
 
 
 def open_session(
@@ -221,6 +247,10 @@ class Keys:
         return f"{self.prefix}/control/reply"
 
     @property
+    def control_applied(self) -> str:
+        return f"{self.prefix}/control/applied"
+
+    @property
     def tick(self) -> str:
         return f"{self.prefix}/tick"
 
@@ -237,6 +267,93 @@ class Keys:
     @property
     def workers(self) -> str:
         return f"{self.prefix}/worker/*"
+
+    def checkpoint(self, first_partition: int) -> str:
+        return f"{self.prefix}/checkpoint/{int(first_partition)}"
+
+    @property
+    def checkpoints(self) -> str:
+        return f"{self.prefix}/checkpoint/*"
+
+    def resume(self, first_partition: int) -> str:
+        return f"{self.prefix}/resume/{int(first_partition)}"
+
+
+class LinkWatch:
+    """Logs (WARNING) when a session loses its last router or peer and when it is connected
+    again, and counts both: Zenoh's transport events, nothing polled. Clients that connect
+    to this session (probes, viewers) are not counted.
+
+    Zenoh does the reconnecting (`session_settings`); this only makes it visible. Frames and
+    other puts made while disconnected are lost (no one receives them); the loop goes on.
+
+    Args:
+        session: an open Zenoh session.
+        what: names the process in the log lines, e.g. "serve head".
+    """
+
+    def __init__(self, session: zenoh.Session, what: str) -> None:
+        import zenoh
+
+        self.what = what
+        self.remotes: dict[str, str] = {}  # zid -> "router" / "peer" / "client"
+        self.losses = 0  # times the last remote went away
+        self.reconnects = 0  # times a remote came back after a loss
+        self.lost_at: float | None = None  # [s] monotonic, while disconnected
+        self.last_outage_s = 0.0  # [s] length of the last outage
+        self._put = zenoh.SampleKind.PUT
+        self._lock = threading.Lock()
+        self._listener = session.info.declare_transport_events_listener(
+            self._on_event, history=True
+        )
+
+    @property
+    def connected(self) -> bool:
+        """True while at least one router or peer is connected."""
+        return bool(self.remotes)
+
+    def _on_event(self, event: Any) -> None:
+        zid, kind = str(event.transport.zid), str(event.transport.whatami).lower()
+        kind = kind.rsplit(".", 1)[-1]
+        if kind == "client":
+            return  # a client of ours (a probe, a viewer) coming and going is no outage
+        with self._lock:
+            if event.kind == self._put:
+                self.remotes[zid] = kind
+                if self.lost_at is None:
+                    return
+                self.last_outage_s = time.monotonic() - self.lost_at
+                self.lost_at = None
+                self.reconnects += 1
+                log.warning(
+                    "%s: connected to %s %s again after %.1f s without one",
+                    self.what, kind, zid, self.last_outage_s,
+                )  # fmt: skip
+            elif self.remotes.pop(zid, None) is not None and not self.remotes:
+                self.lost_at = time.monotonic()
+                self.losses += 1
+                log.warning(
+                    "%s: lost the connection to %s %s; Zenoh retries the --connect "
+                    "endpoints every %g-%g s; what is published meanwhile is lost",
+                    self.what, kind, zid, RETRY_PERIOD_MS[0] / 1e3, RETRY_PERIOD_MS[1] / 1e3,
+                )  # fmt: skip
+
+    def status(self) -> dict[str, Any]:
+        """connected, remotes (count), losses, reconnects, last_outage_s [s]."""
+        with self._lock:
+            return {
+                "connected": bool(self.remotes),
+                "remotes": len(self.remotes),
+                "losses": self.losses,
+                "reconnects": self.reconnects,
+                "last_outage_s": round(self.last_outage_s, 3),
+            }
+
+    def close(self) -> None:
+        try:
+            self._listener.undeclare()
+        except Exception:  # the session closed first
+            pass
 
 
 class RingSubscriber:
@@ -326,11 +443,17 @@ class Bus:
     seconds by a thread of the bus. Queryable and subscriber callbacks only validate and
     queue (`Loop.submit_command`), so a flood of bad commands costs the loop nothing.
 
+    Every command, as the loop applies it, is published on ``control/applied`` as
+    ``{"seq": n, "frame": k, "edit": {...}}`` (k: the frame simulated with it), from the
+    loop's thread before that frame is offered to the sinks and at a higher priority than
+    frames, so a recorder on the bus gets each control before its frame (docs/RECORDING.md).
+
     Args:
         loop: the loop to publish.
         session: an open Zenoh session (see `open_session`); the caller closes it.
         name: the key prefix's name (default ``loop.name``).
         stats_interval: [s] between stats publications.
+        links: the session's `LinkWatch`, if any: its counters go into the stats as "bus".
     """
 
     def __init__(
@@ -340,10 +463,12 @@ class Bus:
         *,
         name: str | None = None,
         stats_interval: float = 1.0,
+        links: LinkWatch | None = None,
     ) -> None:
         import zenoh
 
         self.loop = loop
+        self.links = links
         self.session = session
         self.keys = Keys(name or loop.name)
         self.stats_interval = float(stats_interval)
@@ -361,11 +486,21 @@ class Bus:
         self._reply_pub = session.declare_publisher(
             self.keys.control_reply, priority=zenoh.Priority.INTERACTIVE_HIGH
         )
+        # DROP: the put runs on the loop's thread and must never wait for the network (a
+        # control is lost only where a frame would be: a link congested for over 1 ms)
+        self._applied_pub = session.declare_publisher(
+            self.keys.control_applied,
+            congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+        )
         self._info_q = session.declare_queryable(self.keys.info, self._on_info)
         self._control_q = session.declare_queryable(self.keys.control, self._on_control_query)
         self._control_sub = session.declare_subscriber(self.keys.control, self._on_control_put)
         self.sink = SinkLatest(self._publish_frame, name=f"zenoh:{self.keys.frame}")
         loop.sinks.add(self.sink)
+        self._applied_listener = self._publish_applied  # one bound method: removed by identity
+        loop.add_control_listener(self._applied_listener)
         self._stats_thread = threading.Thread(
             target=self._stats_run, name=f"stats-{self.keys.name}", daemon=True
         )
@@ -377,9 +512,15 @@ class Bus:
         self.frames_sent += 1
         self.bytes_sent += len(payload)
 
+    def _publish_applied(self, seq: int, edit: dict[str, Any], frame_index: int) -> None:
+        body = {"seq": int(seq), "frame": int(frame_index), "edit": edit}
+        self._applied_pub.put(json.dumps(body, separators=(",", ":")))
+
     def publish_stats(self) -> dict[str, Any]:
-        """Publish the loop's stats now; returns them."""
+        """Publish the loop's stats (with the session's link counters as "bus") now."""
         stats = self.loop.stats()
+        if self.links is not None:
+            stats["bus"] = self.links.status()
         self._stats_pub.put(json.dumps(stats, separators=(",", ":")))
         return stats
 
@@ -434,12 +575,14 @@ class Bus:
             return
         self._closed = True
         self._stop.set()
+        self.loop.remove_control_listener(self._applied_listener)
         self.loop.sinks.remove(self.sink)
         self.sink.close()
         for entity in (
             self._control_sub,
             self._control_q,
             self._info_q,
+            self._applied_pub,
             self._reply_pub,
             self._stats_pub,
             self._frame_pub,

@@ -165,8 +165,10 @@ def info_json(
     wire_version, wire_dtype, frame_rate [Hz], dt [s], substeps, integrator, strand_count,
     vertex_count, strand_offsets (S+1), colors (S x 3 linear RGB 0..1),
     partition_strand_offsets and partition_vertex_offsets (P+1), surface (vertices [m]
-    and faces in the base frame, per-face colours; or null), info_seq (raised whenever
-    any of this changes).
+    and faces in the base frame, per-face colours; or null), simulation (the effective
+    solver settings: integrator, dt, substeps, dtype, partitions, iterations,
+    length_tolerance, collision_iterations; what a recording needs to re-simulate), info_seq
+    (raised whenever any of this changes).
     """
     model, spec, base = sim.model, sim.spec, sim.base
     try:
@@ -200,6 +202,16 @@ def info_json(
         "partition_strand_offsets": np.asarray(model.partition_strand_offsets).tolist(),
         "partition_vertex_offsets": np.asarray(model.partition_vertex_offsets).tolist(),
         "surface": surface,
+        "simulation": {
+            "integrator": simulation.integrator,
+            "dt": simulation.dt,
+            "substeps": simulation.substeps,
+            "dtype": simulation.dtype,
+            "partitions": simulation.partitions,
+            "iterations": simulation.iterations,
+            "length_tolerance": simulation.length_tolerance,
+            "collision_iterations": simulation.collision_iterations,
+        },
         "info_seq": info_seq,
     }
 

@@ -506,6 +506,7 @@ class SinkMcap:
         self.bytes_written = 0  # [bytes] in the file so far
         self.chunks_written = 0
         self.writer_cpu_s = 0.0  # [s] CPU time of the writer thread
+        self.end_info: dict[str, Any] = {}  # more counters for `hairsim.end` (the producer's)
         self._scene_text = scene_text
         self._items: collections.deque[_Item] = collections.deque()
         self._pending_frames = 0
@@ -724,6 +725,7 @@ class SinkMcap:
                                 "frames_written": self.frames_written,
                                 "frames_dropped": self.frames_dropped,
                                 "frames_repeated": self.frames_repeated,
+                                **self.end_info,
                             }
                         ),
                     )
@@ -1050,24 +1052,27 @@ def _load_controls(path: str | None) -> list[tuple[float, dict[str, Any]]]:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    """`hairsim record`: simulate SCENE headless for --seconds and record every frame."""
+    """`hairsim record`: simulate SCENE headless for --seconds and record every frame (or,
+    with --connect, record a running service from the bus)."""
     from server.cli import CliError, _load_spec
     from sim.simulation import Simulation
 
-    if not args.seconds > 0:
-        raise CliError(f"--seconds: must be > 0, got {args.seconds}")
     if args.foxglove_rate < 0:
         raise CliError(f"--foxglove-rate: must be >= 0 Hz, got {args.foxglove_rate}")
-    out = Path(args.out)
-    if out.is_dir():
-        raise CliError(f"--out: {out} is a directory; give a file name such as run.mcap")
-    try:  # fail before the simulation is built, not after
-        out.open("wb").close()
-    except OSError as exc:
-        raise CliError(f"--out: cannot open {out}: {exc.strerror or exc}") from exc
+    if args.connect:
+        return _cmd_record_bus(args)
+    if args.name:
+        raise CliError("--name: only with --connect (the service to record)")
+    if args.seconds is None:
+        args.seconds = 5.0
+    if args.wire_dtype is None:
+        args.wire_dtype = "float32"
+    if not args.seconds > 0:
+        raise CliError(f"--seconds: must be > 0, got {args.seconds}")
+    out = _check_out(args.out)  # fail before the simulation is built, not after
     controls = _load_controls(args.controls)
     spec_args = argparse.Namespace(integrator=args.integrator, dt=args.dt, substeps=args.substeps)
-    spec = _load_spec(args.scene, spec_args)
+    spec = _load_spec(args.scene or "head", spec_args)
     sim = Simulation(spec)
     sim.warm_up()
     for w in sim.stats.warnings:
@@ -1146,28 +1151,461 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- hairsim record --connect: a recorder on the bus ----------------------------------
+
+
+def bus_recording_info(
+    service: dict[str, Any], *, dtype: WireDtype, start_frame: int
+) -> dict[str, Any]:
+    """The info object of a recording made on the bus, from the service's `info` object.
+
+    The same keys as `build_info` gives an in-process recording: the service's keys plus
+    dtype, format, recording_format, frame_dt (= dt x substeps) [s], frame_rate [Hz],
+    simulation (the service's effective solver settings), scene_source (None: the scene
+    file is on the service's machine; its text is the attachment) and start_frame (the
+    frame before the first one recorded: 0 when the recorder saw the service's first frame,
+    which is what `--verify` needs).
+    """
+    info = dict(service)
+    frame_dt = float(service["dt"]) * int(service["substeps"])
+    simulation = service.get("simulation") or {
+        k: service[k] for k in ("integrator", "dt", "substeps") if k in service
+    }
+    info.update(
+        {
+            "scene_name": service.get("scene_name", service.get("name", "scene")),
+            "wire_version": WIRE_VERSION,
+            "wire_dtype": dtype,
+            "dtype": dtype,
+            "format": FRAME_MESSAGE_ENCODING,
+            "recording_format": RECORDING_FORMAT,
+            "frame_dt": frame_dt,
+            "frame_rate": 1.0 / frame_dt,
+            "simulation": simulation,
+            "scene_source": None,
+            "start_frame": int(start_frame),
+        }
+    )
+    return info
+
+
+class RecorderBus:
+    """Records a service on the Zenoh bus to an MCAP file: the file an in-process
+    recording makes, written by the same `SinkMcap` (made at the first frame).
+
+    It subscribes to ``frame``, ``control/applied`` and ``stats`` under hairsim/<name>/
+    before it asks for ``info``, so a recorder started before the service records from the
+    service's first frame (a recording `hairsim replay --verify` accepts). The Zenoh
+    callbacks only hand frames to the sink's bounded queue: when the disk cannot keep up
+    the sink drops frames and counts them (`SinkMcap.frames_dropped`), and frames lost on
+    the way (a congested link, a router restart) show as gaps in the frame indices
+    (`frames_missed`, `gaps`). Subscriptions survive a router restart: Zenoh declares them
+    again on the new link (server.bus).
+
+    Each control arrives as ``{"seq", "frame", "edit"}`` and is written just before frame
+    `frame`, as in-process. A frame whose ``control_seq`` names a control not received yet
+    is held back until that control arrives or the next frame does (then it is written
+    without it and counted in `controls_late`), so the file keeps controls before frames.
+
+    Args:
+        session: an open Zenoh session (the caller closes it after `close`).
+        name: the service name.
+        output: the MCAP file to write.
+        dtype: the recording's wire dtype; None: the service's (no re-encoding).
+        foxglove, foxglove_rate: as for `SinkMcap`.
+        early_frames: frames kept while `info` is not known yet (older ones are dropped).
+        max_pending_controls: controls kept waiting for their frame at most.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        name: str,
+        output: str | Path,
+        *,
+        dtype: WireDtype | None = None,
+        foxglove: bool = False,
+        foxglove_rate: float = 10.0,
+        early_frames: int = 64,
+        max_pending_controls: int = 10_000,
+    ) -> None:
+        from server.bus import Keys
+
+        self.keys = Keys(name)
+        self.output = Path(output)
+        self.dtype = dtype
+        self.foxglove = foxglove
+        self.foxglove_rate = foxglove_rate
+        self.max_pending_controls = int(max_pending_controls)
+        self.info: dict[str, Any] | None = None
+        self.sink: SinkMcap | None = None
+        self.error: str | None = None
+        self.frames_received = 0
+        self.frames_missed = 0  # frame indices skipped between received frames
+        self.gaps: list[tuple[int, int]] = []  # (last index before, first index after)
+        self.controls_received = 0
+        self.controls_refused = 0  # not a valid control message
+        self.controls_late = 0  # a frame written before a control it was simulated with
+        self.controls_dropped = 0  # more than max_pending_controls waiting
+        self.stats_received = 0
+        self._lock = threading.Lock()
+        self._early: collections.deque[tuple[Frame, bytes]] = collections.deque(
+            maxlen=max(1, int(early_frames))
+        )
+        self.early_dropped = 0
+        self._controls: dict[int, list[dict[str, Any]]] = {}  # frame index -> edits
+        self._pending_controls = 0
+        self._seen_seq: int | None = None  # highest control seq received
+        self._held: tuple[Frame, bytes] | None = None
+        self._last_index: int | None = None
+        self._closed = False
+        self._subs = [
+            session.declare_subscriber(self.keys.frame, self._on_frame),
+            session.declare_subscriber(self.keys.control_applied, self._on_control),
+            session.declare_subscriber(self.keys.stats, self._on_stats),
+        ]
+        self._session = session
+
+    # -- set-up --------------------------------------------------------------------------
+    def wait_info(self, timeout: float, *, poll: float = 0.5) -> dict[str, Any]:
+        """Ask for the service's info until it answers (up to `timeout` [s]), then start
+        writing (the frames that came first included). Raises BusError."""
+        from server.bus import BusError, query_json
+
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                info = query_json(self._session, self.keys.info, timeout=min(2.0, timeout))
+                break
+            except BusError:
+                if time.monotonic() + poll >= deadline:
+                    raise
+                time.sleep(poll)
+        with self._lock:
+            self.info = info
+            if self.dtype is None:
+                dtype = info.get("wire_dtype", "float32")
+                self.dtype = dtype if dtype in DTYPE_CODES else "float32"
+            early, self._early = list(self._early), collections.deque()
+            for frame, payload in early:
+                self._frame(frame, payload)
+        return info
+
+    # -- Zenoh callbacks ---------------------------------------------------------------
+    def _on_frame(self, sample: Any) -> None:
+        from sim.frame import decode_frame
+
+        payload = sample.payload.to_bytes()
+        try:
+            frame = decode_frame(payload)
+        except ValueError:
+            return
+        with self._lock:
+            self.frames_received += 1
+            if self._closed:
+                return
+            if self.info is None:
+                if len(self._early) == self._early.maxlen:
+                    self.early_dropped += 1
+                self._early.append((frame, payload))
+                return
+            self._frame(frame, payload)
+
+    def _on_control(self, sample: Any) -> None:
+        from server.commands import CommandError, parse_command
+
+        try:
+            body = json.loads(sample.payload.to_bytes())
+            seq, index = int(body["seq"]), int(body["frame"])
+            edit = parse_command(body["edit"])
+        except (ValueError, KeyError, TypeError, CommandError, RecursionError):
+            with self._lock:
+                self.controls_refused += 1
+            return
+        with self._lock:
+            self.controls_received += 1
+            if self._pending_controls >= self.max_pending_controls:
+                self.controls_dropped += 1
+                return
+            self._controls.setdefault(index, []).append(edit)
+            self._pending_controls += 1
+            self._seen_seq = seq if self._seen_seq is None else max(self._seen_seq, seq)
+            held = self._held
+            if held is not None and (held[0].control_seq or 0) <= self._seen_seq:
+                self._held = None
+                self._write(*held)
+
+    def _on_stats(self, sample: Any) -> None:
+        try:
+            stats = json.loads(sample.payload.to_bytes())
+            index, t = int(stats["frame"]), float(stats["time"])
+        except (ValueError, KeyError, TypeError, RecursionError):
+            return
+        with self._lock:
+            self.stats_received += 1
+            if self.sink is not None and not self._closed:
+                self.sink.offer_stats(index, t, stats)
+
+    # -- under the lock ----------------------------------------------------------------
+    def _frame(self, frame: Frame, payload: bytes) -> None:
+        if self._held is not None:  # its control never came before the next frame
+            held, self._held = self._held, None
+            self.controls_late += 1
+            self._seen_seq = max(self._seen_seq or 0, held[0].control_seq or 0)  # lost: go on
+            self._write(*held)
+        seq = frame.control_seq or 0
+        if self._seen_seq is None:  # the first frame: earlier controls are not recorded
+            self._seen_seq = seq
+        if seq > self._seen_seq:
+            self._held = (frame, payload)
+            return
+        self._write(frame, payload)
+
+    def _write(self, frame: Frame, payload: bytes) -> None:
+        if self.sink is None:
+            if self.error is not None:
+                return
+            self._open(start_frame=frame.index - 1)
+            if self.sink is None:
+                return
+        for index in sorted(k for k in self._controls if k <= frame.index):
+            edits = self._controls.pop(index)
+            self._pending_controls -= len(edits)
+            if index > self.sink.info["start_frame"]:
+                self.sink.offer_control(index, frame.time, edits)
+        last = self._last_index
+        if last is not None and frame.index > last + 1:
+            self.frames_missed += frame.index - last - 1
+            self.gaps.append((last, frame.index))
+            if frame.index - last > 30:
+                log.warning(
+                    "record %s: frames %d-%d did not arrive (lost on the bus)",
+                    self.keys.name, last + 1, frame.index - 1,
+                )  # fmt: skip
+        self._last_index = frame.index if last is None else max(last, frame.index)
+        self.sink.offer(frame, payload)
+
+    def _open(self, *, start_frame: int) -> None:
+        assert self.info is not None and self.dtype is not None
+        info = bus_recording_info(self.info, dtype=self.dtype, start_frame=max(0, start_frame))
+        sink = SinkMcap(
+            self.output,
+            info=info,
+            scene_text=str(self.info.get("scene_text") or ""),
+            frame_dt=info["frame_dt"],
+            dtype=self.dtype,
+            foxglove=self.foxglove,
+            foxglove_rate=self.foxglove_rate,
+            when_full="drop",
+        )
+        if sink.error is not None:
+            self.error = sink.error
+            return
+        self.sink = sink
+        log.info("record %s: recording from frame %d to %s", self.keys.name, start_frame + 1,
+                 self.output)  # fmt: skip
+
+    # -- end ---------------------------------------------------------------------------
+    def close(self) -> dict[str, Any]:
+        """Stop taking frames, write what is held, finish the file; returns `summary()`."""
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        with self._lock:
+            self._closed = True
+            if self._held is not None:
+                held, self._held = self._held, None
+                self._write(*held)
+            if self.sink is None and self.info is not None and self.error is None:
+                self._open(start_frame=0)  # no frame came: still a valid (empty) recording
+            sink = self.sink
+            if sink is not None:
+                sink.end_info = {
+                    "frames_missed": self.frames_missed,
+                    "gaps": [list(g) for g in self.gaps],
+                    "controls_late": self.controls_late,
+                }
+        if sink is not None:
+            sink.close()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        """The sink's counters (frames written, dropped, ...) and the bus's."""
+        out: dict[str, Any] = dict(self.sink.summary()) if self.sink is not None else {
+            "path": str(self.output), "frames_written": 0, "frames_dropped": 0,
+            "error": self.error,
+        }  # fmt: skip
+        out.update(
+            {
+                "name": self.keys.name,
+                "start_frame": self.sink.info["start_frame"] if self.sink is not None else None,
+                "last_frame": self._last_index,
+                "frames_received": self.frames_received,
+                "frames_missed": self.frames_missed,
+                "gaps": [list(g) for g in self.gaps],
+                "early_dropped": self.early_dropped,
+                "controls_received": self.controls_received,
+                "controls_late": self.controls_late,
+                "controls_refused": self.controls_refused,
+                "controls_dropped": self.controls_dropped,
+                "stats_received": self.stats_received,
+            }
+        )
+        return out
+
+
+def _cmd_record_bus(args: argparse.Namespace) -> int:
+    """`hairsim record --connect EP --name N`: record a running service from the bus."""
+    from server.bus import BusError, LinkWatch, check_name, open_session
+    from server.cli import CliError
+    from server.service import _exit_now_if_signalled, _until_signal
+
+    given = [flag for flag, value in (("SCENE", args.scene), ("--controls", args.controls),
+             ("--integrator", args.integrator), ("--dt", args.dt),
+             ("--substeps", args.substeps)) if value is not None]  # fmt: skip
+    if given:
+        raise CliError(f"{', '.join(given)}: not used with --connect (the service simulates)")
+    if not args.name:
+        raise CliError("--connect needs --name NAME: the service to record (hairsim/NAME/)")
+    try:
+        name = check_name(args.name)
+    except ValueError as exc:
+        raise CliError(f"--name: {exc}") from exc
+    if args.seconds is not None and not args.seconds > 0:
+        raise CliError(f"--seconds: must be > 0, got {args.seconds}")
+    out = _check_out(args.out)
+    try:
+        session = open_session(
+            connect=args.connect,
+            retry_for=args.connect_timeout,
+            on_retry=lambda _: print(
+                f"waiting for {', '.join(args.connect)} ...", file=sys.stderr, flush=True
+            ),
+        )
+    except (BusError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    links = LinkWatch(session, f"record {name}")
+    recorder = RecorderBus(
+        session,
+        name,
+        out,
+        dtype=args.wire_dtype,
+        foxglove=args.foxglove,
+        foxglove_rate=args.foxglove_rate,
+    )
+    stop = None
+    try:
+        try:
+            info = recorder.wait_info(args.timeout)
+        except BusError as exc:
+            raise CliError(f"{exc} (waited {args.timeout:g} s)") from exc
+        if not args.quiet:
+            print(
+                f"hairsim record: hairsim/{name}/ ({info.get('scene_name')}, "
+                f"{info.get('vertex_count')} vertices) to {out}"
+                + (f" for {args.seconds:g} s" if args.seconds else " until SIGINT/SIGTERM"),
+                file=sys.stderr,
+                flush=True,
+            )
+        with _until_signal(args.seconds) as stop:
+            print("ready", flush=True)
+            while not stop.wait(0.05):
+                pass
+    finally:
+        summary = recorder.close()
+        links.close()
+        session.close()
+    summary["bus"] = links.status()
+    summary["file_bytes"] = out.stat().st_size if out.exists() else 0
+    if args.json:
+        print(json.dumps(summary))
+    elif not args.quiet:
+        print(
+            f"recorded {summary['frames_written']} frames of hairsim/{name}/ to {out} "
+            f"({summary['frames_missed']} missed on the bus, {summary['frames_dropped']} "
+            f"dropped by the writer, {summary['bus']['losses']} connection losses)",
+            file=sys.stderr,
+        )
+    if summary.get("error") is not None:
+        print(f"hairsim record: error: {summary['error']}", file=sys.stderr)
+        return 1
+    if stop is not None:
+        _exit_now_if_signalled(stop)
+    return 0
+
+
+def _check_out(path: str) -> Path:
+    """--out: a file that can be written (created now, so a bad path fails at once)."""
+    from server.cli import CliError
+
+    out = Path(path)
+    if out.is_dir():
+        raise CliError(f"--out: {out} is a directory; give a file name such as run.mcap")
+    try:
+        out.open("wb").close()
+    except OSError as exc:
+        raise CliError(f"--out: cannot open {out}: {exc.strerror or exc}") from exc
+    return out
+
+
 def register(subparsers: Any) -> None:
     """Add `hairsim record` to the CLI."""
     p = subparsers.add_parser(
         "record",
-        help="simulate a scene headless and record it to an MCAP file",
+        help="simulate a scene headless (or record a running service) to an MCAP file",
         description="Simulate SCENE headless for --seconds of simulated time as fast as the "
         "machine allows and record every frame to --out (MCAP, zstd chunks of about one "
         "second): /hairsim/frame (wire format, docs/WIRE.md), /hairsim/control (edits as "
         "applied, with their frame index), /hairsim/stats (JSON, once per simulated second), "
         "the scene text as attachment scene.toml and the info object as metadata 'hairsim'. "
-        "Log time is simulated time. See docs/RECORDING.md.",
+        "Log time is simulated time. With --connect EP --name NAME (no SCENE) it records the "
+        "service hairsim/NAME/ from the bus instead, for --seconds of wall time or until "
+        "SIGINT/SIGTERM: the same file, from the frames, applied controls and stats the "
+        "service publishes; it keeps recording across a router restart. See "
+        "docs/RECORDING.md.",
     )
-    p.add_argument("scene", nargs="?", default="head", help="scene file or name (default: head)")
-    p.add_argument("--seconds", type=float, default=5.0, help="simulated time [s] (default 5)")
+    p.add_argument(
+        "scene", nargs="?", default=None, help="scene file or name (default: head; not with "
+        "--connect)"
+    )  # fmt: skip
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="simulated time [s] (default 5); with --connect: wall time to record [s] "
+        "(default: until SIGINT/SIGTERM)",
+    )
     p.add_argument("--out", required=True, help="the MCAP file to write")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="EP",
+        help="record a running service from the bus: the router's or server's Zenoh "
+        "endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument("--name", help="with --connect: the service's name (keys hairsim/NAME/)")
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="[s] with --connect: keep retrying an endpoint that does not answer yet (30)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="[s] with --connect: wait this long for the service's info (default 60)",
+    )
     p.add_argument(
         "--dtype",
         dest="wire_dtype",
         choices=("float32", "float16", "uint16"),
-        default="float32",
-        help="frame positions on file: float32 (exact), float16 or uint16 quantised in each "
-        "frame's bounding box (half the size; errors in docs/RECORDING.md)",
+        default=None,
+        help="frame positions on file: float32 (exact; the default), float16 or uint16 "
+        "quantised in each frame's bounding box (half the size; errors in docs/RECORDING.md); "
+        "with --connect the default is the service's wire dtype",
     )
     p.add_argument(
         "--foxglove",

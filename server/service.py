@@ -112,6 +112,13 @@ def _session(args: argparse.Namespace, *, default_listen: tuple[str, ...] = ()) 
         raise CliError(str(exc)) from exc
 
 
+def _watch(session: Any, args: argparse.Namespace, what: str) -> Any:
+    """A `server.bus.LinkWatch` (logs losing and regaining the router) when --connect."""
+    from server.bus import LinkWatch
+
+    return LinkWatch(session, what) if args.connect else None
+
+
 def _name(args: argparse.Namespace, default: str) -> str:
     from server.bus import check_name
 
@@ -162,6 +169,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         )
     session = _session(args)
     closers: list[Callable[[], Any]] = [session.close]
+    links = _watch(session, args, f"serve {name}")
+    if links is not None:
+        closers.insert(0, links.close)
     try:
         if args.workers:
             from server.worker import SimulationDistributed
@@ -188,7 +198,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             closers.insert(0, loop.recorder.close)
         except ImportError:
             pass
-        bus = Bus(loop, session, name=name)
+        bus = Bus(loop, session, name=name, links=links)
         closers.insert(0, bus.close)
         if start_recording is not None:
             # a sink of the loop: loop.stop() below closes it, which finishes the file
@@ -280,6 +290,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     session = _session(args)
+    links = _watch(session, args, f"worker {first}-{end - 1}")
     worker = None
     try:
         worker = Worker(spec, session, first=first, end=end, name=name)
@@ -296,6 +307,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     finally:
         if worker is not None:
             worker.close()
+        if links is not None:
+            links.close()
         session.close()
     _exit_now_if_signalled(stop)
     return 0
@@ -321,6 +334,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
             raise CliError(f"--command: not JSON: {exc}") from exc
     keys = Keys(_name(args, "head"))
     session = _session(args)
+    links = _watch(session, args, f"probe {keys.name}")
     try:
         try:
             info = query_json(session, keys.info, timeout=args.timeout)
@@ -393,6 +407,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
         frames.close()
         stats_sub.close()
     finally:
+        if links is not None:
+            links.close()
         session.close()
     span = (t_last - t_first) if (t_first is not None and t_last is not None) else 0.0
     fps = (count - 1) / span if count > 1 and span > 0 else 0.0
@@ -415,6 +431,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
         "latency_ms_max": max(latencies) * 1e3 if latencies else None,
         "latency_frames_median": None if med is None else med / period,
         "control_errors": refused[:5],
+        "bus": links.status() if links is not None else None,
         "server": server_stats,
     }
     print(json.dumps(result, indent=None if args.compact else 2))
@@ -501,7 +518,13 @@ def register(subparsers: Any) -> None:
         help="assemble frames from N `hairsim worker` processes (0: simulate here)",
     )
     serve.add_argument(
-        "--worker-timeout", type=float, default=2.0, help="[s] wait for a worker's part"
+        "--worker-timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="[s] wait for a worker's part before re-sending the tick (default 1); a worker "
+        "still silent after the re-send is reported missing (stats missing_partitions) and "
+        "its partitions hold still until a worker for them is back",
     )
     serve.add_argument(
         "--discovery-timeout",

@@ -9,17 +9,35 @@ bit for bit, for the same scene and the same commands applied before the same fr
 
 Protocol (keys under ``hairsim/<name>/``, see server/bus.py):
 
-    worker/<k>  queryable  -> {"partitions": [k, end], "partition_count": P, "fingerprint": ...}
-    coordinator --tick {session, seq, edits, measure}--> every worker   (reliable, blocking)
+    worker/<k>     queryable -> {"partitions": [k, end], "fingerprint", "coordinator", "seq",
+                                 "wants_resume", ...}
+    coordinator --tick {session, seq, edits, measure, checkpoint}--> every worker (reliable)
     worker k    --part/<k> (header + its vertices, model dtype)--> coordinator
+    worker k    --checkpoint/<k> (its state after a tick marked "checkpoint")--> coordinator
+    coordinator --resume/<k> (a checkpoint + the edits since)--> a worker that rejoins
 
 The coordinator (`SimulationDistributed`, used by ``hairsim serve --workers N``) discovers
 workers whose partitions tile [0, P) and whose scene fingerprint matches, then sends tick 1,
 2, ...; each tick carries the validated edits to apply before that frame. A worker steps
 once per new tick and answers a repeated tick with its last part again (the coordinator
-retries a tick whose parts did not all arrive in time). A worker that sees tick 1 of a new
-coordinator session starts again from the scene's initial state; one that sees a later
-tick of a session it did not start with cannot join (its state would differ) and says so.
+re-sends a tick whose parts did not all arrive in time).
+
+Faults. A worker whose part is still missing after the re-send is reported missing
+(`status()["missing_partitions"]`, a log line): the coordinator stops waiting for it and
+publishes frames with those partitions' vertices held at their last assembled positions.
+Every `checkpoint_every` ticks each worker sends its state (positions, velocities, time,
+base pose, frame index, pending steps: all a step carries over; the solvers keep no
+memory between steps), and the coordinator keeps the latest one of every range, the
+set-up edits up to it (`EditLog`) and the edits of every tick since. A worker that sees
+ticks it cannot follow (a fresh process for a killed worker's range, or one that lost
+ticks while the router was down) holds them and says ``wants_resume`` in its
+announcement; the coordinator, which polls for workers while a range is missing, sends it
+``resume/<k>``: the worker builds the scene, applies the set-up edits, restores the
+checkpoint, re-steps every tick since with that tick's edits (deterministic: the same
+arithmetic), then goes on with the ticks it held, and its parts bring the range back. A
+worker that was only stalled (SIGSTOP) catches up by itself from the ticks it queued.
+After a resume the frames equal a single-process run's bit for bit; the frames published
+while the range was missing held its vertices still (docs/SERVICE.md).
 """
 
 from __future__ import annotations
@@ -51,15 +69,17 @@ if TYPE_CHECKING:
     import zenoh
 
 __all__ = [
+    "EditLog",
     "Part",
     "SimulationDistributed",
     "SimulationPartial",
     "Worker",
-    "WorkerTimeoutError",
     "decode_part",
     "encode_part",
+    "pack_blob",
     "parse_partitions",
     "scene_fingerprint",
+    "unpack_blob",
 ]
 
 log = logging.getLogger("hairsim.worker")
@@ -71,10 +91,8 @@ PART_MAGIC = b"HSP2"
 # max_speed, max_penetration
 _PART = struct.Struct("<4sI16sQQdHHHHIIIIQ3d4d3d")
 _ITEM_DTYPES = {4: np.dtype("<f4"), 8: np.dtype("<f8")}
-
-
-class WorkerTimeoutError(BusError):
-    """Parts missing for a tick after the timeout (a worker is gone or stalled)."""
+BLOB_MAGIC = b"HSK1"  # checkpoint and resume messages: magic, u32 n, n bytes JSON, arrays
+MAX_HELD_TICKS = 4096  # ticks a worker keeps while it waits for a resume (68 s at 60 Hz)
 
 
 def parse_partitions(text: str, partition_count: int) -> tuple[int, int]:
@@ -138,6 +156,143 @@ class SimulationPartial(Simulation):
         """[start, stop) of the vertices this simulation steps."""
         offsets = self.model.partition_vertex_offsets
         return int(offsets[0]), int(offsets[-1])
+
+    def checkpoint(self) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+        """Everything a step carries over for these partitions: (scalars as JSON values,
+        positions [m] and velocities [m/s] of `vertex_range`, shape (n, 3), model dtype).
+
+        The solvers keep no memory between steps (their arrays are scratch, rewritten each
+        step), so this and the set-up (scene + edits) decide every later frame.
+        """
+        a, b = self.vertex_range
+        st = self.state
+        scalars = {
+            "time": float(st.time),
+            "base_pos": [float(v) for v in st.base_pos],
+            "base_quat": [float(v) for v in st.base_quat],
+            "frame_index": int(self.frame_index),
+            "pending_frames": int(self._pending_frames),
+            "steps": int(self.stats.steps),
+            "resets": int(self.stats.nonfinite_resets),
+            "vertex_range": [a, b],
+            "vertex_count": int(self.model.vertex_count),
+        }
+        return scalars, st.vertex_pos[a:b].copy(), st.vertex_vel[a:b].copy()
+
+    def restore(
+        self, scalars: dict[str, Any], positions: np.ndarray, velocities: np.ndarray
+    ) -> None:
+        """Take the state of a `checkpoint` (made with the same set-up); ValueError when
+        its vertex layout or dtype is not this simulation's."""
+        a, b = self.vertex_range
+        st = self.state
+        shape = (b - a, 3)
+        if (
+            list(scalars.get("vertex_range", ())) != [a, b]
+            or int(scalars.get("vertex_count", -1)) != self.model.vertex_count
+            or positions.shape != shape
+            or velocities.shape != shape
+            or positions.dtype != st.vertex_pos.dtype
+            or velocities.dtype != st.vertex_vel.dtype
+        ):
+            raise ValueError(
+                f"checkpoint of vertices {scalars.get('vertex_range')} of "
+                f"{scalars.get('vertex_count')} ({positions.dtype}, {positions.shape}) does "
+                f"not fit vertices [{a}, {b}) of {self.model.vertex_count} "
+                f"({st.vertex_pos.dtype}): another set-up"
+            )
+        st.vertex_pos[a:b] = positions
+        st.vertex_vel[a:b] = velocities
+        st.time = float(scalars["time"])
+        st.base_pos = np.array(scalars["base_pos"], dtype=np.float64)
+        st.base_quat = np.array(scalars["base_quat"], dtype=np.float64)
+        self.frame_index = int(scalars["frame_index"])
+        self._pending_frames = int(scalars["pending_frames"])
+        self.stats.steps = int(scalars["steps"])
+        self.stats.nonfinite_resets = int(scalars["resets"])
+        self.solver.reset()
+
+
+class EditLog:
+    """The edits that decide a simulation's set-up, since its start, kept compactly.
+
+    `snapshot()` is a list of edits that, applied in order to a freshly built simulation of
+    the scene, gives the set-up (spec, model, base, controls) that all the edits gave:
+    every edit of the model in order (hair, integrator, substeps, dt: each rebuilds it, and
+    a hair property scales the per-strand values, so none may be merged), then one edit
+    with the latest value of every control (wind, gravity, base pose, pause; independent
+    of the model). ``step``, ``reset`` and ``ping`` change only the state (which a
+    checkpoint carries) or nothing, and are left out.
+    """
+
+    _MODEL_KEYS = ("integrator", "substeps", "dt", "hair")
+
+    def __init__(self) -> None:
+        self._model: list[dict[str, Any]] = []
+        self._control: dict[str, Any] = {}
+
+    def add(self, edit: dict[str, Any]) -> None:
+        """Note one validated edit, as applied."""
+        model = {k: edit[k] for k in self._MODEL_KEYS if k in edit}
+        if model:
+            self._model.append(model)
+        if "wind" in edit:
+            self._control.setdefault("wind", {}).update(edit["wind"])
+        if "gravity" in edit:
+            self._control["gravity"] = list(edit["gravity"])
+        if "base" in edit:
+            base = self._control.setdefault("base", {})
+            base.update(edit["base"])
+            base["scripted"] = bool(edit["base"].get("scripted", False))  # as apply() does
+        if "pause" in edit:
+            self._control["pause"] = bool(edit["pause"])
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        """The set-up edits now (a copy: later edits do not change it)."""
+        edits = list(self._model)
+        if self._control:
+            edits.append(json.loads(json.dumps(self._control)))
+        return edits
+
+
+def pack_blob(header: dict[str, Any], arrays: list[np.ndarray]) -> bytes:
+    """A checkpoint or resume message: magic ``HSK1``, u32 length, a JSON header (with the
+    arrays' dtypes and shapes), then the arrays' bytes, little-endian float32/float64."""
+    arrays = [np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")) for a in arrays]
+    for a in arrays:
+        if a.dtype not in _ITEM_DTYPES.values():
+            raise ValueError(f"pack_blob: dtype {a.dtype} is not float32 or float64")
+    meta = dict(header, arrays=[{"dtype": a.dtype.str, "shape": list(a.shape)} for a in arrays])
+    text = json.dumps(meta, separators=(",", ":")).encode()
+    return b"".join(
+        [BLOB_MAGIC, struct.pack("<I", len(text)), text, *(a.tobytes() for a in arrays)]
+    )
+
+
+def unpack_blob(data: bytes) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """Inverse of `pack_blob`; ValueError for anything malformed."""
+    if len(data) < 8 or data[:4] != BLOB_MAGIC:
+        raise ValueError(f"not a checkpoint message ({len(data)} bytes, magic {data[:4]!r})")
+    (n,) = struct.unpack_from("<I", data, 4)
+    try:
+        header = json.loads(data[8 : 8 + n])
+        specs = header.pop("arrays")
+        at, arrays = 8 + n, []
+        for spec in specs:
+            dtype = np.dtype(spec["dtype"])
+            shape = tuple(int(v) for v in spec["shape"])
+            if dtype not in _ITEM_DTYPES.values() or any(v < 0 for v in shape):
+                raise ValueError(f"checkpoint message: array {spec}")
+            size = math.prod(shape) * dtype.itemsize
+            if at + size > len(data):
+                raise ValueError("checkpoint message: arrays run past the end")
+            arrays.append(np.frombuffer(data, dtype, math.prod(shape), at).reshape(shape).copy())
+            at += size
+    except (KeyError, TypeError, AttributeError, RecursionError, UnicodeDecodeError) as exc:
+        raise ValueError(f"checkpoint message: {exc!r}") from exc
+    if at != len(data) or not isinstance(header, dict):
+        raise ValueError(f"checkpoint message: {len(data) - at} bytes left over")
+    return header, arrays
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +398,9 @@ def decode_part(data: bytes) -> Part:
 class Worker:
     """Steps partitions [first, end) of a scene whenever the coordinator ticks.
 
+    One thread (`run`) handles ticks and resume messages in the order they arrive; Zenoh
+    callbacks only queue them. See the module docstring for the protocol and the faults.
+
     Args:
         spec: the scene (must match the coordinator's: checked by fingerprint).
         session: an open Zenoh session.
@@ -267,17 +425,28 @@ class Worker:
         self.last_seq = 0
         self.last_part: bytes | None = None
         self.ticks = 0
+        self.resumes = 0
+        self.wants_resume: str | None = None  # the coordinator session it cannot follow yet
+        self._held: dict[int, dict[str, Any]] = {}  # that session's ticks, kept meanwhile
         self._log = RefusalLog(10.0)
-        self._ticks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        # Callbacks: the coordinator sends tick n+1 only after part n arrived (or after it
+        # gave up on this worker), so few ticks wait here; a resume is one message.
+        self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self._part_pub = session.declare_publisher(
             self.keys.part(first),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        # Callback: the coordinator sends tick n+1 only after part n arrived, so at most a
-        # tick or two wait here (plus retries): bounded by the protocol.
+        self._checkpoint_pub = session.declare_publisher(
+            self.keys.checkpoint(first),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         self._tick_sub = session.declare_subscriber(
-            self.keys.tick, lambda s: self._ticks.put(s.payload.to_bytes())
+            self.keys.tick, lambda s: self._inbox.put(("tick", s.payload.to_bytes()))
+        )
+        self._resume_sub = session.declare_subscriber(
+            self.keys.resume(first), lambda s: self._inbox.put(("resume", s.payload.to_bytes()))
         )
         self._announce = session.declare_queryable(self.keys.worker(first), self._on_announce)
 
@@ -306,26 +475,31 @@ class Worker:
             "pid": os.getpid(),
             "coordinator": self.coordinator,
             "seq": self.last_seq,
+            "wants_resume": self.wants_resume,
+            "resumes": self.resumes,
         }
 
     def _on_announce(self, query: zenoh.Query) -> None:
         query.reply(self.keys.worker(self.first), json.dumps(self.describe()))
 
     def run(self, stop: threading.Event) -> None:
-        """Serve ticks until `stop` is set."""
+        """Serve ticks and resumes until `stop` is set."""
         while not stop.is_set():
             try:
-                data = self._ticks.get(timeout=0.1)
+                kind, data = self._inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
             try:
-                self.handle_tick(data)
+                if kind == "tick":
+                    self.handle_tick(data)
+                else:
+                    self.handle_resume(data)
             except Exception:
-                if self._log.refused("tick failed"):
-                    log.exception("worker %d-%d: tick failed", self.first, self.end - 1)
+                if self._log.refused(f"{kind} failed"):
+                    log.exception("worker %d-%d: %s failed", self.first, self.end - 1, kind)
 
     def handle_tick(self, data: bytes) -> None:
-        """Step (or resend) for one tick message."""
+        """Step (or resend, or hold) for one tick message."""
         tick = json.loads(data)
         if tick.get("fingerprint") != self.fingerprint:
             self._log.refused(
@@ -333,24 +507,42 @@ class Worker:
                 f"{self.fingerprint!r} (start workers with the server's scene and options)"
             )
             return
+        self._follow(tick)
+
+    def _follow(self, tick: dict[str, Any]) -> None:
         session, seq = str(tick["session"]), int(tick["seq"])
-        if session != self.coordinator:
-            if seq != 1:
-                self._log.refused(
-                    f"tick: coordinator {session} is at tick {seq}; a worker joins only at "
-                    "tick 1 (restart the server to add workers)"
-                )
-                return
-            if self.last_seq > 0:  # a new coordinator: start again from the scene
-                log.info("new coordinator %s: restarting from the initial state", session)
+        if session != self.coordinator and seq == 1:  # a new coordinator: from the scene
+            if self.last_seq > 0 or self.wants_resume is not None:
+                log.warning("new coordinator %s: restarting from the initial state", session)
                 self.sim = SimulationPartial(self.spec, self.first, self.end)
             self.coordinator, self.last_seq, self.last_part = session, 0, None
-        if seq == self.last_seq and self.last_part is not None:
-            self._part_pub.put(self.last_part)  # the coordinator retries: same answer
-            return
-        if seq != self.last_seq + 1:
-            self._log.refused(f"tick: got {seq} after {self.last_seq}; out of step, ignored")
-            return
+            self.wants_resume, self._held = None, {}
+        if session != self.coordinator or self.wants_resume == session:
+            self._hold(session, seq, tick)
+        elif seq == self.last_seq + 1:
+            self._step(tick)
+        elif seq == self.last_seq:
+            if self.last_part is not None:
+                self._part_pub.put(self.last_part)  # the coordinator retries: same answer
+        elif seq > self.last_seq:  # ticks were lost (the router was down): out of step
+            self._hold(session, seq, tick)
+
+    def _hold(self, session: str, seq: int, tick: dict[str, Any]) -> None:
+        """Keep a tick this worker cannot step yet, and ask (in its announcement) to be
+        resumed by that coordinator."""
+        if self.wants_resume != session:
+            log.warning(
+                "worker %d-%d: coordinator %s is at tick %d, this worker at %s tick %d: "
+                "waiting to be resumed from its checkpoint",
+                self.first, self.end - 1, session, seq, self.coordinator, self.last_seq,
+            )  # fmt: skip
+            self.wants_resume, self._held = session, {}
+        self._held[seq] = tick
+        if len(self._held) > MAX_HELD_TICKS:
+            del self._held[min(self._held)]
+
+    def _step(self, tick: dict[str, Any]) -> None:
+        seq, session = int(tick["seq"]), str(tick["session"])
         # re-validated (anyone on the bus may put on tick), all before any is applied
         edits = [parse_command(edit) for edit in tick.get("edits", [])]
         for edit in edits:
@@ -364,13 +556,74 @@ class Worker:
         self._part_pub.put(part)
         self.last_seq, self.last_part = seq, part
         self.ticks += 1
+        if tick.get("checkpoint"):
+            scalars, positions, velocities = self.sim.checkpoint()
+            header = {"session": session, "tick": seq, "first": self.first, "end": self.end}
+            self._checkpoint_pub.put(
+                pack_blob({**header, "state": scalars}, [positions, velocities])
+            )
+
+    def handle_resume(self, data: bytes) -> None:
+        """Rebuild from a checkpoint, re-step the ticks since, then go on with those held."""
+        header, arrays = unpack_blob(data)
+        session = str(header.get("session"))
+        if (header.get("first"), header.get("end")) != (self.first, self.end) or header.get(
+            "fingerprint"
+        ) != self.fingerprint:
+            self._log.refused("resume: for another range or scene")
+            return
+        if session != self.wants_resume:
+            return  # a duplicate, or for a coordinator this worker follows already
+        t0 = time.perf_counter()
+        tick, to = int(header["tick"]), int(header["to"])
+        sim = SimulationPartial(self.spec, self.first, self.end)
+        for edit in header["config"]:
+            sim.apply(parse_command(edit))
+        if header.get("state") is not None:
+            sim.restore(header["state"], *arrays)
+        frame = None
+        edits = header.get("edits", {})
+        for seq in range(tick + 1, to + 1):
+            for edit in edits.get(str(seq), []):
+                sim.submit(parse_command(edit))
+            frame = sim.step_frame()
+        self.sim, self.coordinator, self.last_seq = sim, session, to
+        self.last_part = None
+        if frame is not None:
+            self.last_part = encode_part(sim, frame, seq=to, session=session)
+        self.resumes += 1
+        held, self.wants_resume, self._held = self._held, None, {}
+        log.warning(
+            "worker %d-%d: resumed coordinator %s at tick %d: checkpoint of tick %d restored "
+            "and %d ticks re-stepped in %.2f s",
+            self.first, self.end - 1, session, to, tick, to - tick, time.perf_counter() - t0,
+        )  # fmt: skip
+        for seq in sorted(held):
+            if seq > self.last_seq:
+                self._follow(held[seq])
 
     def close(self) -> None:
-        for entity in (self._announce, self._tick_sub, self._part_pub):
+        for entity in (
+            self._announce,
+            self._resume_sub,
+            self._tick_sub,
+            self._checkpoint_pub,
+            self._part_pub,
+        ):
             try:
                 entity.undeclare()
             except Exception:
                 pass
+
+
+@dataclasses.dataclass(frozen=True)
+class _Checkpoint:
+    """A worker range's state after tick `tick` (see `SimulationPartial.checkpoint`)."""
+
+    tick: int
+    scalars: dict[str, Any]
+    positions: np.ndarray
+    velocities: np.ndarray
 
 
 class SimulationDistributed:
@@ -378,16 +631,20 @@ class SimulationDistributed:
 
     It keeps a local `Simulation` of the scene that is never stepped: it holds the model,
     scene and controls for ``info`` (edits are applied to it as well), while the workers do
-    the stepping. See the module docstring for the protocol.
+    the stepping. See the module docstring for the protocol and what happens when a worker
+    goes missing.
 
     Args:
         spec: the scene (the workers must run the same one).
         session: an open Zenoh session.
         name: the service name (key prefix).
-        timeout: [s] to wait for a tick's parts before retrying it.
-        retries: re-sends of a tick before `step_frame` raises `WorkerTimeoutError` (the next
-            call resumes the same tick: edits are never lost or applied twice).
+        timeout: [s] to wait for a tick's parts before re-sending the tick.
+        retries: re-sends of a tick before the ranges that did not answer are reported
+            missing (so a worker is missing after ``timeout x (retries + 1)`` s).
         measure_every: ask workers to measure stretch/speed/penetration every this many ticks.
+        checkpoint_every: ask workers for their state every this many ticks (a rejoining
+            worker re-steps at most this many ticks plus those it missed).
+        poll_interval: [s] between queries for workers while a range is missing.
     """
 
     def __init__(
@@ -396,9 +653,11 @@ class SimulationDistributed:
         session: zenoh.Session,
         *,
         name: str,
-        timeout: float = 2.0,
-        retries: int = 2,
+        timeout: float = 1.0,
+        retries: int = 1,
         measure_every: int = 60,
+        checkpoint_every: int = 60,
+        poll_interval: float = 0.5,
     ) -> None:
         import zenoh
 
@@ -408,20 +667,32 @@ class SimulationDistributed:
         self.timeout = float(timeout)
         self.retries = int(retries)
         self.measure_every = max(1, int(measure_every))
+        self.checkpoint_every = max(1, int(checkpoint_every))
+        self.poll_interval = float(poll_interval)
         self.fingerprint = scene_fingerprint(spec)
         self.session_id = uuid.uuid4().hex[:16]
         self.stats = StepStats()
         self.last_applied: list[dict[str, Any]] = []
         self.workers: list[dict[str, Any]] = []
-        self.missing: list[int] = []
+        self.ranges: list[tuple[int, int]] = []  # the worker ranges found by `discover`
+        self.absent: dict[int, int] = {}  # first -> end of the ranges reported missing
         self.retried_ticks = 0
+        self.resumes_sent = 0
         self.seq = 0
-        # a tick sent whose parts are missing: (seq, message, its edits)
-        self._pending: tuple[int, bytes, list[dict[str, Any]]] | None = None
-        self._gathered: dict[int, Part] = {}  # parts of tick `_gathered_seq` received so far
-        self._gathered_seq = 0
+        self._absent_since: dict[int, float] = {}
+        self._edit_log = EditLog()
+        self._refusals = RefusalLog(10.0)
+        self._configs: dict[int, list[dict[str, Any]]] = {0: []}  # tick -> set-up edits
+        self._tick_edits: dict[int, list[dict[str, Any]]] = {}  # seq -> edits (since oldest)
+        self._checkpoints: dict[int, _Checkpoint] = {}  # first -> latest of that range
+        self._resumed: dict[int, float] = {}  # first -> when a resume was last sent
+        self._next_poll = 0.0
+        self._positions: np.ndarray | None = None  # the last frame's, for missing ranges
+        self._index, self._time = 0, 0.0
+        self._base = (self.local.state.base_pos.copy(), self.local.state.base_quat.copy())
         self._edits: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
-        self._parts: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        # parts, checkpoints and worker announcements, in arrival order (Zenoh callbacks)
+        self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self._measures = {"max_stretch": 0.0, "max_speed": 0.0, "max_penetration": 0.0}
         self._tick_pub = session.declare_publisher(
             self.keys.tick,
@@ -429,9 +700,13 @@ class SimulationDistributed:
             reliability=zenoh.Reliability.RELIABLE,
             priority=zenoh.Priority.INTERACTIVE_HIGH,
         )
-        # Callback: at most one part per worker per tick is outstanding (lockstep).
+        # At most one part per worker per tick is outstanding (lockstep), a checkpoint per
+        # worker every `checkpoint_every` ticks: bounded by the protocol.
         self._part_sub = session.declare_subscriber(
-            self.keys.parts, lambda s: self._parts.put(s.payload.to_bytes())
+            self.keys.parts, lambda s: self._inbox.put(("part", s.payload.to_bytes()))
+        )
+        self._checkpoint_sub = session.declare_subscriber(
+            self.keys.checkpoints, lambda s: self._inbox.put(("checkpoint", s.payload.to_bytes()))
         )
 
     # -- the Stepper interface ----------------------------------------------------------
@@ -490,9 +765,10 @@ class SimulationDistributed:
                 at = int(found[at]["partitions"][1])
             if at == P and len(covered) == len(found):
                 self.workers = covered
-                self.missing = []
+                self.ranges = [(int(d["partitions"][0]), int(d["partitions"][1])) for d in covered]
+                self.absent = {}
                 return covered
-            self.missing = [p for p in range(P) if not any(
+            missing = [p for p in range(P) if not any(
                 d["partitions"][0] <= p < d["partitions"][1] for d in found.values()
             )]  # fmt: skip
             if time.monotonic() >= deadline:
@@ -501,116 +777,270 @@ class SimulationDistributed:
                 )
                 raise BusError(
                     f"workers for {self.keys.prefix}: found partitions {ranges or 'none'} of "
-                    f"0-{P - 1}; missing {self.missing}" + (f"; {'; '.join(problems)}" if problems else "")
+                    f"0-{P - 1}; missing {missing}" + (f"; {'; '.join(problems)}" if problems else "")
                 )  # fmt: skip
             time.sleep(0.2)
 
+    @property
+    def missing(self) -> list[int]:
+        """The partitions whose worker is reported missing."""
+        return [p for first, end in sorted(self.absent.items()) for p in range(first, end)]
+
     def step_frame(self) -> Frame:
-        """Send the next tick (or resend a pending one), wait for its parts, assemble."""
+        """Send the next tick, wait for the parts of the ranges not missing, assemble
+        (missing ranges hold their last positions), and look after rejoining workers."""
         t0 = time.perf_counter()
-        if self._pending is None:
-            edits: list[dict[str, Any]] = []
-            while True:
-                try:
-                    edits.append(self._edits.get_nowait())
-                except queue.Empty:
-                    break
-            for edit in edits:
-                self.local.apply(edit)  # never stepped: keeps scene, model, controls for info
-            self.seq += 1
-            tick = {
-                "session": self.session_id,
-                "seq": self.seq,
-                "fingerprint": self.fingerprint,
-                "edits": edits,
-                "measure": self.seq == 1 or self.seq % self.measure_every == 0,
-            }
-            self._pending = (self.seq, json.dumps(tick).encode(), edits)
-        seq, payload, edits = self._pending
-        parts = self._collect(seq, payload)
-        self._pending = None
+        edits: list[dict[str, Any]] = []
+        while True:
+            try:
+                edits.append(self._edits.get_nowait())
+            except queue.Empty:
+                break
+        for edit in edits:
+            self.local.apply(edit)  # never stepped: keeps scene, model, controls for info
+            self._edit_log.add(edit)
+        self.seq += 1
+        seq = self.seq
+        checkpoint = seq % self.checkpoint_every == 0
+        if checkpoint:
+            self._configs[seq] = self._edit_log.snapshot()
+        kept = [edit for edit in edits if set(edit) - {"ping"}]  # a ping changes nothing
+        if kept:
+            self._tick_edits[seq] = kept
+        tick = {
+            "session": self.session_id,
+            "seq": seq,
+            "fingerprint": self.fingerprint,
+            "edits": edits,
+            "measure": seq == 1 or seq % self.measure_every == 0,
+            "checkpoint": checkpoint,
+        }
+        parts = self._collect(seq, json.dumps(tick).encode())
         self.last_applied = edits
         frame = self._assemble(parts)
+        if self.absent:
+            self._poll_workers()
         wall = time.perf_counter() - t0
         self.stats.step_seconds = wall
         self.stats.wall_seconds += wall
         self.stats.frames += 1
         return frame
 
+    # -- parts, checkpoints, announcements ----------------------------------------------
     def _collect(self, seq: int, payload: bytes) -> dict[int, Part]:
-        P = self.local.model.partition_count
-        # Parts gathered so far for this tick, kept across re-sends (and across calls, see
-        # `step_frame`): a worker that answered need not answer again within the next try,
-        # and a part of another tick or another coordinator's session is never taken.
-        parts = self._gathered if self._gathered_seq == seq else {}
-        self._gathered, self._gathered_seq = parts, seq
-        for attempt in range(self.retries + 1):
+        """Publish tick `seq` and gather its parts from every range not missing (re-sending
+        the tick `retries` times); ranges that still did not answer are reported missing."""
+        present = [first for first, _ in self.ranges if first not in self.absent]
+        parts: dict[int, Part] = {}
+        for attempt in range(self.retries + 1 if present else 1):
             if attempt:
                 self.retried_ticks += 1
             self._tick_pub.put(payload)
             deadline = time.monotonic() + self.timeout
-            while True:
-                at = 0
-                while at in parts:
-                    at = parts[at].end
-                if at >= P:
-                    self.missing = []
-                    return parts
+            while not all(first in parts for first in present):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
                 try:
-                    data = self._parts.get(timeout=left)
+                    kind, data = self._inbox.get(timeout=left)
                 except queue.Empty:
                     break
-                try:
-                    part = decode_part(data)
-                except ValueError:
-                    continue
-                if part.seq == seq and part.session == self.session_id:
-                    parts[part.first] = part
-            self.missing = [p for p in range(P) if not any(
-                q.first <= p < q.end for q in parts.values()
-            )]  # fmt: skip
-        raise WorkerTimeoutError(
-            f"tick {seq}: no part for partitions {self.missing} within "
-            f"{self.timeout:g} s x {self.retries + 1} tries (is a worker down?)"
-        )
+                self._take(kind, data, seq, parts)
+            if all(first in parts for first in present):
+                break
+        while True:  # whatever else has arrived: late parts, checkpoints, announcements
+            try:
+                kind, data = self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            self._take(kind, data, seq, parts)
+        for first in present:
+            if first not in parts:
+                self._set_absent(first, seq)
+        return parts
 
-    def _assemble(self, parts: dict[int, Part]) -> Frame:
-        ordered = [parts[k] for k in sorted(parts)]
-        head = ordered[0]
-        V = head.model_vertex_count
-        positions = np.empty((V, 3), dtype=head.positions.dtype)
-        at = 0
-        for part in ordered:
-            if (part.index, part.time, part.model_vertex_count) != (head.index, head.time, V):
-                raise BusError(
-                    f"tick {part.seq}: workers disagree (frame {part.index} vs {head.index}, "
-                    f"{part.model_vertex_count} vs {V} vertices)"
+    def _take(self, kind: str, data: bytes, seq: int, parts: dict[int, Part]) -> None:
+        try:
+            if kind == "part":
+                self._take_part(decode_part(data), seq, parts)
+            elif kind == "checkpoint":
+                self._take_checkpoint(*unpack_blob(data))
+            else:
+                self._take_announcement(json.loads(data))
+        except (ValueError, KeyError, TypeError) as exc:
+            self._log_refusal(f"{kind}: ignored a malformed message ({exc})")
+
+    def _take_part(self, part: Part, seq: int, parts: dict[int, Part]) -> None:
+        if part.session != self.session_id or (part.first, part.end) not in self.ranges:
+            return  # another coordinator's, or not a range of this session
+        if part.seq == seq:
+            parts[part.first] = part
+        if part.first in self.absent and part.seq >= seq - 1:
+            self._set_present(part.first, part.seq)  # caught up: wait for it from now on
+
+    def _take_checkpoint(self, header: dict[str, Any], arrays: list[np.ndarray]) -> None:
+        if header.get("session") != self.session_id or len(arrays) != 2:
+            return
+        first, end, tick = int(header["first"]), int(header["end"]), int(header["tick"])
+        if (first, end) not in self.ranges or tick not in self._configs:
+            return
+        old = self._checkpoints.get(first)
+        if old is not None and old.tick >= tick:
+            return
+        self._checkpoints[first] = _Checkpoint(tick, dict(header["state"]), *arrays)
+        self._prune()
+
+    def _prune(self) -> None:
+        """Forget set-ups and tick edits that no kept checkpoint needs any more."""
+        ticks = [self._checkpoints[f].tick if f in self._checkpoints else 0 for f, _ in self.ranges]
+        oldest, newest = min(ticks, default=0), max(ticks, default=0)
+        for tick in [t for t in self._configs if t < newest and t not in ticks]:
+            del self._configs[tick]
+        for seq in [s for s in self._tick_edits if s <= oldest]:
+            del self._tick_edits[seq]
+
+    def _poll_workers(self) -> None:
+        """While a range is missing: ask for workers' announcements (answers come in the
+        inbox; `_take_announcement` resumes one that asks for it)."""
+        now = time.monotonic()
+        if now < self._next_poll:
+            return
+        self._next_poll = now + self.poll_interval
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                self._inbox.put(("announce", reply.ok.payload.to_bytes()))
+
+        self.session.get(self.keys.workers, on_reply, timeout=1.0)
+
+    def _take_announcement(self, desc: dict[str, Any]) -> None:
+        first, end = (int(v) for v in desc["partitions"])
+        if self.absent.get(first) != end:
+            if any(first <= p < end for p in self.missing):
+                self._log_refusal(
+                    f"worker {first}-{end - 1}: not a missing range (missing: "
+                    f"{self._ranges_text()}); start a worker with --partitions "
+                    f"{self._ranges_text()}"
                 )
-            if part.vertex_start != at:
-                raise BusError(f"tick {part.seq}: vertices {at}.. missing from the parts")
-            count = part.positions.shape[0]
-            positions[at : at + count] = part.positions
-            at += count
-        if at != V:
-            raise BusError(f"tick {head.seq}: parts cover {at} of {V} vertices")
-        self.stats.steps = max(p.steps for p in ordered)
-        self.stats.nonfinite_resets = sum(p.resets for p in ordered)
-        if not math.isnan(head.measures[0]):
-            self._measures = {
-                "max_stretch": max(p.measures[0] for p in ordered),
-                "max_speed": max(p.measures[1] for p in ordered),
-                "max_penetration": max(p.measures[2] for p in ordered),
-            }
+            return
+        if desc.get("fingerprint") != self.fingerprint:
+            self._log_refusal(f"worker {first}-{end - 1}: runs another scene or options")
+            return
+        if desc.get("wants_resume") != self.session_id:
+            return  # not out of step with this coordinator (yet)
+        now = time.monotonic()
+        if now - self._resumed.get(first, -math.inf) < max(2.0, 4 * self.timeout):
+            return  # one is on its way (re-stepping may take a while)
+        self._resumed[first] = now
+        self._send_resume(first, end, desc)
+
+    def _send_resume(self, first: int, end: int, desc: dict[str, Any]) -> None:
+        import zenoh
+
+        checkpoint = self._checkpoints.get(first)
+        tick = checkpoint.tick if checkpoint is not None else 0
+        header = {
+            "session": self.session_id,
+            "fingerprint": self.fingerprint,
+            "first": first,
+            "end": end,
+            "tick": tick,
+            "to": self.seq,
+            "config": self._configs[tick],
+            "edits": {str(s): e for s, e in self._tick_edits.items() if tick < s <= self.seq},
+            "state": checkpoint.scalars if checkpoint is not None else None,
+        }
+        arrays = [checkpoint.positions, checkpoint.velocities] if checkpoint is not None else []
+        self.session.put(
+            self.keys.resume(first),
+            pack_blob(header, arrays),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+        )
+        self.resumes_sent += 1
+        log.warning(
+            "partitions %d-%d: resuming worker pid %s from the checkpoint of tick %d "
+            "(%d ticks to re-step)",
+            first, end - 1, desc.get("pid"), tick, self.seq - tick,
+        )  # fmt: skip
+
+    def _set_absent(self, first: int, seq: int) -> None:
+        end = dict(self.ranges)[first]
+        self.absent[first] = end
+        self._absent_since[first] = time.monotonic()
+        self._next_poll = 0.0
+        log.warning(
+            "partitions %d-%d missing: their worker sent no part for tick %d within %g s x %d "
+            "tries; frames go on with their vertices held at the last positions until a "
+            "worker for them (`hairsim worker --partitions %d-%d`) is back",
+            first, end - 1, seq, self.timeout, self.retries + 1, first, end - 1,
+        )  # fmt: skip
+
+    def _set_present(self, first: int, seq: int) -> None:
+        end = self.absent.pop(first)
+        since = self._absent_since.pop(first, time.monotonic())
+        log.warning(
+            "partitions %d-%d back at tick %d after %.1f s missing",
+            first, end - 1, seq, time.monotonic() - since,
+        )  # fmt: skip
+
+    def _ranges_text(self) -> str:
+        return ", ".join(f"{f}-{e - 1}" for f, e in sorted(self.absent.items()))
+
+    def _log_refusal(self, reason: str) -> None:
+        self._refusals.refused(reason)
+
+    # -- frames ---------------------------------------------------------------------------
+    def _assemble(self, parts: dict[int, Part]) -> Frame:
+        model = self.local.model
+        V, offsets = model.vertex_count, model.partition_vertex_offsets
+        held = self._positions
+        if held is None or held.shape[0] != V:  # the start, or a rebuild while missing
+            held = self.local.state.vertex_pos  # the rest pose
+        positions = held.copy()
+        ordered = [parts[k] for k in sorted(parts)]
+        for part in ordered:
+            a, n = part.vertex_start, part.positions.shape[0]
+            if (
+                part.model_vertex_count != V
+                or a != offsets[part.first]
+                or a + n != offsets[part.end]
+            ):
+                raise BusError(
+                    f"tick {part.seq}: part of partitions {part.first}-{part.end - 1} holds "
+                    f"vertices [{a}, {a + n}) of {part.model_vertex_count}; this set-up has "
+                    f"[{offsets[part.first]}, {offsets[part.end]}) of {V}"
+                )
+            positions[a : a + n] = part.positions
+        self._positions = positions
+        if ordered:
+            head = ordered[0]
+            for part in ordered[1:]:
+                if (part.index, part.time) != (head.index, head.time):
+                    raise BusError(
+                        f"tick {part.seq}: workers disagree (frame {part.index} at "
+                        f"{part.time} s vs {head.index} at {head.time} s)"
+                    )
+            self._index, self._time = head.index, head.time
+            self._base = (head.base_pos, head.base_quat)
+            self.stats.steps = max(p.steps for p in ordered)
+            self.stats.nonfinite_resets = sum(p.resets for p in ordered)
+            if not math.isnan(head.measures[0]):
+                self._measures = {
+                    "max_stretch": max(p.measures[0] for p in ordered),
+                    "max_speed": max(p.measures[1] for p in ordered),
+                    "max_penetration": max(p.measures[2] for p in ordered),
+                }
+        elif not self.local.control.paused:  # no worker at all: the frame a step would be
+            self._index += 1
+            self._time += self.frame_dt
         return Frame(
-            index=head.index,
-            time=head.time,
+            index=self._index,
+            time=self._time,
             positions=positions,
-            strand_count=self.local.model.strand_count,
-            base_pos=head.base_pos,
-            base_quat=head.base_quat,
+            strand_count=model.strand_count,
+            base_pos=self._base[0],
+            base_quat=self._base[1],
         )
 
     def measure(self) -> dict[str, float]:
@@ -618,16 +1048,18 @@ class SimulationDistributed:
         return dict(self._measures)
 
     def status(self) -> dict[str, Any]:
-        """Workers, missing partitions and retried ticks, for the loop's stats."""
+        """Workers, missing partitions, retried ticks, resumes, for the loop's stats."""
         return {
-            "workers": [d["partitions"] for d in self.workers],
-            "missing_partitions": list(self.missing),
+            "workers": [list(r) for r in self.ranges],
+            "missing_partitions": self.missing,
             "retried_ticks": self.retried_ticks,
+            "resumes": self.resumes_sent,
+            "checkpoint_ticks": {str(f): c.tick for f, c in sorted(self._checkpoints.items())},
             "tick": self.seq,
         }
 
     def close(self) -> None:
-        for entity in (self._part_sub, self._tick_pub):
+        for entity in (self._checkpoint_sub, self._part_sub, self._tick_pub):
             try:
                 entity.undeclare()
             except Exception:

@@ -566,7 +566,8 @@ def test_compose_commands_work_when_run_directly(scenes: dict[str, Path], tmp_pa
         "recorder": Proc(*recorder, "--quiet"),
     }  # fmt: skip
     try:
-        assert procs["recorder"].popen.wait(40) == 0, procs["recorder"].lines
+        # the recorder records the server from the bus: it waits for the whole cluster
+        assert procs["recorder"].popen.wait(90) == 0, procs["recorder"].lines
         assert (tmp_path / "head.mcap").stat().st_size > 0
         procs["server"].wait_line("ready")
         assert "2 workers" in procs["server"].wait_line("hairsim serve:")

@@ -4,7 +4,10 @@ A router and two worker processes (partitions 0-3 and 4-7) serve two coordinator
 one in this process driven frame by frame with commands (every frame must equal a single
 process run with the same commands, bit for bit), then `hairsim serve --workers 2`, whose
 published frames must equal a single-process run's. Plus: the partial simulation alone,
-the part message, discovery problems, and a stalled worker's tick retried without loss."""
+the part message, discovery problems, a checkpoint restored into a fresh simulation that
+re-steps to the same bits after every kind of command, and a stalled worker reported
+missing (frames go on, its vertices held) that catches up by itself when thawed.
+tests/test_faults.py kills workers and the router."""
 
 from __future__ import annotations
 
@@ -20,13 +23,15 @@ from server.bus import BusError, RingSubscriber, open_session
 from server.commands import parse_command
 from server.loop import Loop
 from server.worker import (
+    EditLog,
     SimulationDistributed,
     SimulationPartial,
     Worker,
-    WorkerTimeoutError,
     decode_part,
     encode_part,
+    pack_blob,
     parse_partitions,
+    unpack_blob,
 )
 from sim.frame import Frame, decode_frame, encode_frame
 from sim.scene import load_scene
@@ -189,6 +194,51 @@ def test_part_message_round_trip(scene: Path) -> None:
             decode_part(bad)
 
 
+@pytest.mark.parametrize("tick", [2, 6, 12, 15, 19, 22, 24, 26])
+def test_checkpoint_and_set_up_edits_resume_exactly(
+    scene: Path, reference: Collect, tick: int
+) -> None:
+    """What a rejoining worker does: a fresh partial simulation takes the set-up edits up
+    to `tick` (EditLog) and the checkpoint of that tick (through the wire message), then
+    re-steps the rest with their commands: the same bits as the reference at every later
+    frame, whichever commands (rebuilds, integrator, pause, step, reset, base) came before."""
+    spec = load_scene(scene)
+    first = SimulationPartial(spec, 2, 6)
+    log = EditLog()
+    for k in range(1, tick + 1):
+        if k in COMMANDS:
+            edit = parse_command(COMMANDS[k])
+            first.submit(edit)
+            log.add(edit)
+        first.step_frame()
+    scalars, positions, velocities = first.checkpoint()
+    header, arrays = unpack_blob(pack_blob({"state": scalars, "config": log.snapshot()},
+                                           [positions, velocities]))  # fmt: skip
+    resumed = SimulationPartial(spec, 2, 6)
+    for edit in header["config"]:
+        resumed.apply(parse_command(edit))
+    resumed.restore(header["state"], *arrays)
+    assert resumed.vertex_range == first.vertex_range
+    for k in range(tick + 1, FRAMES + 1):
+        if k in COMMANDS:
+            resumed.submit(parse_command(COMMANDS[k]))
+        frame = resumed.step_frame()
+        a, b = resumed.vertex_range  # moves with the segments rebuild
+        assert b > a
+        expected = reference.frames[k - 1]
+        assert (frame.index, frame.time) == (expected.index, expected.time), k
+        assert frame.positions[a:b].tobytes() == expected.positions[a:b].tobytes(), k
+
+
+def test_restore_refuses_another_layout(scene: Path) -> None:
+    spec = load_scene(scene)
+    scalars, positions, velocities = SimulationPartial(spec, 0, 4).checkpoint()
+    with pytest.raises(ValueError, match="does not fit"):
+        SimulationPartial(spec, 4, 8).restore(scalars, positions, velocities)
+    with pytest.raises(ValueError, match="checkpoint message"):
+        unpack_blob(pack_blob({"a": 1}, [positions])[:-8])
+
+
 @pytest.mark.parametrize(
     ("text", "expected"), [("0-3", (0, 4)), ("5", (5, 6)), ("4-7", (4, 8)), ("2-2", (2, 3))]
 )
@@ -270,10 +320,13 @@ def test_discovery_names_what_is_missing_or_mismatched(scene: Path, cluster: str
         session.close()
 
 
-def test_stalled_worker_tick_is_retried_without_loss(
+def test_stalled_worker_is_reported_missing_then_catches_up(
     scene: Path, reference: Collect, cluster_procs: tuple[str, list[Proc]]
 ) -> None:
-    """A third coordinator on the same workers; worker 0-3 frozen mid-run, then thawed."""
+    """A third coordinator on the same workers; worker 0-3 frozen (SIGSTOP) at tick 4:
+    after 2 x 0.4 s it is reported missing and frames go on with its vertices held; thawed,
+    it steps the ticks it queued, is back without a resume, and every frame from then on
+    equals the single-process run bit for bit."""
     endpoint, procs = cluster_procs
     frozen = procs[1]
     session = open_session(connect=[endpoint])
@@ -284,28 +337,46 @@ def test_stalled_worker_tick_is_retried_without_loss(
         sim.discover(timeout=30)
         loop = Loop(sim, name="ref", paused_republish=0.0)
         sink = loop.sinks.add(Collect())
+
+        def frame(k: int) -> None:
+            if k in COMMANDS:
+                assert loop.submit_command(COMMANDS[k])["ok"]
+            loop.run_frames(1)
+
         for k in range(1, 4):
-            if k in COMMANDS:
-                loop.submit_command(COMMANDS[k])
-            loop.run_frames(1)
+            frame(k)
         frozen.popen.send_signal(signal.SIGSTOP)
-        with pytest.raises(
-            WorkerTimeoutError, match=r"tick 4: no part for partitions \[0, 1, 2, 3\]"
-        ):
-            sim.step_frame()
+        t0 = time.monotonic()
+        frame(4)
+        waited = time.monotonic() - t0
         assert loop.stats()["workers"]["missing_partitions"] == [0, 1, 2, 3]
+        assert 0.7 < waited < 5.0, waited  # two tries of 0.4 s, then no more waiting
+        t0 = time.monotonic()
+        for k in range(5, 8):
+            frame(k)
+        assert time.monotonic() - t0 < 2.0  # the missing range is not waited for
         frozen.popen.send_signal(signal.SIGCONT)
-        for k in range(4, 11):  # the pending tick first, then on as if nothing happened
-            if k in COMMANDS:
-                loop.submit_command(COMMANDS[k])
-            loop.run_frames(1)
+        time.sleep(0.5)  # it steps the ticks 4-7 it has queued
+        k = 8
+        while sim.missing and k < 16:
+            frame(k)
+            k += 1
+        assert sim.missing == [], "the thawed worker did not come back"
+        back = k
+        for k in range(back, FRAMES + 1):
+            frame(k)
         sim.close()
     finally:
         frozen.popen.send_signal(signal.SIGCONT)
         session.close()
     frames = sink.frames  # type: ignore[attr-defined]
-    assert [f.index for f in frames] == list(range(1, 11))
-    for got, expected in zip(frames, reference.frames[:10], strict=True):
+    assert [f.index for f in frames] == [f.index for f in reference.frames]
+    a, b = SimulationPartial(load_scene(scene), 0, 4).vertex_range  # partitions 0-3
+    for got, expected in zip(frames[3:7], reference.frames[3:7], strict=True):  # ticks 4-7
+        assert got.positions[a:b].tobytes() == frames[2].positions[a:b].tobytes()  # held
+        assert got.positions[b:].tobytes() == expected.positions[b:].tobytes(), got.index
+        assert got.positions[a:b].tobytes() != expected.positions[a:b].tobytes()
+    for got, expected in zip(frames[back:], reference.frames[back:], strict=True):
         assert got.positions.tobytes() == expected.positions.tobytes(), got.index
         assert got.control_seq == expected.control_seq
-    assert sim.retried_ticks >= 1
+    assert sim.resumes_sent == 0 and sim.retried_ticks >= 1

@@ -1,0 +1,325 @@
+"""Faults, with real processes on loopback: a Zenoh router killed and started again on the
+same port while a server and a bus recorder use it, and a worker killed and replaced.
+
+What must hold: the server's loop never stops (its frame index goes on through the
+outage), the server and the recorder reconnect by themselves and frames flow again, the
+bus recording holds frames from before and after the outage with one gap, the outage's,
+and verifies bit for bit; a killed worker's partitions are reported missing within a
+bounded time while frames keep coming, and a fresh worker for them resumes exactly: every
+frame after the resume equals a single-process run's, bit for bit.
+
+The figures (outage, frames lost, time to reconnect, to report, to resume) are printed:
+``uv run pytest tests/test_faults.py -q -s``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import signal
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.bus import open_session, query_json
+from server.commands import parse_command
+from server.replay import read_recording, verify_recording
+from sim.frame import decode_frame, encode_frame
+from sim.scene import load_scene
+from sim.simulation import Simulation
+from tests import processes
+from tests.processes import free_port
+
+# A nodding head (scripted base, collisions in a moving frame), float32 so that the float32
+# frames on the wire are the simulation's own numbers: comparisons are bit for bit.
+SCENE = """
+[simulation]
+integrator = "implicit"
+frame_rate = 60
+substeps = 2
+dtype = "float32"
+[wind]
+velocity = [0.0, -1.0, 0.0]
+turbulence = 0.3
+[hair]
+preset = "wisp"
+length = 0.2
+segments = 10
+[base]
+kind = "ellipsoid"
+center = [0.0, 0.0, 1.6]
+semi_axes = [0.08, 0.10, 0.115]
+phi = [0.0, 2.0]
+theta = [0.0, 6.283185307179586]
+strand_count = 40
+seed = 3
+[base.motion]
+kind = "nod"
+amplitude = 0.4
+frequency = 1.5
+"""
+
+
+class Proc(processes.Proc):
+    stop_signal = signal.SIGTERM
+
+
+def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> float:
+    """Poll `predicate` every 20 ms for at most `timeout` s; the time it became true."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return time.monotonic()
+        time.sleep(0.02)
+    raise AssertionError(f"{what}: not within {timeout:g} s")
+
+
+class Watch:
+    """A client of the service: every frame (arrival time, index, wire bytes), every stats
+    object and every applied control, collected by Zenoh callbacks."""
+
+    def __init__(self, endpoint: str, name: str) -> None:
+        self.session = open_session(connect=[endpoint])
+        self.name = name
+        self.frames: list[tuple[float, int, bytes]] = []
+        self.stats: list[tuple[float, dict[str, Any]]] = []
+        self.applied: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        prefix = f"hairsim/{name}"
+        self._subs = [
+            self.session.declare_subscriber(f"{prefix}/frame", self._on_frame),
+            self.session.declare_subscriber(f"{prefix}/stats", self._on_stats),
+            self.session.declare_subscriber(f"{prefix}/control/applied", self._on_applied),
+        ]
+
+    def _on_frame(self, sample: Any) -> None:
+        data = sample.payload.to_bytes()
+        with self._lock:
+            self.frames.append((time.monotonic(), struct.unpack_from("<Q", data, 12)[0], data))
+
+    def _on_stats(self, sample: Any) -> None:
+        with self._lock:
+            self.stats.append((time.monotonic(), json.loads(sample.payload.to_bytes())))
+
+    def _on_applied(self, sample: Any) -> None:
+        with self._lock:
+            self.applied.append(json.loads(sample.payload.to_bytes()))
+
+    def frames_since(self, t: float) -> list[tuple[float, int, bytes]]:
+        with self._lock:
+            return [f for f in self.frames if f[0] > t]
+
+    def last_stats(self) -> dict[str, Any]:
+        with self._lock:
+            return self.stats[-1][1] if self.stats else {}
+
+    def command(self, command: dict[str, Any]) -> dict[str, Any]:
+        reply = query_json(self.session, f"hairsim/{self.name}/control", json.dumps(command))
+        assert reply["ok"], reply
+        return reply
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+
+@contextmanager
+def _processes() -> Iterator[list[Proc]]:
+    procs: list[Proc] = []
+    try:
+        yield procs
+    finally:
+        for proc in procs[::-1]:
+            proc.stop()
+
+
+def _reference(scene: Path, applied: list[dict[str, Any]], last: int) -> dict[int, np.ndarray]:
+    """Positions of frames 1..last of a single-process run with the applied controls (as
+    the wire carries them: float32, the scene's dtype)."""
+    sim = Simulation(load_scene(scene))
+    by_frame: dict[int, list[dict[str, Any]]] = {}
+    for body in applied:
+        by_frame.setdefault(int(body["frame"]), []).append(parse_command(body["edit"]))
+    out = {}
+    for k in range(1, last + 1):
+        for edit in by_frame.get(k, []):
+            sim.submit(edit)
+        frame = sim.step_frame()
+        assert frame.index == k
+        out[k] = decode_frame(encode_frame(frame)).positions
+    return out
+
+
+def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> None:
+    scene = tmp_path / "swing.toml"
+    scene.write_text(SCENE)
+    out = tmp_path / "bus.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with _processes() as procs:
+        procs.append(Proc("router", "--listen", endpoint))
+        procs[0].wait_line("ready")
+        # the recorder first: it waits for the service and records from its first frame
+        recorder = Proc("record", "--connect", endpoint, "--name", "swing", "--out", str(out),
+                        "--json")  # fmt: skip
+        server = Proc("serve", str(scene), "--headless", "--connect", endpoint, "--name", "swing")
+        procs += [recorder, server]
+        server.wait_line("ready", timeout=90)
+        recorder.wait_line("ready", timeout=90)
+        watch = Watch(endpoint, "swing")
+        try:
+            _wait(lambda: len(watch.frames) >= 60, 30, "60 frames before the outage")
+            watch.command({"wind": {"velocity": [2.0, 0.0, 0.0], "turbulence": 0.5}})
+            time.sleep(1.0)
+            t_kill = time.monotonic()
+            procs[0].popen.send_signal(signal.SIGKILL)
+            procs[0].popen.wait(5)
+            before = watch.frames_since(t_kill - 1.0)
+            rate = (before[-1][1] - before[0][1]) / (before[-1][0] - before[0][0])
+            index_before = before[-1][1]
+            time.sleep(1.5)
+            procs[0] = Proc("router", "--listen", endpoint)  # the same port
+            procs[0].wait_line("ready")
+            t_up = time.monotonic()
+            t_resumed = _wait(lambda: bool(watch.frames_since(t_up)), 15, "frames after")
+            index_after = watch.frames_since(t_up)[0][1]
+            time.sleep(0.5)
+            watch.command({"gravity": [0.0, 0.5, -9.81]})
+            time.sleep(1.5)
+            after = watch.frames_since(t_up)
+            stats = watch.last_stats()
+        finally:
+            watch.close()
+        recorder.popen.send_signal(signal.SIGINT)
+        assert recorder.popen.wait(15) == 0, recorder.lines
+        summary = json.loads(next(line for line in recorder.lines if line.startswith("{")))
+        server_lines = list(server.lines)
+
+    outage = t_resumed - t_kill
+    lost = index_after - index_before - 1
+    print(
+        f"\nrouter outage: killed, restarted {t_up - t_kill:.2f} s later; frames again "
+        f"{t_resumed - t_up:.2f} s after it listened (outage {outage:.2f} s); server at "
+        f"{rate:.1f} frames/s; frames {index_before + 1}-{index_after - 1} ({lost}) lost "
+        f"to subscribers; recorder: {summary['frames_written']} frames written, "
+        f"{summary['frames_missed']} missed, gaps {summary['gaps']}"
+    )
+    # frames flow again, in order, and the loop went on meanwhile (no stall)
+    indices = [i for _, i, _ in after]
+    assert len(indices) >= 30 and indices == sorted(set(indices)), indices[:20]
+    assert lost >= 0.5 * rate * (t_up - t_kill), (index_before, index_after, rate)
+    assert stats["frame"] > index_after and stats["errors"] == 0
+    assert stats["bus"]["losses"] == 1 and stats["bus"]["reconnects"] == 1, stats["bus"]
+    assert any("lost the connection to router" in line for line in server_lines)
+    assert any("connected to router" in line and "again after" in line for line in server_lines)
+    assert summary["bus"]["losses"] == 1 and summary["bus"]["reconnects"] == 1
+    assert t_resumed - t_up < 5.0  # Zenoh retries every 0.25-1 s
+    # the recording: from frame 1, one gap (the outage's), both controls, verified exactly
+    rec = read_recording(out)
+    recorded = [e.index for e in rec.frames]
+    assert recorded[0] == 1 and rec.info["start_frame"] == 0
+    assert recorded == sorted(set(recorded))
+    gaps = [(a, b) for a, b in itertools.pairwise(recorded) if b > a + 1]
+    big = max(gaps, key=lambda g: g[1] - g[0])
+    assert abs(big[0] - index_before) <= 10 and abs(big[1] - index_after) <= 10, (big, gaps)
+    others = sum(b - a - 1 for a, b in gaps if (a, b) != big)
+    assert others <= max(3, len(recorded) // 50), gaps
+    assert recorded[-1] >= indices[-1] - 10
+    assert [c.edits[0] for c in rec.controls] == [
+        {"wind": {"velocity": [2.0, 0.0, 0.0], "turbulence": 0.5}},
+        {"gravity": [0.0, 0.5, -9.81]},
+    ]
+    assert summary["frames_missed"] == sum(b - a - 1 for a, b in gaps)
+    report = verify_recording(rec)
+    assert report["ok"] and report["max_diff_m"] == 0.0, report["first_diff_frame"]
+    assert report["frames_compared"] == len(recorded) and report["controls_applied"] == 2
+
+
+def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> None:
+    scene = tmp_path / "nodding.toml"
+    scene.write_text(SCENE)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    name = "nodding"
+
+    def worker(parts: str) -> Proc:
+        return Proc("worker", str(scene), "--partitions", parts, "--connect", endpoint)
+
+    with _processes() as procs:
+        procs.append(Proc("router", "--listen", endpoint))
+        procs[0].wait_line("ready")
+        procs += [worker("0-3"), worker("4-7")]
+        for proc in procs[1:]:
+            proc.wait_line("ready", timeout=90)
+        server = Proc("serve", str(scene), "--headless", "--workers", "2", "--worker-timeout",
+                      "0.5", "--connect", endpoint)  # fmt: skip
+        procs.append(server)
+        server.wait_line("ready", timeout=60)
+        watch = Watch(endpoint, name)
+        try:
+            _wait(lambda: len(watch.frames) >= 60, 30, "60 frames")
+            watch.command({"wind": {"velocity": [3.0, 0.0, 0.0]}})
+            time.sleep(1.5)  # past a checkpoint (every 60 ticks) with the wind applied
+            t_kill = time.monotonic()
+            procs[2].popen.send_signal(signal.SIGKILL)  # the worker of partitions 4-7
+            procs[2].popen.wait(5)
+            t_missing = _wait(
+                lambda: (
+                    watch.last_stats().get("workers", {}).get("missing_partitions") == [4, 5, 6, 7]
+                ),
+                15,
+                "partitions 4-7 reported missing",
+            )
+            watch.command({"hair": {"damping": 1.5}})  # applied while 4-7 are missing
+            time.sleep(1.0)
+            during = watch.frames_since(t_missing)
+            t_start = time.monotonic()
+            procs[2] = worker("4-7")  # a fresh process for the same partitions
+            procs[2].wait_line("ready", timeout=90)
+            t_ready = time.monotonic()
+            t_back = _wait(
+                lambda: watch.last_stats().get("workers", {}).get("missing_partitions") == [],
+                30,
+                "partitions 4-7 back",
+            )
+            frame_back = watch.last_stats()["frame"]
+            time.sleep(1.5)
+            stats = watch.last_stats()
+        finally:
+            watch.close()
+        server_lines, worker_lines = list(server.lines), list(procs[2].lines)
+    frames = {i: data for _, i, data in watch.frames}
+    reference = _reference(scene, watch.applied, max(frames))
+    a = int(Simulation(load_scene(scene)).model.partition_vertex_offsets[4])  # 4-7: a..
+    resumed = [i for i in frames if i > frame_back + 2]
+    same = [
+        i for i in resumed if decode_frame(frames[i]).positions.tobytes() == reference[i].tobytes()
+    ]
+    print(
+        f"\nworker killed: partitions 4-7 reported missing {t_missing - t_kill:.2f} s later "
+        f"(--worker-timeout 0.5, 2 tries; stats once a second); {len(during)} frames while "
+        f"missing; new worker ready {t_ready - t_start:.1f} s after start, partitions back "
+        f"{t_back - t_ready:.2f} s after that; {len(same)} of {len(resumed)} frames after "
+        f"the resume equal the single-process run bit for bit"
+    )
+    assert t_missing - t_kill < 8.0
+    # frames kept coming while 4-7 were missing, 4-7 held still, 0-3 exact
+    indices = [i for _, i, _ in during]
+    assert len(during) >= 20 and indices == sorted(set(indices)), indices[:20]
+    held = {decode_frame(data).positions[a:].tobytes() for _, _, data in during}
+    assert len(held) == 1
+    for _, i, data in during:
+        positions, expected = decode_frame(data).positions, reference[i]
+        assert positions[:a].tobytes() == expected[:a].tobytes(), i
+        assert positions[a:].tobytes() != expected[a:].tobytes(), i
+    # resumed exactly: every frame after the resume is the single-process run's
+    assert len(resumed) >= 30 and same == resumed
+    assert stats["workers"]["resumes"] == 1 and stats["errors"] == 0
+    assert any("partitions 4-7 missing" in line for line in server_lines)
+    assert any("partitions 4-7 back" in line for line in server_lines)
+    assert any("resumed coordinator" in line for line in worker_lines)
