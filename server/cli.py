@@ -204,9 +204,11 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    from sim.scene import SceneError
+
     try:
         return int(args.func(args) or 0)
-    except CliError as exc:
+    except (CliError, SceneError) as exc:  # a scene can also fail when built (its mesh)
         print(f"hairsim {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

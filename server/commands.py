@@ -46,6 +46,12 @@ class CommandError(ValueError):
     """A refused command; str() is the reason to send back."""
 
 
+def _show(value: Any, limit: int = 60) -> str:
+    """repr(value), cut short: a reply need not echo a 16 kB string or a 4000-digit number."""
+    text = repr(value) if not isinstance(value, int) or abs(value) < 10**limit else "a huge integer"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _depth(obj: Any, level: int = 0) -> int:
     if level > MAX_DEPTH + 1:
         return level
@@ -59,7 +65,10 @@ def _depth(obj: Any, level: int = 0) -> int:
 def _number(value: Any, key: str, low: float, high: float) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise CommandError(f"{key}: expected a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # a JSON integer beyond float range (1e309 written out)
+        raise CommandError(f"{key}: out of range [{low:g}, {high:g}]") from None
     if not math.isfinite(v):
         raise CommandError(f"{key}: must be finite, got {value!r}")
     if not low <= v <= high:
@@ -75,9 +84,9 @@ def _vector(value: Any, key: str, size: int, bound: float) -> list[float]:
 
 def _integer(value: Any, key: str, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise CommandError(f"{key}: expected an integer, got {value!r}")
+        raise CommandError(f"{key}: expected an integer, got {_show(value)}")
     if not low <= value <= high:
-        raise CommandError(f"{key}: {value} is out of range [{low}, {high}]")
+        raise CommandError(f"{key}: {_show(value)} is out of range [{low}, {high}]")
     return value
 
 
@@ -167,7 +176,7 @@ def parse_command(obj: Any) -> dict[str, Any]:
         elif key == "integrator":
             if value not in ("explicit", "implicit", "pbd"):
                 raise CommandError(
-                    f"integrator: unknown {value!r}; expected 'explicit', 'implicit' or 'pbd'"
+                    f"integrator: unknown {_show(value)}; expected 'explicit', 'implicit' or 'pbd'"
                 )
             edit["integrator"] = value
         elif key == "substeps":
@@ -200,10 +209,14 @@ def parse_payload(payload: bytes | str) -> dict[str, Any]:
     try:
         text = payload.decode("utf-8") if isinstance(payload, bytes) else payload
         obj = json.loads(text, parse_constant=_reject_constant)
+    except CommandError:
+        raise
     except UnicodeDecodeError as exc:
         raise CommandError(f"payload is not UTF-8: {exc}") from exc
-    except json.JSONDecodeError as exc:
-        raise CommandError(f"malformed JSON: {exc}") from exc
+    except RecursionError:  # json's decoder recurses per level: '[[[[...' within the size
+        raise CommandError(f"command nested too deeply (at most {MAX_DEPTH} levels)") from None
+    except ValueError as exc:  # JSONDecodeError, or an integer of more than 4300 digits
+        raise CommandError(f"malformed JSON: {str(exc)[:200]}") from exc
     return parse_command(obj)
 
 

@@ -349,8 +349,6 @@ class Loop:
                 edit = parse_command(command)
         except CommandError as exc:
             return self.refuse(str(exc))
-        except RecursionError:
-            return self.refuse("command nested too deeply")
         reply: dict[str, Any] = {"ok": True}
         record = edit.pop("record", None)
         if record is not None:

@@ -325,11 +325,13 @@ def read_recording(path: str | Path) -> Recording:
                 f"{path}: not an MCAP file (it starts with {head[:8]!r}, an MCAP file with "
                 f"{MCAP_MAGIC!r})"
             )
+        # A finished file repeats its channels in the summary section: with them, chunks
+        # whose channels were defined in a corrupt chunk can still be read.
+        channels: dict[int, Channel] = _summary_channels(f, size)
         f.seek(0)
         counting = _CountingReader(f)
         reader = StreamReader(counting, emit_chunks=True, record_size_limit=max(size, 1))
         schemas: dict[int, str] = {}
-        channels: dict[int, Channel] = {}
         seq = 0
         unknown_channel = 0
         bad_frames: list[str] = []
@@ -401,6 +403,19 @@ def read_recording(path: str | Path) -> Recording:
         )
     _check(rec, channels, bad_frames)
     return rec
+
+
+def _summary_channels(f: IO[bytes], size: int) -> dict[int, Any]:
+    """The Channel records of the summary section (empty when there is none or it cannot
+    be read: a truncated or damaged file is scanned without it)."""
+    from mcap.reader import SeekingReader
+
+    try:
+        f.seek(0)
+        summary = SeekingReader(f, record_size_limit=max(size, 1)).get_summary()
+    except Exception:  # no footer, a damaged summary: McapError, struct.error, ...
+        return {}
+    return dict(summary.channels) if summary is not None else {}
 
 
 def _index_chunk(
@@ -483,6 +498,11 @@ def _check(rec: Recording, channels: dict[int, Any], bad_frames: list[str]) -> N
                 f"{path}: no complete chunk, so no frame can be recovered ({rec.problems[0]})"
             )
         found = ", ".join(topics) if topics else "none"
+        if rec.problems:  # a hairsim recording whose channels were in what is unreadable
+            raise RecordingError(
+                f"{path}: no hairsim channel could be read (topics found: {found}): "
+                f"{'; '.join(rec.problems)}"
+            )
         raise RecordingError(
             f"{path}: no hairsim channels (expected {TOPIC_FRAME}; topics found: {found}): "
             f"not a hairsim recording"
@@ -503,20 +523,22 @@ def _check(rec: Recording, channels: dict[int, Any], bad_frames: list[str]) -> N
             f"{path}: {TOPIC_FRAME} has message encoding {encoding!r}; this reader knows "
             f"{FRAME_MESSAGE_ENCODING!r}"
         )
+    # what is missing may have been in what could not be read: say where that was
+    found = f" ({'; '.join(rec.problems)})" if rec.problems else ""
     if not rec.info:
         raise RecordingError(
             f"{path}: no {METADATA_INFO!r} metadata record (scene, strand_offsets, colors, "
-            f"wire_version): not a complete hairsim recording"
+            f"wire_version): not a complete hairsim recording{found}"
         )
     if rec.scene_text is None:
         raise RecordingError(
             f"{path}: no {ATTACHMENT_SCENE!r} attachment: the scene is missing, so the "
-            f"recording cannot be re-simulated or served with its scene"
+            f"recording cannot be re-simulated or served with its scene{found}"
         )
     if not rec.frames:
         if bad_frames:
             raise RecordingError(f"{path}: no frame could be decoded ({bad_frames[0]})")
-        raise RecordingError(f"{path}: the recording holds no frame")
+        raise RecordingError(f"{path}: the recording holds no frame{found}")
     version = rec.info.get("wire_version")
     newest = max(e.version for e in rec.frames)
     if (isinstance(version, int) and version > WIRE_VERSION) or newest > WIRE_VERSION:

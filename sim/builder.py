@@ -56,6 +56,26 @@ def _rest_curves(
     return out
 
 
+def _check_fits(
+    dtype: np.dtype, values: np.ndarray, key: str, what: str, *, nonzero: bool = False
+) -> None:
+    """Refuse a scene whose model values overflow the model dtype (or, with `nonzero`,
+    vanish in it): an infinite rest position would be reset to itself by the guard forever,
+    and a mass that rounds to 0 or infinity makes a vertex kinematic or non-finite."""
+    with np.errstate(over="ignore", under="ignore"):
+        cast = values.astype(dtype)
+    bad = ~np.isfinite(cast)
+    if nonzero:
+        bad |= cast == 0
+    if np.any(bad):
+        worst = float(np.max(np.abs(values[bad])))
+        info = np.finfo(dtype)
+        raise SceneError(
+            f"{key}: gives {what} of {worst:.3g}, outside the range of {dtype.name} "
+            f"({info.tiny:.1e} to {info.max:.1e})"
+        )
+
+
 def build_model(spec: SceneSpec, base: Base) -> Model:
     """Model arrays from the scene and the base's roots and per-root properties."""
     hair = spec.hair
@@ -117,6 +137,13 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
     curved = base.strands is not None or bool(np.any(props["curvature"] != 0))
     if curved:
         measure_bend_rest_all(rest, strand_offsets, frames, clamped, tangent, length, bend_rest)
+    _check_fits(dtype, rest, "hair.length or base", "rest positions [m]")
+    _check_fits(dtype, mass[~is_root], "hair.mass_per_length", "vertex masses [kg]", nonzero=True)
+    _check_fits(dtype, inv_mass[~is_root], "hair.mass_per_length", "1/mass [1/kg]", nonzero=True)
+    _check_fits(dtype, stretch_k, "hair.stretch_stiffness", "stretch stiffnesses [N/m]")
+    _check_fits(dtype, bend_k, "hair.bend_stiffness", "bend stiffnesses [N m]")
+    _check_fits(dtype, props["damping"][strand_of_vertex] * mass, "hair.damping", "dampings")
+    _check_fits(dtype, props["drag"][strand_of_vertex] * l_vor, "hair.drag", "drags")
     parts = partition_strands(strand_offsets, sim.partitions)
     return Model(
         dtype=dtype,
@@ -157,4 +184,6 @@ def build(spec: SceneSpec) -> tuple[Model, State, Base]:
     """Model, the rest State at the initial base pose, and the Base."""
     base = build_base(spec.base, spec.hair)
     model = build_model(spec, base)
+    start = model.vertex_rest_local + base.initial_pos
+    _check_fits(model.dtype, start, "base.center", "initial positions [m]")
     return model, rest_state(model, base.initial_pos, np.array([1.0, 0, 0, 0])), base

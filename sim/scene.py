@@ -32,6 +32,8 @@ __all__ = [
 Integrator = Literal["explicit", "implicit", "pbd"]
 INTEGRATORS: tuple[str, ...] = ("explicit", "implicit", "pbd")
 SCENES_DIR = Path(__file__).resolve().parent.parent / "assets" / "scenes"
+MIN_DT = 1e-7  # [s] smallest solver step (as the "dt" command allows)
+MAX_SUBSTEPS = 100_000  # solver steps per frame at most
 
 # Physical presets [SI]. "human": one real human hair (Robbins, Chemical and Physical
 # Behavior of Human Hair: E ~ 4 GPa, r ~ 35 um -> EI ~ 4e-9 N m^2, EA ~ 13 N, ~5e-6 kg/m).
@@ -481,12 +483,19 @@ def parse_scene(
     d = SimulationSpec()
     integrator = st.choice("integrator", d.integrator, INTEGRATORS)
     substeps_given = st.has("substeps")
-    substeps = st.integer("substeps", 1, low=1, high=100_000)
+    substeps = st.integer("substeps", 1, low=1, high=MAX_SUBSTEPS)
     frame_rate = st.number("frame_rate", 60.0, low=0.0, low_open=True)
     if st.has("dt"):
-        dt = st.number("dt", None, low=0.0, low_open=True)
+        dt = st.number("dt", None, low=MIN_DT, high=1.0)
         if not substeps_given:
-            substeps = max(1, round(1.0 / (frame_rate * dt)))
+            # a tiny dt or frame rate would make a frame of millions of steps (or 1/0)
+            per_frame = 1.0 / (frame_rate * dt) if frame_rate * dt > 0 else math.inf
+            if not per_frame < MAX_SUBSTEPS + 0.5:
+                raise SceneError(
+                    f"simulation.dt: {dt:g} s at {frame_rate:g} frames/s makes more than "
+                    f"{MAX_SUBSTEPS} substeps per frame"
+                )
+            substeps = max(1, round(per_frame))
         elif st.has("frame_rate") and abs(dt * substeps * frame_rate - 1.0) > 1e-6:
             raise SceneError(
                 f"simulation.frame_rate: {frame_rate:g} Hz disagrees with dt x substeps = "
@@ -494,8 +503,11 @@ def parse_scene(
             )
     else:
         dt = 1.0 / (frame_rate * substeps)
-    if dt > 1.0:
-        raise SceneError(f"simulation.dt: must be <= 1 s, got {dt:g}")
+        if not MIN_DT <= dt <= 1.0:
+            raise SceneError(
+                f"simulation.frame_rate: {frame_rate:g} frames/s with {substeps} substeps "
+                f"makes dt = {dt:g} s; dt must be in [{MIN_DT:g}, 1] s"
+            )
     sim = SimulationSpec(
         integrator=integrator,  # type: ignore[arg-type]
         dt=dt,

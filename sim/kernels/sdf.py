@@ -115,7 +115,7 @@ def point_triangle_distance2(
         return bpx * bpx + bpy * bpy + bpz * bpz
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:  # edge ab
-        v = d1 / (d1 - d3)
+        v = d1 / (d1 - d3) if d1 > d3 else 0.0  # equal: a triangle tiny next to |ap|
         qx, qy, qz = apx - v * abx, apy - v * aby, apz - v * abz
         return qx * qx + qy * qy + qz * qz
     cpx, cpy, cpz = px - cx, py - cy, pz - cz
@@ -125,17 +125,19 @@ def point_triangle_distance2(
         return cpx * cpx + cpy * cpy + cpz * cpz
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:  # edge ac
-        w = d2 / (d2 - d6)
+        w = d2 / (d2 - d6) if d2 > d6 else 0.0
         qx, qy, qz = apx - w * acx, apy - w * acy, apz - w * acz
         return qx * qx + qy * qy + qz * qz
     va = d3 * d6 - d5 * d4
     if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:  # edge bc
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        den = (d4 - d3) + (d5 - d6)
+        w = (d4 - d3) / den if den > 0.0 else 0.0
         qx = bpx - w * (cx - bx)
         qy = bpy - w * (cy - by)
         qz = bpz - w * (cz - bz)
         return qx * qx + qy * qy + qz * qz
-    denom = 1.0 / (va + vb + vc)  # face interior
+    total = va + vb + vc  # face interior
+    denom = 1.0 / total if total > 0.0 else 0.0
     v = vb * denom
     w = vc * denom
     qx = apx - abx * v - acx * w
