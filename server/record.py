@@ -1161,12 +1161,22 @@ def bus_recording_info(
 
     The same keys as `build_info` gives an in-process recording: the service's keys plus
     dtype, format, recording_format, frame_dt (= dt x substeps) [s], frame_rate [Hz],
-    simulation (the service's effective solver settings), scene_source (None: the scene
-    file is on the service's machine; its text is the attachment) and start_frame (the
-    frame before the first one recorded: 0 when the recorder saw the service's first frame,
-    which is what `--verify` needs).
+    simulation (the service's effective solver settings), scene_source (the shipped scene
+    file when the service runs one of assets/scenes unchanged, so that its relative mesh
+    paths resolve for `--verify`; else None: the file is on the service's side, its text is
+    the attachment) and start_frame (the frame before the first one recorded: 0 when the
+    recorder saw the service's first frame, which is what `--verify` needs).
     """
+    from sim.scene import SCENES_DIR
+
     info = dict(service)
+    shipped = SCENES_DIR / f"{service.get('scene_name')}.toml"
+    try:
+        same = shipped.is_file() and shipped.read_text(encoding="utf-8") == service.get(
+            "scene_text"
+        )
+    except (OSError, UnicodeDecodeError, ValueError):
+        same = False
     frame_dt = float(service["dt"]) * int(service["substeps"])
     simulation = service.get("simulation") or {
         k: service[k] for k in ("integrator", "dt", "substeps") if k in service
@@ -1182,7 +1192,7 @@ def bus_recording_info(
             "frame_dt": frame_dt,
             "frame_rate": 1.0 / frame_dt,
             "simulation": simulation,
-            "scene_source": None,
+            "scene_source": str(shipped) if same else None,
             "start_frame": int(start_frame),
         }
     )

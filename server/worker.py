@@ -455,14 +455,19 @@ class Worker:
         ``integrator`` command must not stall a tick for a cold compile (seconds on a loaded
         machine, longer than the coordinator waits)."""
         current = self.spec.simulation.integrator
-        for integrator in ("implicit", "pbd", "explicit"):
-            if integrator == current:
-                continue
-            try:
-                spec = self.spec.with_simulation(integrator=integrator)
-                SimulationPartial(spec, self.first, self.end).warm_up()
-            except Exception:  # only a head start: a failure here costs time later, no more
-                log.debug("warm-up of %s kernels failed", integrator, exc_info=True)
+        sim_log = logging.getLogger("hairsim.sim")
+        sim_log.disabled = True  # their stability warnings are not about this run
+        try:
+            for integrator in ("implicit", "pbd", "explicit"):
+                if integrator == current:
+                    continue
+                try:
+                    spec = self.spec.with_simulation(integrator=integrator)
+                    SimulationPartial(spec, self.first, self.end).warm_up()
+                except Exception:  # a head start only: a failure costs time later, no more
+                    log.debug("warm-up of %s kernels failed", integrator, exc_info=True)
+        finally:
+            sim_log.disabled = False
 
     def describe(self) -> dict[str, Any]:
         """What the worker/<k> queryable answers."""

@@ -14,6 +14,7 @@ The figures (outage, frames lost, time to reconnect, to report, to resume) are p
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import signal
@@ -23,12 +24,15 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from server.bus import open_session, query_json
 from server.commands import parse_command
+from server.loop import Loop
+from server.record import RecorderBus
 from server.replay import read_recording, verify_recording
 from sim.frame import decode_frame, encode_frame
 from sim.scene import load_scene
@@ -115,9 +119,14 @@ class Watch:
         with self._lock:
             return [f for f in self.frames if f[0] > t]
 
-    def last_stats(self) -> dict[str, Any]:
+    def last_stats(self, since: float = -1.0) -> dict[str, Any]:
+        """The latest stats object (received after `since`), or {}."""
         with self._lock:
-            return self.stats[-1][1] if self.stats else {}
+            return self.stats[-1][1] if self.stats and self.stats[-1][0] > since else {}
+
+    def missing(self, since: float = -1.0) -> list[int] | None:
+        """missing_partitions in the latest stats (received after `since`), or None."""
+        return self.last_stats(since).get("workers", {}).get("missing_partitions")
 
     def command(self, command: dict[str, Any]) -> dict[str, Any]:
         reply = query_json(self.session, f"hairsim/{self.name}/control", json.dumps(command))
@@ -172,11 +181,15 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
         procs += [recorder, server]
         server.wait_line("ready", timeout=90)
         recorder.wait_line("ready", timeout=90)
+        probe = Proc("probe", "--connect", endpoint, "--name", "swing", "--seconds", "8",
+                     "--no-control", "--compact")  # fmt: skip
+        procs.append(probe)
+        t_probe = time.monotonic()
         watch = Watch(endpoint, "swing")
         try:
             _wait(lambda: len(watch.frames) >= 60, 30, "60 frames before the outage")
             watch.command({"wind": {"velocity": [2.0, 0.0, 0.0], "turbulence": 0.5}})
-            time.sleep(1.0)
+            time.sleep(max(1.0, t_probe + 3.0 - time.monotonic()))  # the probe is watching
             t_kill = time.monotonic()
             procs[0].popen.send_signal(signal.SIGKILL)
             procs[0].popen.wait(5)
@@ -199,6 +212,8 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
         recorder.popen.send_signal(signal.SIGINT)
         assert recorder.popen.wait(15) == 0, recorder.lines
         summary = json.loads(next(line for line in recorder.lines if line.startswith("{")))
+        assert probe.popen.wait(30) == 0, probe.lines
+        probed = json.loads(next(line for line in probe.lines if line.startswith("{")))
         server_lines = list(server.lines)
 
     outage = t_resumed - t_kill
@@ -220,6 +235,9 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
     assert any("connected to router" in line and "again after" in line for line in server_lines)
     assert summary["bus"]["losses"] == 1 and summary["bus"]["reconnects"] == 1
     assert t_resumed - t_up < 5.0  # Zenoh retries every 0.25-1 s
+    # a probe (any client) rides through it too: frames on both sides, the gap counted
+    assert probed["bus"]["losses"] == 1 and probed["bus"]["reconnects"] == 1, probed["bus"]
+    assert probed["frames_missed"] >= lost // 2 and probed["frames"] >= 60, probed
     # the recording: from frame 1, one gap (the outage's), both controls, verified exactly
     rec = read_recording(out)
     recorded = [e.index for e in rec.frames]
@@ -228,8 +246,10 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
     gaps = [(a, b) for a, b in itertools.pairwise(recorded) if b > a + 1]
     big = max(gaps, key=lambda g: g[1] - g[0])
     assert abs(big[0] - index_before) <= 10 and abs(big[1] - index_after) <= 10, (big, gaps)
-    others = sum(b - a - 1 for a, b in gaps if (a, b) != big)
-    assert others <= max(3, len(recorded) // 50), gaps
+    # elsewhere at most the few frames that the server's bus sink (newest frame wins)
+    # skips when the loop runs missed frames at once after a hiccup (6 at most)
+    others = [b - a - 1 for a, b in gaps if (a, b) != big]
+    assert all(n <= 6 for n in others) and sum(others) <= max(6, len(recorded) // 20), gaps
     assert recorded[-1] >= indices[-1] - 10
     assert [c.edits[0] for c in rec.controls] == [
         {"wind": {"velocity": [2.0, 0.0, 0.0], "turbulence": 0.5}},
@@ -241,11 +261,14 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
     assert report["frames_compared"] == len(recorded) and report["controls_applied"] == 2
 
 
-def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> None:
+def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None:
+    """Two workers; the one of partitions 4-7 is killed (SIGKILL): reported missing, frames
+    go on with 4-7 held; a fresh worker for 4-7 is resumed from the server's checkpoint and
+    every later frame equals a single-process run's. Then the router is killed and started
+    again: every worker lost ticks, both are resumed, and the frames are exact again."""
     scene = tmp_path / "nodding.toml"
     scene.write_text(SCENE)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    name = "nodding"
 
     def worker(parts: str) -> Proc:
         return Proc("worker", str(scene), "--partitions", parts, "--connect", endpoint)
@@ -260,7 +283,7 @@ def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> 
                       "0.5", "--connect", endpoint)  # fmt: skip
         procs.append(server)
         server.wait_line("ready", timeout=60)
-        watch = Watch(endpoint, name)
+        watch = Watch(endpoint, "nodding")
         try:
             _wait(lambda: len(watch.frames) >= 60, 30, "60 frames")
             watch.command({"wind": {"velocity": [3.0, 0.0, 0.0]}})
@@ -268,13 +291,7 @@ def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> 
             t_kill = time.monotonic()
             procs[2].popen.send_signal(signal.SIGKILL)  # the worker of partitions 4-7
             procs[2].popen.wait(5)
-            t_missing = _wait(
-                lambda: (
-                    watch.last_stats().get("workers", {}).get("missing_partitions") == [4, 5, 6, 7]
-                ),
-                15,
-                "partitions 4-7 reported missing",
-            )
+            t_missing = _wait(lambda: watch.missing() == [4, 5, 6, 7], 15, "4-7 missing")
             watch.command({"hair": {"damping": 1.5}})  # applied while 4-7 are missing
             time.sleep(1.0)
             during = watch.frames_since(t_missing)
@@ -282,12 +299,19 @@ def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> 
             procs[2] = worker("4-7")  # a fresh process for the same partitions
             procs[2].wait_line("ready", timeout=90)
             t_ready = time.monotonic()
-            t_back = _wait(
-                lambda: watch.last_stats().get("workers", {}).get("missing_partitions") == [],
-                30,
-                "partitions 4-7 back",
-            )
+            t_back = _wait(lambda: watch.missing(t_ready) == [], 30, "4-7 back")
             frame_back = watch.last_stats()["frame"]
+            time.sleep(1.5)
+            # the router: every worker loses the ticks sent meanwhile
+            procs[0].popen.send_signal(signal.SIGKILL)
+            procs[0].popen.wait(5)
+            index_down = watch.frames[-1][1]
+            time.sleep(1.5)
+            procs[0] = Proc("router", "--listen", endpoint)
+            procs[0].wait_line("ready")
+            t_up = time.monotonic()
+            t_back2 = _wait(lambda: watch.missing(t_up) == [], 30, "all back after the router")
+            frame_back2 = watch.last_stats()["frame"]
             time.sleep(1.5)
             stats = watch.last_stats()
         finally:
@@ -296,16 +320,21 @@ def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> 
     frames = {i: data for _, i, data in watch.frames}
     reference = _reference(scene, watch.applied, max(frames))
     a = int(Simulation(load_scene(scene)).model.partition_vertex_offsets[4])  # 4-7: a..
-    resumed = [i for i in frames if i > frame_back + 2]
-    same = [
-        i for i in resumed if decode_frame(frames[i]).positions.tobytes() == reference[i].tobytes()
+    resumed = [i for i in frames if frame_back + 2 < i <= index_down]
+    resumed2 = [i for i in frames if i > frame_back2 + 2]
+    exact = [
+        i
+        for i in resumed + resumed2
+        if decode_frame(frames[i]).positions.tobytes() == reference[i].tobytes()
     ]
     print(
         f"\nworker killed: partitions 4-7 reported missing {t_missing - t_kill:.2f} s later "
         f"(--worker-timeout 0.5, 2 tries; stats once a second); {len(during)} frames while "
-        f"missing; new worker ready {t_ready - t_start:.1f} s after start, partitions back "
-        f"{t_back - t_ready:.2f} s after that; {len(same)} of {len(resumed)} frames after "
-        f"the resume equal the single-process run bit for bit"
+        f"missing; new worker ready {t_ready - t_start:.1f} s after its start, partitions "
+        f"back {t_back - t_ready:.2f} s after that; router restarted: all partitions back "
+        f"{t_back2 - t_up:.2f} s after it listened; {len(exact)} of "
+        f"{len(resumed) + len(resumed2)} frames after the resumes equal the single-process "
+        f"run bit for bit"
     )
     assert t_missing - t_kill < 8.0
     # frames kept coming while 4-7 were missing, 4-7 held still, 0-3 exact
@@ -317,9 +346,78 @@ def test_killed_worker_reported_missing_then_resumed_exactly(tmp_path: Path) -> 
         positions, expected = decode_frame(data).positions, reference[i]
         assert positions[:a].tobytes() == expected[:a].tobytes(), i
         assert positions[a:].tobytes() != expected[a:].tobytes(), i
-    # resumed exactly: every frame after the resume is the single-process run's
-    assert len(resumed) >= 30 and same == resumed
-    assert stats["workers"]["resumes"] == 1 and stats["errors"] == 0
+    # resumed exactly: every frame after each resume is the single-process run's
+    assert len(resumed) >= 30 and len(resumed2) >= 30
+    assert exact == resumed + resumed2
+    assert frame_back2 > index_down + 60  # the loop went on through the router's outage
+    assert stats["workers"]["resumes"] == 3 and stats["errors"] == 0, stats["workers"]
+    assert stats["bus"]["losses"] == 1 and stats["bus"]["reconnects"] == 1
     assert any("partitions 4-7 missing" in line for line in server_lines)
+    assert any("partitions 0-3 missing" in line for line in server_lines)  # the router
     assert any("partitions 4-7 back" in line for line in server_lines)
-    assert any("resumed coordinator" in line for line in worker_lines)
+    assert sum("resumed coordinator" in line for line in worker_lines) == 2
+
+
+class _FakeSession:
+    """Just what `RecorderBus` uses of a Zenoh session: subscribers and the info get."""
+
+    def __init__(self, info: dict[str, Any]) -> None:
+        self.callbacks: dict[str, Callable[[Any], None]] = {}
+        self.info = info
+
+    def declare_subscriber(self, key: str, callback: Callable[[Any], None]) -> Any:
+        self.callbacks[key] = callback
+        return SimpleNamespace(undeclare=lambda: None)
+
+    def get(self, key: str, **_: Any) -> list[Any]:
+        payload = SimpleNamespace(to_bytes=lambda: json.dumps(self.info).encode())
+        return [SimpleNamespace(ok=SimpleNamespace(payload=payload), err=None)]
+
+    def put(self, key: str, data: bytes) -> None:
+        self.callbacks[key](SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data)))
+
+
+def test_bus_recorder_writes_controls_before_their_frames(tmp_path: Path) -> None:
+    """The recorder's ordering, fed by hand: a frame before the info is kept; a control
+    that arrives after its frame is still written before it (the frame waits for it); a
+    control that never comes is counted and the frames go on; a lost frame is a gap;
+    junk on control/applied is refused. The file verifies up to the lost control."""
+    scene = tmp_path / "swing.toml"
+    scene.write_text(SCENE)
+    sim = Simulation(load_scene(scene))
+    session = _FakeSession(Loop(Simulation(load_scene(scene)), name="swing").info())
+    out = tmp_path / "fed.mcap"
+    recorder = RecorderBus(session, "swing", out)
+    frame_key, control_key = "hairsim/swing/frame", "hairsim/swing/control/applied"
+    wind = {"wind": {"velocity": [2.0, 0.0, 0.0]}}
+    gravity = {"gravity": [0.0, 1.0, -9.81]}
+
+    def step(k: int, seq: int, edit: dict[str, Any] | None = None) -> bytes:
+        if edit is not None:
+            sim.submit(parse_command(edit))
+        frame = sim.step_frame()
+        assert frame.index == k
+        return encode_frame(dataclasses.replace(frame, control_seq=seq))
+
+    session.put(frame_key, step(1, 0))  # before the info: kept
+    recorder.wait_info(5.0)
+    session.put(frame_key, step(2, 0))
+    session.put(frame_key, step(3, 1, wind))  # its control comes after it
+    session.put(control_key, b"{not json")
+    session.put(control_key, json.dumps({"seq": 1, "frame": 3, "edit": wind}).encode())
+    step(4, 1)  # lost on the way
+    session.put(frame_key, step(5, 2, gravity))  # its control never comes
+    session.put(frame_key, step(6, 2))
+    summary = recorder.close()
+    assert summary["frames_written"] == 5 and summary["frames_missed"] == 1
+    assert summary["gaps"] == [[3, 5]] and summary["controls_late"] == 1
+    assert summary["controls_refused"] == 1 and summary["start_frame"] == 0
+    rec = read_recording(out)
+    assert [e.index for e in rec.frames] == [1, 2, 3, 5, 6]
+    (control,) = rec.controls
+    assert control.frame == 3 and control.edits == [wind]
+    assert rec.frames[1].seq < control.seq < rec.frames[2].seq  # between frames 2 and 3
+    assert rec.end_info is not None and rec.end_info["frames_missed"] == 1
+    report = verify_recording(rec)
+    assert not report["ok"] and report["first_diff_frame"] == 5  # the lost gravity
+    assert [p["max_diff_m"] for p in report["per_frame"][:3]] == [0.0, 0.0, 0.0]
