@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 __all__ = ["MAX_PAYLOAD_BYTES", "CommandError", "parse_command", "parse_payload"]
 
 MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_DEPTH = 4
+_PLAIN_KEY = re.compile(r"^[A-Za-z0-9_]{1,40}$")
 
 # key -> (low, high) inclusive ranges of hair properties, SI
 HAIR_RANGES: dict[str, tuple[float, float]] = {
@@ -50,6 +52,12 @@ def _show(value: Any, limit: int = 60) -> str:
     """repr(value), cut short: a reply need not echo a 16 kB string or a 4000-digit number."""
     text = repr(value) if not isinstance(value, int) or abs(value) < 10**limit else "a huge integer"
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _key(name: str) -> str:
+    """A client's key as it goes into a reason: as it is if it is a plain name, else its
+    repr (a newline or a 16 kB key must not make a multi-line reply or log entry)."""
+    return name if _PLAIN_KEY.match(name) else _show(name)
 
 
 def _depth(obj: Any, level: int = 0) -> int:
@@ -97,7 +105,9 @@ def _table(value: Any, key: str, allowed: tuple[str, ...]) -> dict[str, Any]:
         raise CommandError(f"{key}: empty object")
     for k in value:
         if k not in allowed:
-            raise CommandError(f"{key}.{k}: unknown key; expected one of {', '.join(allowed)}")
+            raise CommandError(
+                f"{key}.{_key(k)}: unknown key; expected one of {', '.join(allowed)}"
+            )
     return value
 
 
@@ -196,7 +206,7 @@ def parse_command(obj: Any) -> dict[str, Any]:
                 raise CommandError("record.stop: only true is meaningful")
         else:
             raise CommandError(
-                f"{key}: unknown command; expected wind, gravity, hair, base, pause, resume, "
+                f"{_key(key)}: unknown command; expected wind, gravity, hair, base, pause, resume, "
                 "reset, step, integrator, substeps, dt, record or ping"
             )
     return edit

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -34,6 +35,7 @@ INTEGRATORS: tuple[str, ...] = ("explicit", "implicit", "pbd")
 SCENES_DIR = Path(__file__).resolve().parent.parent / "assets" / "scenes"
 MIN_DT = 1e-7  # [s] smallest solver step (as the "dt" command allows)
 MAX_SUBSTEPS = 100_000  # solver steps per frame at most
+_PLAIN_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 # Physical presets [SI]. "human": one real human hair (Robbins, Chemical and Physical
 # Behavior of Human Hair: E ~ 4 GPa, r ~ 35 um -> EI ~ 4e-9 N m^2, EA ~ 13 N, ~5e-6 kg/m).
@@ -165,6 +167,12 @@ class SceneSpec:
         return replace(self, wind=replace(self.wind, **changes))
 
 
+def _key_name(name: str) -> str:
+    """A key as it goes into a message: as it is if it is a plain name, else quoted (a
+    quoted TOML key may hold a newline, which would split the one-line error)."""
+    return name if _PLAIN_KEY.match(name) else repr(name)
+
+
 class _Table:
     """A TOML table being read: every read is checked, leftovers are reported."""
 
@@ -177,6 +185,7 @@ class _Table:
         self.warnings = warnings
 
     def key(self, name: str) -> str:
+        name = _key_name(name)
         return f"{self.path}.{name}" if self.path else name
 
     def has(self, name: str) -> bool:
@@ -548,7 +557,7 @@ def parse_scene(
     for extra in sorted(set(data) - root.used):
         close = difflib.get_close_matches(extra, ["simulation", "wind", "hair", "base"], 1, 0.75)
         if close:
-            raise SceneError(f"{extra}: unknown table; did you mean {close[0]!r}?")
+            raise SceneError(f"{_key_name(extra)}: unknown table; did you mean {close[0]!r}?")
     return SceneSpec(
         name=name,
         simulation=sim,

@@ -226,6 +226,10 @@ def valid_commands() -> st.SearchStrategy[dict[str, Any]]:
         st.integers(1, 1000).map(lambda n: {"step": n}),
         st.integers(1, 1000).map(lambda n: {"substeps": n}),
         _floats(1e-7, 0.1).map(lambda v: {"dt": v}),
+        st.one_of(st.text(min_size=1, max_size=12), st.sampled_from(["fuzz.mcap", "../x"])).map(
+            lambda name: {"record": {"start": name}}
+        ),  # the server's recorder judges the name
+        st.just({"record": {"stop": True}}),
     )
 
 
