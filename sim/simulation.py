@@ -9,6 +9,8 @@ Stage order of a frame (written down once):
          c. collision_iterations x (collide in the base frame -> length projection);
             the velocity takes the position change / h
          d. guard: a strand with a non-finite value is reset to its rest pose and counted
+       Without a collider the solver does c (one length projection) and d for each strand
+       in its own pass, right after stepping that strand: the same stages in the same order.
     4. Frame(index, time, positions)
 """
 
@@ -361,19 +363,24 @@ class Simulation:
             place_roots(
                 m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos, self.root_frame
             )
-            self.solver.step(st, inputs, h)
+            # without a collider the solver finishes each strand in its own pass (c, d)
+            finish = collider is None
+            bad = self.solver.step(
+                st, inputs, h,
+                length_tolerance=sim.length_tolerance if finish else 0.0,
+                bad=self._bad if finish else None,
+            )  # fmt: skip
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
-            if collider is not None or project:
+            if collider is not None:
                 tc = time.perf_counter()
                 self.pos_before[:] = st.vertex_pos
-                for _ in range(sim.collision_iterations if collider is not None else 1):
-                    if collider is not None:
-                        collider.collide(
-                            st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets, R,
-                            np.asarray(bp, dtype=np.float64), self._depth, self._count,
-                        )  # fmt: skip
-                        self.stats.collisions += int(self._count.sum())
-                        self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
+                for _ in range(sim.collision_iterations):
+                    collider.collide(
+                        st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets, R,
+                        np.asarray(bp, dtype=np.float64), self._depth, self._count,
+                    )  # fmt: skip
+                    self.stats.collisions += int(self._count.sum())
+                    self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
                     if project:
                         constrain_lengths(
                             m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
@@ -384,10 +391,10 @@ class Simulation:
                     st.vertex_vel,
                 )  # fmt: skip
                 self.stats.collide_seconds += time.perf_counter() - tc
-            bad = find_nonfinite_strands(
-                m.strand_offsets, m.partition_strand_offsets, st.vertex_pos, st.vertex_vel,
-                self._bad,
-            )  # fmt: skip
+                bad = find_nonfinite_strands(
+                    m.strand_offsets, m.partition_strand_offsets, st.vertex_pos, st.vertex_vel,
+                    self._bad,
+                )  # fmt: skip
             if bad:
                 self._reset_strands(np.flatnonzero(self._bad), R, bp)
             st.time += h

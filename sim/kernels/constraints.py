@@ -12,8 +12,12 @@ __all__ = [
     "constrain_lengths",
     "correct_velocities",
     "find_nonfinite_strands",
+    "finish_strand",
+    "length_target",
     "measure_strands",
     "place_roots",
+    "project_strand_lengths",
+    "strand_is_finite",
 ]
 
 
@@ -37,35 +41,79 @@ def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_fram
                 )
 
 
+@njit(cache=True)
+def length_target(ex, ey, ez, rest, tolerance):
+    """(segment e out of (1 +- tolerance) rest length, its length, the nearer bound): the
+    follow-the-leader decision for one segment (a zero-length segment is left alone)."""
+    l = math.sqrt(ex * ex + ey * ey + ez * ez)
+    lo = rest * (1.0 - tolerance)
+    hi = rest * (1.0 + tolerance)
+    return (l > hi or l < lo) and l >= 1e-30, l, hi if l > hi else lo
+
+
+@njit(cache=True)
+def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
+    # outputs: pos (strand a..b-1), vel (when inv_h > 0)
+    """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
+    moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
+    al. 2012): one sweep satisfies every segment, so collision response never changes hair
+    length. With inv_h > 0 a moved vertex's velocity takes the move / h (the velocity
+    correction of a projection that directly follows the solver step)."""
+    for j in range(a, b - 1):
+        ex = pos[j + 1, 0] - pos[j, 0]
+        ey = pos[j + 1, 1] - pos[j, 1]
+        ez = pos[j + 1, 2] - pos[j, 2]
+        move, l, target = length_target(ex, ey, ez, rest_length[j], tolerance)
+        if not move:
+            continue
+        f = target / l
+        x0 = pos[j + 1, 0]
+        x1 = pos[j + 1, 1]
+        x2 = pos[j + 1, 2]
+        pos[j + 1, 0] = pos[j, 0] + ex * f
+        pos[j + 1, 1] = pos[j, 1] + ey * f
+        pos[j + 1, 2] = pos[j, 2] + ez * f
+        if inv_h > 0.0:
+            vel[j + 1, 0] += (pos[j + 1, 0] - x0) * inv_h
+            vel[j + 1, 1] += (pos[j + 1, 1] - x1) * inv_h
+            vel[j + 1, 2] += (pos[j + 1, 2] - x2) * inv_h
+
+
+@njit(cache=True)
+def strand_is_finite(pos, vel, a, b):
+    """True if every position and velocity of strand a..b-1 is finite."""
+    bad = 0
+    for i in range(a, b):
+        for k in range(3):
+            # x * 0 is NaN for an infinite or NaN x, else 0 (no branch: vectorises)
+            bad |= pos[i, k] * 0.0 + vel[i, k] * 0.0 != 0.0
+    return bad == 0
+
+
+@njit(cache=True)
+def finish_strand(rest_length, tolerance, h, a, b, pos, vel, bad, s):
+    # outputs: pos, vel (strand a..b-1), bad[s]
+    """The post-step stages of one strand without a collider, in the solver's pass: length
+    projection (tolerance > 0) with the velocity taking the move / h, then the guard.
+    Returns bad[s] (1 if the strand holds a non-finite value)."""
+    if tolerance > 0.0:
+        project_strand_lengths(rest_length, tolerance, 1.0 / h, a, b, pos, vel)
+    flag = 0 if strand_is_finite(pos, vel, a, b) else 1
+    bad[s] = flag
+    return flag
+
+
 @njit(cache=True, parallel=True)
 def constrain_lengths(
     strand_offsets, partition_strand_offsets, rest_length, tolerance, pos
 ):  # outputs: pos
-    """Keep every segment within (1 +- tolerance) of its rest length by moving the child
-    vertex along the segment, root to tip (follow-the-leader, Mueller et al. 2012): one
-    sweep satisfies every segment, so collision response never changes hair length."""
+    """project_strand_lengths over every strand (positions only: the caller corrects the
+    velocities once the collision passes are done)."""
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            for j in range(strand_offsets[s], strand_offsets[s + 1] - 1):
-                ex = pos[j + 1, 0] - pos[j, 0]
-                ey = pos[j + 1, 1] - pos[j, 1]
-                ez = pos[j + 1, 2] - pos[j, 2]
-                l = math.sqrt(ex * ex + ey * ey + ez * ez)
-                rest = rest_length[j]
-                lo = rest * (1.0 - tolerance)
-                hi = rest * (1.0 + tolerance)
-                if l > hi:
-                    target = hi
-                elif l < lo:
-                    target = lo
-                else:
-                    continue
-                if l < 1e-30:
-                    continue
-                f = target / l
-                pos[j + 1, 0] = pos[j, 0] + ex * f
-                pos[j + 1, 1] = pos[j, 1] + ey * f
-                pos[j + 1, 2] = pos[j, 2] + ez * f
+            project_strand_lengths(
+                rest_length, tolerance, 0.0, strand_offsets[s], strand_offsets[s + 1], pos, pos
+            )
 
 
 @njit(cache=True, parallel=True)
@@ -85,11 +133,7 @@ def find_nonfinite_strands(
     count = 0
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            flag = 0
-            for i in range(strand_offsets[s], strand_offsets[s + 1]):
-                for k in range(3):
-                    if not (math.isfinite(pos[i, k]) and math.isfinite(vel[i, k])):
-                        flag = 1
+            flag = 0 if strand_is_finite(pos, vel, strand_offsets[s], strand_offsets[s + 1]) else 1
             bad[s] = flag
             count += flag
     return count

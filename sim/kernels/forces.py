@@ -57,6 +57,10 @@ def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  #
 
 
 ANGLE_FACTOR_MAX = 10.0
+# psi / sin(psi) = asin(x) / (x sqrt(1 - x^2)) with x = d/2 is the series sum_n c_n x^(2n),
+# c_n = 4^n (n!)^2 / (2n+1)!; for d <= ANGLE_SERIES_MAX (psi <= 29 degrees, every kink of a
+# drooping strand) terms to x^24 leave a truncation error below 6e-17, under half an ulp
+ANGLE_SERIES_MAX = 0.5
 
 
 @njit(cache=True)
@@ -65,14 +69,34 @@ def angle_factor(d):
 
     E = c/2 psi^2 (the turning angle itself, as in the continuum M = EI kappa) has the
     gradient c (psi / sin psi) (t_i - t_{i-1}): the plain |t_i - t_{i-1}|^2 energy times
-    this smooth factor (1 + psi^2/6 + ...), capped near a fold (psi -> pi)."""
-    if d < 1e-4:
-        return 1.0 + d * d / 6.0
+    this smooth factor (1 + psi^2/6 + ...), capped near a fold (psi -> pi). Small kinks take
+    the series in d^2 (no asin or sin), larger ones the closed form."""
+    if d <= ANGLE_SERIES_MAX:
+        return angle_series(0.25 * d * d)
     psi = 2.0 * math.asin(min(0.5 * d, 1.0))
     sp = math.sin(psi)
     if sp * ANGLE_FACTOR_MAX <= psi:
         return ANGLE_FACTOR_MAX
     return psi / sp
+
+
+@njit(cache=True)
+def angle_series(y):
+    """sum_n c_n y^n to n = 12 (Horner): angle_factor for y = d^2 / 4 <= ANGLE_SERIES_MAX^2 / 4.
+    No branch and no call, so that a loop over kinks vectorises."""
+    p = 4194304.0 / 16900975.0
+    p = 524288.0 / 2028117.0 + y * p
+    p = 262144.0 / 969969.0 + y * p
+    p = 65536.0 / 230945.0 + y * p
+    p = 32768.0 / 109395.0 + y * p
+    p = 2048.0 / 6435.0 + y * p
+    p = 1024.0 / 3003.0 + y * p
+    p = 256.0 / 693.0 + y * p
+    p = 128.0 / 315.0 + y * p
+    p = 16.0 / 35.0 + y * p
+    p = 8.0 / 15.0 + y * p
+    p = 2.0 / 3.0 + y * p
+    return 1.0 + y * p
 
 
 @njit(cache=True)
@@ -165,16 +189,21 @@ def transport_bend_targets(
             nx, ny, nz = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
             ux, uy, uz = _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz)
             tx, ty, tz = nx, ny, nz
-        vx = ty * uz - tz * uy
-        vy = tz * ux - tx * uz
-        vz = tx * uy - ty * ux
-        ca, cb, cc = bend_rest[i, 0], bend_rest[i, 1], bend_rest[i, 2]
-        bend_target[i, 0] = ca * tx + cb * ux + cc * vx
-        bend_target[i, 1] = ca * ty + cb * uy + cc * vy
-        bend_target[i, 2] = ca * tz + cb * uz + cc * vz
+        bend_target[i, 0], bend_target[i, 1], bend_target[i, 2] = _rest_target(
+            tx, ty, tz, ux, uy, uz, bend_rest[i, 0], bend_rest[i, 1], bend_rest[i, 2]
+        )
     bend_target[b - 1, 0] = 0.0
     bend_target[b - 1, 1] = 0.0
     bend_target[b - 1, 2] = 0.0
+
+
+@njit(cache=True)
+def _rest_target(tx, ty, tz, ux, uy, uz, ca, cb, cc):
+    """r = ca t + cb u1 + cc u2 in the frame (t, u1, u2 = t x u1)."""
+    vx = ty * uz - tz * uy
+    vy = tz * ux - tx * uz
+    vz = tx * uy - ty * ux
+    return ca * tx + cb * ux + cc * vx, ca * ty + cb * uy + cc * vy, ca * tz + cb * uz + cc * vz
 
 
 @njit(cache=True)

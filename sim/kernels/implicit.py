@@ -16,6 +16,7 @@ import math
 
 from numba import njit, prange
 
+from sim.kernels.constraints import finish_strand
 from sim.kernels.forces import angle_factor
 from sim.kernels.integrate import strand_forces
 
@@ -123,6 +124,8 @@ def step_implicit(
     root_pos,
     root_frame,
     h,
+    length_tolerance,
+    finish,
     tangent,
     length,
     bend_target,
@@ -133,11 +136,14 @@ def step_implicit(
     blocks,
     pos,
     vel,
-):  # outputs: scratch (tangent .. blocks); pos, vel (state, in place). Returns failures.
+    bad,
+):  # outputs: scratch (tangent .. blocks); pos, vel (state, in place); bad
     """One linearly implicit Euler step of every strand; band (P, 3 n_max, BAND+1),
-    rhs (P, 3 n_max) and blocks (P, 6, 3, 3) are float64 scratch per partition."""
+    rhs (P, 3 n_max) and blocks (P, 6, 3, 3) are float64 scratch per partition.
+    ``finish``: as integrate.step_explicit. Returns (failures, flagged strands)."""
     h2 = h * h
     failures = 0
+    count = 0
     for p in prange(len(partition_strand_offsets) - 1):
         bnd = band[p]
         r = rhs[p]
@@ -281,4 +287,6 @@ def step_implicit(
             for k in range(3):
                 vel[a, k] = vel_tilde[a, k]
                 pos[a, k] = root_pos[s, k]
-    return failures
+            if finish:
+                count += finish_strand(rest_length, length_tolerance, h, a, b, pos, vel, bad, s)
+    return failures, count

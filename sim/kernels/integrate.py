@@ -10,15 +10,38 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
+from sim.kernels.constraints import finish_strand
 from sim.kernels.forces import (
+    ANGLE_SERIES_MAX,
+    _rest_target,
+    _transport,
     add_bend_forces,
     add_external_forces,
     add_stretch_forces,
     angle_factor,
+    angle_series,
     compute_edges,
     transport_bend_targets,
+)
+from sim.kernels.lanes import (
+    Q_BEND,
+    Q_BEND_REST,
+    Q_DAMPING,
+    Q_DRAG,
+    Q_INV_MASS,
+    Q_MASS,
+    Q_ROWS,
+    X_AIR,
+    X_POS,
+    X_VEL,
+    finish_lanes,
+    group_block,
+    lane_edges,
+    load_lanes,
+    store_lanes,
 )
 
 __all__ = ["step_explicit", "step_pbd", "strand_forces"]
@@ -60,18 +83,192 @@ def strand_forces(
     add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
 
 
+@njit(cache=True)
+def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
+    """dE/dx_{i+1} = P_i g / l_i and dE/dx_{i-1} = P_{i-1} g / l_{i-1} of the bending at i
+    (forces.add_bend_forces), g = c d with c including the angle factor."""
+    g0 = c * dx
+    g1 = c * dy
+    g2 = c * dz
+    gt = tx * g0 + ty * g1 + tz * g2
+    gp = px * g0 + py * g1 + pz * g2
+    return (
+        (g0 - gt * tx) * il, (g1 - gt * ty) * il, (g2 - gt * tz) * il,
+        (g0 - gp * px) * ilp, (g1 - gp * py) * ilp, (g2 - gp * pz) * ilp,
+    )  # fmt: skip
+
+
+# rows of the explicit step's float64 work block: tangent (3), 1 / length, tension,
+# bending gradients b (3, dE/dx_{i+1}) and q (3, dE/dx_{i-1}), rest targets (3)
+W_T, W_INV_L, W_TENSION, W_B, W_Q, W_R = 0, 3, 4, 5, 8, 11
+W_ROWS = 14
+
+
+@njit(cache=True, error_model="numpy")
+def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
+    # outputs: w rows W_B, W_Q (3 each, vertices 0 .. n, zero where nothing bends)
+    """Bending gradients of every vertex of a lane group (forces.add_bend_forces). The
+    static bend_k row is zero where a vertex does not bend (the tip, a spring root); the
+    rest targets (rows W_R) are used when ``curved``; root_dir (S, 3) are the clamp
+    directions. Kinks past ANGLE_SERIES_MAX are redone with the closed-form angle factor
+    after the vector loop."""
+    bend_k = q[Q_BEND]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    inv_l = w[W_INV_L]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    b0 = w[W_B]
+    b1 = w[W_B + 1]
+    b2 = w[W_B + 2]
+    q0 = w[W_Q]
+    q1 = w[W_Q + 1]
+    q2 = w[W_Q + 2]
+    for lane in range(nl):  # vertex 0: the clamp direction is t_{-1}, nothing before it
+        c = bend_k[lane] if clamped else 0.0
+        b0[lane] = b1[lane] = b2[lane] = 0.0
+        q0[lane] = q1[lane] = q2[lane] = 0.0
+        if c != 0.0:
+            px, py, pz = root_dir[s0 + lane, 0], root_dir[s0 + lane, 1], root_dir[s0 + lane, 2]
+            dx = tx[lane] - px
+            dy = ty[lane] - py
+            dz = tz[lane] - pz
+            if curved:
+                dx -= r0[lane]
+                dy -= r1[lane]
+                dz -= r2[lane]
+            c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
+            g = _bend_gradient(tx[lane], ty[lane], tz[lane], inv_l[lane], px, py, pz, 0.0,
+                               dx, dy, dz, c)  # fmt: skip
+            b0[lane], b1[lane], b2[lane] = g[0], g[1], g[2]
+    for m in range((n - 1) * nl, (n + 1) * nl):
+        b0[m] = b1[m] = b2[m] = 0.0
+        q0[m] = q1[m] = q2[m] = 0.0
+    if n < 3:
+        return
+    # vertices 1 .. n-2 at m + nl: their tangent at m + nl, the previous one at m
+    tcx = tx[nl:]
+    tcy = ty[nl:]
+    tcz = tz[nl:]
+    ilc = inv_l[nl:]
+    kc = bend_k[nl:]
+    rc0 = r0[nl:]
+    rc1 = r1[nl:]
+    rc2 = r2[nl:]
+    bc0 = b0[nl:]
+    bc1 = b1[nl:]
+    bc2 = b2[nl:]
+    qc0 = q0[nl:]
+    qc1 = q1[nl:]
+    qc2 = q2[nl:]
+    big = 0
+    for m in range((n - 2) * nl):
+        dx = tcx[m] - tx[m]
+        dy = tcy[m] - ty[m]
+        dz = tcz[m] - tz[m]
+        if curved:
+            dx -= rc0[m]
+            dy -= rc1[m]
+            dz -= rc2[m]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        big |= d > ANGLE_SERIES_MAX
+        c = kc[m] * angle_series(0.25 * d * d)
+        g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m], inv_l[m],
+                           dx, dy, dz, c)  # fmt: skip
+        bc0[m] = g[0]
+        bc1[m] = g[1]
+        bc2[m] = g[2]
+        qc0[m] = g[3]
+        qc1[m] = g[4]
+        qc2[m] = g[5]
+    if big:
+        for m in range((n - 2) * nl):
+            dx = tcx[m] - tx[m]
+            dy = tcy[m] - ty[m]
+            dz = tcz[m] - tz[m]
+            if curved:
+                dx -= rc0[m]
+                dy -= rc1[m]
+                dz -= rc2[m]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d > ANGLE_SERIES_MAX:
+                c = kc[m] * angle_factor(d)
+                g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m],
+                                   inv_l[m], dx, dy, dz, c)  # fmt: skip
+                bc0[m], bc1[m], bc2[m], qc0[m], qc1[m], qc2[m] = g
+
+
+@njit(cache=True, error_model="numpy")
+def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-1)
+    """v += h f / m; x += h v with f the force on vertex i summed in the order of
+    integrate.strand_forces (stretch of segments i-1 and i, bending at i-1, i, i+1, then
+    gravity, drag and damping); one loop per component."""
+    # vertex i at m + nl; its segment and bending at m + nl, those of i-1 at m, i+1 at m + 2 nl
+    mc = q[Q_MASS, nl:]
+    wc = q[Q_INV_MASS, nl:]
+    dc = q[Q_DAMPING, nl:]
+    cc = q[Q_DRAG, nl:]
+    tension = w[W_TENSION]
+    sc = tension[nl:]
+    for k in range(3):
+        gk = gravity[k]
+        t = w[W_T + k]
+        b = w[W_B + k]
+        qq = w[W_Q + k]
+        tc = t[nl:]
+        bc = b[nl:]
+        qc = qq[nl:]
+        qn = qq[2 * nl :]
+        ac = x[X_AIR + k, nl:]
+        xc = x[X_POS + k, nl:]
+        vc = x[X_VEL + k, nl:]
+        for m in range((n - 1) * nl):
+            u = vc[m]
+            f = (0.0 - tension[m] * t[m]) + sc[m] * tc[m] - b[m] + bc[m] + qc[m] - qn[m]
+            f += mc[m] * gk - cc[m] * (u - ac[m]) - dc[m] * u
+            vc[m] = u + h * wc[m] * f
+            xc[m] += h * vc[m]
+
+
+@njit(cache=True)
+def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
+    """forces.transport_bend_targets lane by lane: world rest targets from the rest
+    components (rows Q_BEND_REST) in the root frame transported along the current
+    tangents (rows W_T)."""
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    first = 0 if clamped else 1
+    for lane in range(nl):
+        f = root_frame[s0 + lane]
+        fx, fy, fz = f[0, 0], f[0, 1], f[0, 2]
+        ux, uy, uz = f[1, 0], f[1, 1], f[1, 2]
+        r0[lane] = r1[lane] = r2[lane] = 0.0
+        for i in range(first, n - 1):
+            m = i * nl + lane
+            if i > 0:
+                k = m - nl
+                ux, uy, uz = _transport(fx, fy, fz, tx[k], ty[k], tz[k], ux, uy, uz)
+                fx, fy, fz = tx[k], ty[k], tz[k]
+            r0[m], r1[m], r2[m] = _rest_target(
+                fx, fy, fz, ux, uy, uz,
+                q[Q_BEND_REST, m], q[Q_BEND_REST + 1, m], q[Q_BEND_REST + 2, m],
+            )  # fmt: skip
+        m = (n - 1) * nl + lane
+        r0[m] = r1[m] = r2[m] = 0.0
+
+
 @njit(cache=True, parallel=True)
 def step_explicit(
     strand_offsets,
-    partition_strand_offsets,
-    mass,
-    inv_mass,
-    rest_length,
-    stretch_k,
-    bend_k,
-    bend_rest,
-    damping,
-    drag,
+    groups,
+    partition_group_offsets,
+    lane_param,
     clamped,
     curved,
     gravity,
@@ -79,31 +276,49 @@ def step_explicit(
     root_pos,
     root_frame,
     h,
-    tangent,
-    length,
-    bend_target,
-    force,
+    length_tolerance,
+    finish,
+    work,
+    lane_state,
+    flags,
     pos,
     vel,
-):  # outputs: tangent, length, bend_target, force (scratch); pos, vel (state, in place)
-    """Symplectic Euler: v += h M^-1 f(x, v); x += h v (the seed's scheme)."""
-    for p in prange(len(partition_strand_offsets) - 1):
-        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            a = strand_offsets[s]
-            b = strand_offsets[s + 1]
-            strand_forces(
-                pos, vel, mass, rest_length, stretch_k, bend_k, bend_rest, damping, drag,
-                air_vel, gravity, root_frame[s], clamped, curved, a, b,
-                tangent, length, bend_target, force,
-            )  # fmt: skip
-            for i in range(a + 1, b):
-                w = h * inv_mass[i]
+    bad,
+):  # outputs: work, lane_state, flags (scratch); pos, vel (state, in place); bad
+    """Symplectic Euler: v += h M^-1 f(x, v); x += h v (the seed's scheme), strands in lane
+    groups (sim.kernels.lanes; lane_param: the static rows Q_*).
+
+    With ``finish`` each strand also gets the post-step stages in the same pass while it is
+    in cache: length projection within length_tolerance (0: none) with the velocity taking
+    the move / h, and the non-finite guard (bad[s] = 1). Returns the number flagged."""
+    inv_h = 1.0 / h
+    root_dir = root_frame[:, 0]
+    for p in prange(len(partition_group_offsets) - 1):
+        w = work[p]
+        x = lane_state[p]
+        fl = flags[p]
+        for g in range(partition_group_offsets[p], partition_group_offsets[p + 1]):
+            s0, nl, n, base = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
+            q = group_block(lane_param, Q_ROWS, base, n, nl)
+            load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
+            load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
+            load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
+            lane_edges(q, x, nl, n, w, W_T)
+            if curved:
+                lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
+            lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
+            lane_kick_drift(q, w, gravity, h, nl, n, x)
+            for lane in range(nl):  # roots: kinematic, at the end-of-step pose
                 for k in range(3):
-                    vel[i, k] += w * force[i, k]
-                    pos[i, k] += h * vel[i, k]
-            for k in range(3):
-                vel[a, k] = (root_pos[s, k] - pos[a, k]) / h
-                pos[a, k] = root_pos[s, k]
+                    x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h
+                    x[X_POS + k, lane] = root_pos[s0 + lane, k]
+            if finish:
+                finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
+                for lane in range(nl):
+                    bad[s0 + lane] = fl[lane]
+            store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
+            store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
+    return np.count_nonzero(bad) if finish else 0
 
 
 @njit(cache=True)
@@ -271,6 +486,8 @@ def step_pbd(
     root_frame,
     h,
     iterations,
+    length_tolerance,
+    finish,
     tangent,
     length,
     bend_target,
@@ -282,12 +499,14 @@ def step_pbd(
     rhs,
     pos,
     vel,
-):  # outputs: scratch (tangent .. rhs); pos, vel (state, in place)
+    bad,
+):  # outputs: scratch (tangent .. rhs); pos, vel (state, in place); bad
     """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity and (implicit) drag,
     then per iteration a direct (tridiagonal) solve of the stretch constraints and a
     Gauss-Seidel sweep over the bending constraints from root to tip, with compliances
-    L/EA and l_vor/EI; v = (x - x_prev) / h."""
+    L/EA and l_vor/EI; v = (x - x_prev) / h. ``finish``: as step_explicit."""
     inv_h2 = 1.0 / (h * h)
+    count = 0
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
             a = strand_offsets[s]
@@ -330,3 +549,6 @@ def step_pbd(
             for i in range(a, b):
                 for k in range(3):
                     vel[i, k] = (pos[i, k] - pos_prev[i, k]) / h
+            if finish:
+                count += finish_strand(rest_length, length_tolerance, h, a, b, pos, vel, bad, s)
+    return count

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.kernels.lanes import LANES, lane_groups, lane_major
 from sim.model import Model
 from sim.state import State
 
@@ -34,8 +35,44 @@ class Solver:
         self.tangent = np.zeros((V, 3), dtype=dt)
         self.length = np.zeros(V, dtype=dt)
         self.bend_target = np.zeros((V, 3), dtype=dt)
+        self._no_flags = np.zeros(0, dtype=np.uint8)
 
-    def step(self, state: State, inputs: StepInputs, dt: float) -> None:
+    def _lanes(self, work_rows: int, state_rows: int) -> None:
+        """Lane groups (sim.kernels.lanes), the model's per-vertex data in lane-major rows
+        (mass, inv_mass, damping, drag, rest_length, stretch_k, bend_k with zeros where a
+        vertex does not bend, bend_rest x 3) and per-partition lane scratch: work_rows of
+        float64 and state_rows of the model dtype."""
+        m = self.model
+        so = m.strand_offsets
+        self.groups, self.partition_groups = lane_groups(so, m.partition_strand_offsets)
+        bend_k = m.vertex_bend_k.copy()
+        bend_k[so[1:] - 1] = 0.0  # the tip has no bending
+        if not m.clamped:
+            bend_k[so[:-1]] = 0.0  # nor a spring root
+        rows = np.column_stack([
+            m.vertex_mass, m.vertex_inv_mass, m.vertex_damping, m.vertex_drag,
+            m.segment_rest_length, m.segment_stretch_k, bend_k, m.vertex_bend_rest,
+        ]).astype(m.dtype)  # fmt: skip
+        self.lane_param = lane_major(rows, so, self.groups)
+        P, width = m.partition_count, (m.max_strand_vertices + 1) * LANES
+        self.lane_work = np.zeros((P, work_rows, width))
+        self.lane_state = np.zeros((P, state_rows, width), dtype=m.dtype)
+        self.lane_flags = np.zeros((P, LANES), dtype=np.uint8)
+
+    def step(
+        self,
+        state: State,
+        inputs: StepInputs,
+        dt: float,
+        *,
+        length_tolerance: float = 0.0,
+        bad: np.ndarray | None = None,
+    ) -> int:
+        """Advance ``state`` by dt. With ``bad`` ((S,) uint8) each strand also gets the
+        post-step stages of a scene without a collider in the same pass: length projection
+        within length_tolerance (0: none) with the velocity taking the move / dt, and the
+        non-finite guard (bad[s] = 1). Returns the number of flagged strands (0 without
+        ``bad``)."""
         raise NotImplementedError
 
     def reset(self) -> None:

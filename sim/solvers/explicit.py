@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.integrate import step_explicit
+from sim.kernels.integrate import W_ROWS, step_explicit
+from sim.kernels.lanes import X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -17,20 +18,36 @@ class SolverExplicit(Solver):
 
     def __init__(self, model: Model) -> None:
         super().__init__(model)
-        self.force = np.zeros((model.vertex_count, 3), dtype=model.dtype)
+        self._lanes(work_rows=W_ROWS, state_rows=X_ROWS)
 
-    def step(self, state: State, inputs: StepInputs, dt: float) -> None:
-        step_explicit(
-            **self._common(),
+    def step(
+        self,
+        state: State,
+        inputs: StepInputs,
+        dt: float,
+        *,
+        length_tolerance: float = 0.0,
+        bad: np.ndarray | None = None,
+    ) -> int:
+        m = self.model
+        return step_explicit(
+            strand_offsets=m.strand_offsets,
+            groups=self.groups,
+            partition_group_offsets=self.partition_groups,
+            lane_param=self.lane_param,
+            clamped=m.clamped,
+            curved=m.has_rest_curvature,
             gravity=inputs.gravity,
             air_vel=inputs.air_vel,
             root_pos=inputs.root_pos,
             root_frame=inputs.root_frame,
             h=float(dt),
-            tangent=self.tangent,
-            length=self.length,
-            bend_target=self.bend_target,
-            force=self.force,
+            length_tolerance=float(length_tolerance),
+            finish=bad is not None,
+            work=self.lane_work,
+            lane_state=self.lane_state,
+            flags=self.lane_flags,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
+            bad=self._no_flags if bad is None else bad,
         )

@@ -26,14 +26,24 @@ class SolverImplicit(Solver):
         self.blocks = np.zeros((P, 6, 3, 3))
         self.failures = 0  # strands whose system was not positive definite (kept explicit)
 
-    def step(self, state: State, inputs: StepInputs, dt: float) -> None:
-        self.failures += step_implicit(
+    def step(
+        self,
+        state: State,
+        inputs: StepInputs,
+        dt: float,
+        *,
+        length_tolerance: float = 0.0,
+        bad: np.ndarray | None = None,
+    ) -> int:
+        failures, flagged = step_implicit(
             **self._common(),
             gravity=inputs.gravity,
             air_vel=inputs.air_vel,
             root_pos=inputs.root_pos,
             root_frame=inputs.root_frame,
             h=float(dt),
+            length_tolerance=float(length_tolerance),
+            finish=bad is not None,
             tangent=self.tangent,
             length=self.length,
             bend_target=self.bend_target,
@@ -44,4 +54,7 @@ class SolverImplicit(Solver):
             blocks=self.blocks,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
+            bad=self._no_flags if bad is None else bad,
         )
+        self.failures += failures
+        return flagged

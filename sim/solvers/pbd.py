@@ -26,14 +26,24 @@ class SolverPbd(Solver):
         self.upper = np.zeros(V)
         self.rhs = np.zeros(V)
 
-    def step(self, state: State, inputs: StepInputs, dt: float) -> None:
-        step_pbd(
+    def step(
+        self,
+        state: State,
+        inputs: StepInputs,
+        dt: float,
+        *,
+        length_tolerance: float = 0.0,
+        bad: np.ndarray | None = None,
+    ) -> int:
+        return step_pbd(
             **self._common(),
             gravity=inputs.gravity,
             air_vel=inputs.air_vel,
             root_pos=inputs.root_pos,
             root_frame=inputs.root_frame,
             h=float(dt),
+            length_tolerance=float(length_tolerance),
+            finish=bad is not None,
             iterations=int(self.iterations),
             tangent=self.tangent,
             length=self.length,
@@ -46,4 +56,5 @@ class SolverPbd(Solver):
             rhs=self.rhs,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
+            bad=self._no_flags if bad is None else bad,
         )

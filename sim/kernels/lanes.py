@@ -1,0 +1,247 @@
+"""Strands in SIMD lanes: groups of up to LANES strands with equal vertex count, stepped
+in lock-step so that LLVM vectorises across strands.
+
+A strand's step is a chain of dependent scalar operations along the strand; running
+nl <= LANES strands side by side turns each stage into a flat loop over the lane index
+m = i * nl + l (vertex i of lane l), which vectorises. Every lane does exactly the IEEE
+operations a lone strand would, in the same order (no reduction across lanes, no
+fastmath), so a strand's result does not depend on its group, its partition or the
+thread count.
+
+What keeps the loops vectorisable (checked in tests/test_lanes.py): every loop index
+starts at 0 (neighbours are reached through views such as ``x[nl:]``), since an index
+that might be negative gets a wraparound select that stops the vectoriser; arrays a loop
+writes are separate 1D arrays; kernels use the numpy error model (a division by zero
+gives inf or nan, which the non-finite guard catches, instead of raising).
+
+Layout: ``lane_groups`` cuts each partition's strands into groups (row g: first strand,
+lane count nl, vertex count n, offset of the group in lane-major arrays); static
+per-vertex data is copied once into lane-major rows (``lane_major``); the state is
+copied in and out per group (``load_lanes``, ``store_lanes``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim.kernels.constraints import length_target
+
+__all__ = [
+    "LANES",
+    "Q_BEND",
+    "Q_BEND_REST",
+    "Q_DAMPING",
+    "Q_DRAG",
+    "Q_INV_MASS",
+    "Q_MASS",
+    "Q_REST",
+    "Q_ROWS",
+    "Q_STRETCH",
+    "X_AIR",
+    "X_POS",
+    "X_ROWS",
+    "X_VEL",
+    "finish_lanes",
+    "group_block",
+    "lane_edges",
+    "lane_groups",
+    "lane_major",
+    "load_lanes",
+    "store_lanes",
+]
+
+LANES = 8  # strands per group: two AVX2 vectors of float64, or one AVX-512 vector
+
+# rows of the lane-major static data (model dtype, built once by the solver)
+Q_MASS, Q_INV_MASS, Q_DAMPING, Q_DRAG, Q_REST, Q_STRETCH, Q_BEND = 0, 1, 2, 3, 4, 5, 6
+Q_BEND_REST = 7  # 3 rows: rest components (a, b, c) of t_i - t_{i-1}
+Q_ROWS = 10
+# rows of a group's state block (model dtype): position, velocity, air velocity (3 each)
+X_POS, X_VEL, X_AIR = 0, 3, 6
+X_ROWS = 9
+# Stage kernels take these 2D blocks (q: static, x: state, w: float64 work) and make row
+# views inside: a call that is not inlined costs ~10 ns per array argument (passing and
+# reference counting), so few, large arguments keep per-group overhead small.
+
+
+def lane_groups(
+    strand_offsets: np.ndarray, partition_strand_offsets: np.ndarray, lanes: int = LANES
+) -> tuple[np.ndarray, np.ndarray]:
+    """Groups of consecutive strands of one partition with equal vertex count, at most
+    ``lanes`` each: (G, 4) int64 rows (first strand, lane count, vertex count, offset in
+    lane-major arrays) and the (P+1,) group offsets of the partitions."""
+    counts = np.diff(strand_offsets)
+    rows: list[tuple[int, int, int, int]] = []
+    part = [0]
+    base = 0
+    for p in range(len(partition_strand_offsets) - 1):
+        s = int(partition_strand_offsets[p])
+        end = int(partition_strand_offsets[p + 1])
+        while s < end:
+            n = int(counts[s])
+            nl = 1
+            while nl < lanes and s + nl < end and counts[s + nl] == n:
+                nl += 1
+            rows.append((s, nl, n, base))
+            base += n * nl
+            s += nl
+        part.append(len(rows))
+    groups = np.array(rows, dtype=np.int64).reshape(-1, 4)
+    return groups, np.array(part, dtype=np.int64)
+
+
+def lane_major(values: np.ndarray, strand_offsets: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Per-vertex values (V, k) in lane-major blocks, flat: group g's block is the
+    C-contiguous (k, n nl) array at [base k, (base + n nl) k) with vertex i of lane l in
+    column i nl + l (``group_block`` views it)."""
+    v = values.reshape(len(values), -1)
+    k = v.shape[1]
+    total = int(groups[-1, 3] + groups[-1, 1] * groups[-1, 2]) if len(groups) else 0
+    out = np.zeros(total * k, dtype=values.dtype)
+    for s0, nl, n, base in groups:
+        block = out[base * k : (base + n * nl) * k].reshape(k, n * nl)
+        for lane in range(nl):
+            a = strand_offsets[s0 + lane]
+            block[:, lane::nl] = v[a : a + n].T
+    return out
+
+
+@njit(cache=True)
+def group_block(flat, rows, base, n, nl):
+    """The C-contiguous (rows, n nl) block of a group in a lane_major array (a view: a
+    strided slice of a 2D array would make every row access strided and unvectorisable)."""
+    return flat[base * rows : (base + n * nl) * rows].reshape((rows, n * nl))
+
+
+@njit(cache=True)
+def load_lanes(src, strand_offsets, s0, nl, n, x, row):  # outputs: x[row .. row+2]
+    """x[row + k, i nl + l] = src[first vertex of strand s0 + l + i, k]."""
+    d0 = x[row]
+    d1 = x[row + 1]
+    d2 = x[row + 2]
+    for lane in range(nl):
+        a = strand_offsets[s0 + lane]
+        for i in range(n):
+            d0[i * nl + lane] = src[a + i, 0]
+            d1[i * nl + lane] = src[a + i, 1]
+            d2[i * nl + lane] = src[a + i, 2]
+
+
+@njit(cache=True)
+def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
+    """Inverse of load_lanes."""
+    d0 = x[row]
+    d1 = x[row + 1]
+    d2 = x[row + 2]
+    for lane in range(nl):
+        a = strand_offsets[s0 + lane]
+        for i in range(n):
+            dst[a + i, 0] = d0[i * nl + lane]
+            dst[a + i, 1] = d1[i * nl + lane]
+            dst[a + i, 2] = d2[i * nl + lane]
+
+
+@njit(cache=True, error_model="numpy")
+def lane_edges(q, x, nl, n, w, row):  # outputs: w rows row .. row+4 (0 .. n-1; n-1 zero)
+    """Unit tangent (3 rows), 1 / length and tension k (l - L) of every segment
+    (forces.compute_edges and add_stretch_forces, lane by lane). Lengths are formed in
+    float64."""
+    rest_length = q[Q_REST]
+    stretch_k = q[Q_STRETCH]
+    x0 = x[X_POS]
+    x1 = x[X_POS + 1]
+    x2 = x[X_POS + 2]
+    y0 = x0[nl:]
+    y1 = x1[nl:]
+    y2 = x2[nl:]
+    tx = w[row]
+    ty = w[row + 1]
+    tz = w[row + 2]
+    inv_l = w[row + 3]
+    tension = w[row + 4]
+    for m in range((n - 1) * nl):
+        ex = float(y0[m]) - float(x0[m])
+        ey = float(y1[m]) - float(x1[m])
+        ez = float(y2[m]) - float(x2[m])
+        ln = math.sqrt(ex * ex + ey * ey + ez * ez)
+        inv = 1.0 / ln if ln > 1e-30 else 0.0
+        tx[m] = ex * inv
+        ty[m] = ey * inv
+        tz[m] = ez * inv
+        inv_l[m] = inv
+        tension[m] = stretch_k[m] * (ln - rest_length[m])
+    for m in range((n - 1) * nl, n * nl):
+        tx[m] = 0.0
+        ty[m] = 0.0
+        tz[m] = 0.0
+        inv_l[m] = 0.0
+        tension[m] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def finish_lanes(q, tolerance, inv_h, nl, n, x, bad):  # outputs: x (positions, velocities), bad
+    """constraints.finish_strand lane by lane: follow-the-leader length projection within
+    tolerance (0: none) with the velocity taking the move / h, then the non-finite flag
+    of each lane (bad, (nl,) uint8).
+
+    A flat (vectorised) pass first checks every segment and value: the sweep moves nothing
+    unless some segment is out of tolerance as it stands (the first one root to tip sees
+    unmoved parents), and the flags are all zero unless some value is not finite; only
+    then do the sequential sweep and the per-lane flags run."""
+    rest_length = q[Q_REST]
+    x0 = x[X_POS]
+    x1 = x[X_POS + 1]
+    x2 = x[X_POS + 2]
+    v0 = x[X_VEL]
+    v1 = x[X_VEL + 1]
+    v2 = x[X_VEL + 2]
+    y0 = x0[nl:]
+    y1 = x1[nl:]
+    y2 = x2[nl:]
+    out = 0
+    if tolerance > 0.0:
+        for m in range((n - 1) * nl):
+            move, _, _ = length_target(
+                y0[m] - x0[m], y1[m] - x1[m], y2[m] - x2[m], rest_length[m], tolerance
+            )
+            out |= move
+    unl = np.uint64(nl)  # unsigned lane indices: no wraparound select in the inner loop
+    if out:
+        for i in range(1, n):
+            c0 = np.uint64(i) * unl
+            for lane in range(unl):
+                c = c0 + lane
+                p = c - unl
+                ex = x0[c] - x0[p]
+                ey = x1[c] - x1[p]
+                ez = x2[c] - x2[p]
+                move, ln, target = length_target(ex, ey, ez, rest_length[p], tolerance)
+                if move:
+                    f = target / ln
+                    o0 = x0[c]
+                    o1 = x1[c]
+                    o2 = x2[c]
+                    x0[c] = x0[p] + ex * f
+                    x1[c] = x1[p] + ey * f
+                    x2[c] = x2[p] + ez * f
+                    v0[c] += (x0[c] - o0) * inv_h
+                    v1[c] += (x1[c] - o1) * inv_h
+                    v2[c] += (x2[c] - o2) * inv_h
+    # x * 0 is nan for an infinite or nan x, else 0 (no branch: vectorises)
+    nonfinite = 0
+    for m in range(n * nl):
+        z = x0[m] * 0.0 + x1[m] * 0.0 + x2[m] * 0.0 + v0[m] * 0.0 + v1[m] * 0.0 + v2[m] * 0.0
+        nonfinite |= z != 0.0
+    for lane in range(unl):
+        bad[lane] = 0
+    if nonfinite:
+        for i in range(n):
+            c0 = np.uint64(i) * unl
+            for lane in range(unl):
+                c = c0 + lane
+                zz = x0[c] * 0.0 + x1[c] * 0.0 + x2[c] * 0.0
+                zz += v0[c] * 0.0 + v1[c] * 0.0 + v2[c] * 0.0
+                bad[lane] |= zz != 0.0
