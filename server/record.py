@@ -1269,12 +1269,12 @@ class RecorderBus:
         self._held: tuple[Frame, bytes] | None = None
         self._last_index: int | None = None
         self._closed = False
+        self._session = session
         self._subs = [
             session.declare_subscriber(self.keys.frame, self._on_frame),
             session.declare_subscriber(self.keys.control_applied, self._on_control),
             session.declare_subscriber(self.keys.stats, self._on_stats),
         ]
-        self._session = session
 
     # -- set-up --------------------------------------------------------------------------
     def wait_info(self, timeout: float, *, poll: float = 0.5) -> dict[str, Any]:

@@ -580,6 +580,9 @@ class Worker:
         if session != self.wants_resume:
             return  # a duplicate, or for a coordinator this worker follows already
         t0 = time.perf_counter()
+        # no longer asking (the coordinator would send it again while this re-steps); if
+        # this fails, the next tick it cannot follow asks again
+        self.wants_resume = None
         tick, to = int(header["tick"]), int(header["to"])
         sim = SimulationPartial(self.spec, self.first, self.end)
         for edit in header["config"]:
@@ -597,7 +600,7 @@ class Worker:
         if frame is not None:
             self.last_part = encode_part(sim, frame, seq=to, session=session)
         self.resumes += 1
-        held, self.wants_resume, self._held = self._held, None, {}
+        held, self._held = self._held, {}
         log.warning(
             "worker %d-%d: resumed coordinator %s at tick %d: checkpoint of tick %d restored "
             "and %d ticks re-stepped in %.2f s",
@@ -806,7 +809,8 @@ class SimulationDistributed:
             self._edit_log.add(edit)
         self.seq += 1
         seq = self.seq
-        checkpoint = seq % self.checkpoint_every == 0
+        # (with no worker there is no one to take a checkpoint from)
+        checkpoint = seq % self.checkpoint_every == 0 and len(self.absent) < len(self.ranges)
         if checkpoint:
             self._configs[seq] = self._edit_log.snapshot()
         kept = [edit for edit in edits if set(edit) - {"ping"}]  # a ping changes nothing

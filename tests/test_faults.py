@@ -15,6 +15,7 @@ The figures (outage, frames lost, time to reconnect, to report, to resume) are p
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import itertools
 import json
 import signal
@@ -82,6 +83,20 @@ def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> float:
             return time.monotonic()
         time.sleep(0.02)
     raise AssertionError(f"{what}: not within {timeout:g} s")
+
+
+def _logged_at(lines: list[str], text: str, after: float = 0.0) -> float:
+    """Wall-clock time (epoch [s]) of the first log line after `after` that contains
+    `text` (log lines start with "YYYY-mm-dd HH:MM:SS,mmm")."""
+    for line in lines:
+        if text in line:
+            try:
+                stamp = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+            except ValueError:
+                continue
+            if stamp.timestamp() > after:
+                return stamp.timestamp()
+    raise AssertionError(f"no log line with {text!r}: " + "\n".join(lines[-20:]))
 
 
 class Watch:
@@ -189,8 +204,8 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
         try:
             _wait(lambda: len(watch.frames) >= 60, 30, "60 frames before the outage")
             watch.command({"wind": {"velocity": [2.0, 0.0, 0.0], "turbulence": 0.5}})
-            time.sleep(max(1.0, t_probe + 3.0 - time.monotonic()))  # the probe is watching
-            t_kill = time.monotonic()
+            time.sleep(max(1.0, t_probe + 5.0 - time.monotonic()))  # the probe is watching
+            t_kill, wall_kill = time.monotonic(), time.time()
             procs[0].popen.send_signal(signal.SIGKILL)
             procs[0].popen.wait(5)
             before = watch.frames_since(t_kill - 1.0)
@@ -218,9 +233,15 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
 
     outage = t_resumed - t_kill
     lost = index_after - index_before - 1
+    reconnected = {
+        who: _logged_at(lines, "again after", wall_kill) - wall_kill
+        for who, lines in (("server", server_lines), ("recorder", recorder.lines))
+    }
     print(
-        f"\nrouter outage: killed, restarted {t_up - t_kill:.2f} s later; frames again "
-        f"{t_resumed - t_up:.2f} s after it listened (outage {outage:.2f} s); server at "
+        f"\nrouter outage: killed, restarted {t_up - t_kill:.2f} s later; server and recorder "
+        f"logged the reconnection {reconnected['server']:.2f} and "
+        f"{reconnected['recorder']:.2f} s after the kill; frames at a subscriber again "
+        f"{t_resumed - t_up:.2f} s after the router printed ready (outage {outage:.2f} s); server at "
         f"{rate:.1f} frames/s; frames {index_before + 1}-{index_after - 1} ({lost}) lost "
         f"to subscribers; recorder: {summary['frames_written']} frames written, "
         f"{summary['frames_missed']} missed, gaps {summary['gaps']}"
@@ -233,6 +254,7 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
     assert stats["bus"]["losses"] == 1 and stats["bus"]["reconnects"] == 1, stats["bus"]
     assert any("lost the connection to router" in line for line in server_lines)
     assert any("connected to router" in line and "again after" in line for line in server_lines)
+    assert all(t_up - t_kill - 1.5 < t < outage + 1.5 for t in reconnected.values()), reconnected
     assert summary["bus"]["losses"] == 1 and summary["bus"]["reconnects"] == 1
     assert t_resumed - t_up < 5.0  # Zenoh retries every 0.25-1 s
     # a probe (any client) rides through it too: frames on both sides, the gap counted
@@ -245,7 +267,10 @@ def test_router_restart_server_and_bus_recorder_reconnect(tmp_path: Path) -> Non
     assert recorded == sorted(set(recorded))
     gaps = [(a, b) for a, b in itertools.pairwise(recorded) if b > a + 1]
     big = max(gaps, key=lambda g: g[1] - g[0])
-    assert abs(big[0] - index_before) <= 10 and abs(big[1] - index_after) <= 10, (big, gaps)
+    # it starts at the kill, as for every client; it ends when this client's Zenoh retry
+    # (every 0.25-1 s, each session on its own schedule) found the router again
+    assert abs(big[0] - index_before) <= 10, (big, index_before, gaps)
+    assert index_before + 0.5 * rate * (t_up - t_kill) < big[1] <= index_after + rate, big
     # elsewhere at most the few frames that the server's bus sink (newest frame wins)
     # skips when the loop runs missed frames at once after a hiccup (6 at most)
     others = [b - a - 1 for a, b in gaps if (a, b) != big]
@@ -280,7 +305,7 @@ def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None
         for proc in procs[1:]:
             proc.wait_line("ready", timeout=90)
         server = Proc("serve", str(scene), "--headless", "--workers", "2", "--worker-timeout",
-                      "0.5", "--connect", endpoint)  # fmt: skip
+                      "1", "--connect", endpoint)  # fmt: skip
         procs.append(server)
         server.wait_line("ready", timeout=60)
         watch = Watch(endpoint, "nodding")
@@ -288,7 +313,7 @@ def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None
             _wait(lambda: len(watch.frames) >= 60, 30, "60 frames")
             watch.command({"wind": {"velocity": [3.0, 0.0, 0.0]}})
             time.sleep(1.5)  # past a checkpoint (every 60 ticks) with the wind applied
-            t_kill = time.monotonic()
+            t_kill, wall_kill = time.monotonic(), time.time()
             procs[2].popen.send_signal(signal.SIGKILL)  # the worker of partitions 4-7
             procs[2].popen.wait(5)
             t_missing = _wait(lambda: watch.missing() == [4, 5, 6, 7], 15, "4-7 missing")
@@ -298,7 +323,7 @@ def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None
             t_start = time.monotonic()
             procs[2] = worker("4-7")  # a fresh process for the same partitions
             procs[2].wait_line("ready", timeout=90)
-            t_ready = time.monotonic()
+            t_ready, wall_ready = time.monotonic(), time.time()
             t_back = _wait(lambda: watch.missing(t_ready) == [], 30, "4-7 back")
             frame_back = watch.last_stats()["frame"]
             time.sleep(1.5)
@@ -309,7 +334,7 @@ def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None
             time.sleep(1.5)
             procs[0] = Proc("router", "--listen", endpoint)
             procs[0].wait_line("ready")
-            t_up = time.monotonic()
+            t_up, wall_up = time.monotonic(), time.time()
             t_back2 = _wait(lambda: watch.missing(t_up) == [], 30, "all back after the router")
             frame_back2 = watch.last_stats()["frame"]
             time.sleep(1.5)
@@ -327,16 +352,20 @@ def test_killed_worker_and_router_restart_resume_exactly(tmp_path: Path) -> None
         for i in resumed + resumed2
         if decode_frame(frames[i]).positions.tobytes() == reference[i].tobytes()
     ]
+    logged_missing = _logged_at(server_lines, "partitions 4-7 missing", wall_kill) - wall_kill
+    logged_back = _logged_at(server_lines, "partitions 4-7 back", wall_ready) - wall_ready
+    logged_back2 = _logged_at(server_lines, "partitions 0-3 back", wall_up) - wall_up
     print(
-        f"\nworker killed: partitions 4-7 reported missing {t_missing - t_kill:.2f} s later "
-        f"(--worker-timeout 0.5, 2 tries; stats once a second); {len(during)} frames while "
-        f"missing; new worker ready {t_ready - t_start:.1f} s after its start, partitions "
-        f"back {t_back - t_ready:.2f} s after that; router restarted: all partitions back "
-        f"{t_back2 - t_up:.2f} s after it listened; {len(exact)} of "
-        f"{len(resumed) + len(resumed2)} frames after the resumes equal the single-process "
-        f"run bit for bit"
+        f"\nworker killed: partitions 4-7 logged missing {logged_missing:.2f} s later, in the "
+        f"stats {t_missing - t_kill:.2f} s later (--worker-timeout 1, 2 tries; stats once a "
+        f"second); {len(during)} frames in the second after; new worker ready "
+        f"{t_ready - t_start:.1f} s after its start, partitions logged back "
+        f"{logged_back:.2f} s after that (stats: {t_back - t_ready:.2f} s); router "
+        f"restarted: all partitions logged back {logged_back2:.2f} s after it listened "
+        f"(stats: {t_back2 - t_up:.2f} s); {len(exact)} of {len(resumed) + len(resumed2)} "
+        f"frames after the resumes equal the single-process run bit for bit"
     )
-    assert t_missing - t_kill < 8.0
+    assert t_missing - t_kill < 10.0 and 1.5 < logged_missing < 8.0  # 2 x 1 s, roughly
     # frames kept coming while 4-7 were missing, 4-7 held still, 0-3 exact
     indices = [i for _, i, _ in during]
     assert len(during) >= 20 and indices == sorted(set(indices)), indices[:20]
