@@ -118,11 +118,10 @@ def fuzz_report(pytestconfig: pytest.Config) -> Iterator[None]:
     if path:
         Path(path).write_text(json.dumps(report, indent=2) + "\n")
     lines = [f"fuzz inputs ({PROFILE_NAME} profile): tried / refused / accepted"]
-    lines += [
-        f"  {k:<16} {r['tried']:>6} / {r['refused']:>6} / {r['accepted']:>6}"
-        + (f"   (strands reset by the guard: {r['guard_resets']})" if "guard_resets" in r else "")
-        for k, r in rows.items()
-    ]
+    for k, r in rows.items():
+        extra = ", ".join(f"{x}: {r[x]}" for x in r if x not in ("tried", "refused", "accepted"))
+        lines.append(f"  {k:<16} {r['tried']:>6} / {r['refused']:>6} / {r['accepted']:>6}")
+        lines[-1] += f"   ({extra})" if extra else ""
     capture = pytestconfig.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
         print("\n" + "\n".join(lines), file=sys.stderr)
@@ -1373,3 +1372,19 @@ def test_found_damaged_first_chunk_loses_only_its_own_frames(
     path.write_bytes(path.read_bytes()[: clean.chunks[3].offset])
     with pytest.raises(RecordingError, match=f"chunk 0 at byte {first.offset} is corrupt"):
         read_recording(path)
+
+
+def test_found_blow_up_keeps_every_segment_length(control_bus: tuple[Loop, Any, str]) -> None:
+    """Explicit far past its stability limit (drag / mass = 1e11 /s, dt = 0.1 s) in a
+    storm: velocities of ~1e11 m/s stay finite, so the guard does not reset the strands,
+    and positions rounded at that speed put two neighbours on one point, a zero-length
+    segment the length projection skipped (max_stretch 1.0)."""
+    loop, _, _ = control_bus
+    batch = [
+        {"wind": {"velocity": [-100, -100, -100], "turbulence": 0}},
+        {"hair": {"drag": 100.0, "mass_per_length": 1e-09}},
+        {"integrator": "explicit", "dt": 0.1},
+        {"pause": True, "step": 1000},
+    ]
+    run_batch(control_bus, [json.dumps(c).encode() for c in batch], "loop.extreme")
+    assert loop.sim.measure()["max_speed"] > 1e6  # it did blow up (finite)

@@ -64,6 +64,16 @@ def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
         ey = pos[j + 1, 1] - pos[j, 1]
         ez = pos[j + 1, 2] - pos[j, 2]
         move, l, target = length_target(ex, ey, ez, rest_length[j], tolerance)
+        if not move and l < 1e-30 < rest_length[j]:
+            # two neighbours on one point (a blow-up's rounding leaves them so) have no
+            # direction to restore along: take the parent segment's, -z at the root
+            ex, ey, ez = 0.0, 0.0, -1.0
+            if j > a:
+                ex = pos[j, 0] - pos[j - 1, 0]
+                ey = pos[j, 1] - pos[j - 1, 1]
+                ez = pos[j, 2] - pos[j - 1, 2]
+            l = math.sqrt(ex * ex + ey * ey + ez * ez)
+            move, target = l >= 1e-30, rest_length[j]
         if not move:
             continue
         f = target / l
