@@ -68,7 +68,7 @@ services:
     image: hairsim:latest
     # records the server from the bus (frames, applied controls, stats) for 10 minutes;
     # it waits for the server, and keeps recording across a router restart
-    command: ["hairsim", "record", "--connect", "tcp/router:7447", "--name", "head", "--seconds", "600", "--out", "/recordings/head.mcap"]
+    command: ["hairsim", "record", "--connect", "tcp/router:7447", "--name", "head", "--timeout", "600", "--seconds", "600", "--out", "/recordings/head.mcap"]
     volumes: ["recordings:/recordings"]
     depends_on:
       router:
