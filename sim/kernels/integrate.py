@@ -13,11 +13,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strand
 from sim.kernels.forces import (
     ANGLE_SERIES_MAX,
-    _rest_target,
-    _transport,
     add_bend_forces,
     add_external_forces,
     add_stretch_forces,
@@ -27,18 +24,28 @@ from sim.kernels.forces import (
     transport_bend_targets,
 )
 from sim.kernels.lanes import (
+    LANES,
     Q_BEND,
-    Q_BEND_REST,
     Q_DAMPING,
     Q_DRAG,
     Q_INV_MASS,
     Q_MASS,
+    Q_REST,
     Q_ROWS,
+    Q_STRETCH,
+    W_COMMON,
+    W_INV_L,
+    W_LEN,
+    W_R,
+    W_T,
+    W_TENSION,
     X_AIR,
     X_POS,
+    X_PREV,
     X_VEL,
     finish_lanes,
     group_block,
+    lane_bend_targets,
     lane_edges,
     load_lanes,
     store_lanes,
@@ -98,10 +105,10 @@ def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
     )  # fmt: skip
 
 
-# rows of the explicit step's float64 work block: tangent (3), 1 / length, tension,
-# bending gradients b (3, dE/dx_{i+1}) and q (3, dE/dx_{i-1}), rest targets (3)
-W_T, W_INV_L, W_TENSION, W_B, W_Q, W_R = 0, 3, 4, 5, 8, 11
-W_ROWS = 14
+# the explicit step's own float64 work rows: bending gradients b (3, dE/dx_{i+1}) and
+# q (3, dE/dx_{i-1}) at each vertex
+W_B, W_Q = W_COMMON, W_COMMON + 3
+W_EXPLICIT_ROWS = W_COMMON + 6
 
 
 @njit(cache=True, error_model="numpy")
@@ -232,37 +239,6 @@ def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-
             xc[m] += h * vc[m]
 
 
-@njit(cache=True)
-def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
-    """forces.transport_bend_targets lane by lane: world rest targets from the rest
-    components (rows Q_BEND_REST) in the root frame transported along the current
-    tangents (rows W_T)."""
-    tx = w[W_T]
-    ty = w[W_T + 1]
-    tz = w[W_T + 2]
-    r0 = w[W_R]
-    r1 = w[W_R + 1]
-    r2 = w[W_R + 2]
-    first = 0 if clamped else 1
-    for lane in range(nl):
-        f = root_frame[s0 + lane]
-        fx, fy, fz = f[0, 0], f[0, 1], f[0, 2]
-        ux, uy, uz = f[1, 0], f[1, 1], f[1, 2]
-        r0[lane] = r1[lane] = r2[lane] = 0.0
-        for i in range(first, n - 1):
-            m = i * nl + lane
-            if i > 0:
-                k = m - nl
-                ux, uy, uz = _transport(fx, fy, fz, tx[k], ty[k], tz[k], ux, uy, uz)
-                fx, fy, fz = tx[k], ty[k], tz[k]
-            r0[m], r1[m], r2[m] = _rest_target(
-                fx, fy, fz, ux, uy, uz,
-                q[Q_BEND_REST, m], q[Q_BEND_REST + 1, m], q[Q_BEND_REST + 2, m],
-            )  # fmt: skip
-        m = (n - 1) * nl + lane
-        r0[m] = r1[m] = r2[m] = 0.0
-
-
 @njit(cache=True, parallel=True)
 def step_explicit(
     strand_offsets,
@@ -303,7 +279,7 @@ def step_explicit(
             load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
-            lane_edges(q, x, nl, n, w, W_T)
+            lane_edges(q, x, nl, n, w)
             if curved:
                 lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
             lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
@@ -340,144 +316,303 @@ def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     return x0, x1, x2
 
 
-@njit(cache=True)
-def _edge(pos, j):
-    ex = pos[j + 1, 0] - pos[j, 0]
-    ey = pos[j + 1, 1] - pos[j, 1]
-    ez = pos[j + 1, 2] - pos[j, 2]
+# the XPBD step's own float64 work rows: stretch multipliers, bending multipliers (3),
+# the tridiagonal stretch system (diagonal, upper, right-hand side), angle factors
+W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_ANGLE = (
+    W_COMMON, W_COMMON + 1, W_COMMON + 4, W_COMMON + 5, W_COMMON + 6, W_COMMON + 7,
+)  # fmt: skip
+W_PBD_ROWS = W_COMMON + 8
+
+
+@njit(cache=True, error_model="numpy")
+def lane_predict(q, gravity, air_weight, h, nl, n, x):  # outputs: x (positions, velocities)
+    """x_prev = x; v = (m v + h (m g + c_d v_air)) / (m + h (c_d + c_m)) (gravity explicit,
+    drag and damping implicit); x += h v on every vertex but the roots."""
+    mass = q[Q_MASS, nl:]
+    drag = q[Q_DRAG, nl:]
+    damping = q[Q_DAMPING, nl:]
+    for k in range(3):
+        xk = x[X_POS + k]
+        pk = x[X_PREV + k]
+        for m in range(n * nl):
+            pk[m] = xk[m]
+        gk = gravity[k]
+        ac = x[X_AIR + k, nl:]
+        xc = xk[nl:]
+        vc = x[X_VEL + k, nl:]
+        for m in range((n - 1) * nl):
+            ms = mass[m]
+            cd = drag[m]
+            den = ms + h * (cd + damping[m])
+            vc[m] = (ms * vc[m] + h * (ms * gk + air_weight * cd * ac[m])) / den
+            xc[m] += h * vc[m]
+
+
+@njit(cache=True, error_model="numpy")
+def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_LAM, scratch)
+    """All stretch constraints of each strand at once: one Newton step of the XPBD system
+    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain (neighbours
+    couple through their shared vertex: -w_{j+1} t_j . t_{j+1}), solved by the Thomas
+    algorithm, lane by lane. Gauss-Seidel needs O(n) sweeps to pass a tension along a
+    strand; this needs one."""
+    if n < 2:
+        return
+    lane_edges(q, x, nl, n, w)
+    inv_mass = q[Q_INV_MASS]
+    wn = inv_mass[nl:]
+    stretch_k = q[Q_STRETCH]
+    rest = q[Q_REST]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    txn = tx[nl:]
+    tyn = ty[nl:]
+    tzn = tz[nl:]
+    length = w[W_LEN]
+    lam = w[W_LAM]
+    diag = w[W_DIAG]
+    upper = w[W_UPPER]
+    rhs = w[W_RHS]
+    for m in range((n - 1) * nl):
+        alpha = inv_h2 / stretch_k[m]
+        diag[m] = inv_mass[m] + wn[m] + alpha
+        rhs[m] = -(length[m] - rest[m]) - alpha * lam[m]
+    for m in range((n - 2) * nl):
+        upper[m] = -wn[m] * (tx[m] * txn[m] + ty[m] * tyn[m] + tz[m] * tzn[m])
+    # Thomas: forward elimination (symmetric tridiagonal), then back substitution
+    unl = np.uint64(nl)  # unsigned lane indices: no wraparound select in the inner loops
+    for j in range(1, n - 1):
+        c0 = np.uint64(j) * unl
+        for lane in range(unl):
+            c = c0 + lane
+            p = c - unl
+            f = upper[p] / diag[p]
+            diag[c] -= f * upper[p]
+            rhs[c] -= f * rhs[p]
+    c0 = np.uint64(n - 2) * unl
+    for lane in range(unl):
+        rhs[c0 + lane] /= diag[c0 + lane]
+    for j in range(n - 3, -1, -1):
+        c0 = np.uint64(j) * unl
+        for lane in range(unl):
+            c = c0 + lane
+            rhs[c] = (rhs[c] - upper[c] * rhs[c + unl]) / diag[c]
+    for m in range((n - 1) * nl):
+        lam[m] += rhs[m]
+    # x_j -= w_j d_j t_j after x_j += w_j d_{j-1} t_{j-1} (the order of a sweep over j)
+    for k in range(3):
+        t = w[W_T + k]
+        xk = x[X_POS + k]
+        xc = xk[nl:]
+        for m in range((n - 1) * nl):
+            xc[m] += wn[m] * rhs[m] * t[m]
+        for m in range((n - 1) * nl):
+            xk[m] -= inv_mass[m] * rhs[m] * t[m]
+
+
+@njit(cache=True, error_model="numpy")
+def _unit(ex, ey, ez):
     n = math.sqrt(ex * ex + ey * ey + ez * ez)
     inv = 1.0 / n if n > 1e-30 else 0.0
     return ex * inv, ey * inv, ez * inv, inv
 
 
+# rows of the bending projection's per-vertex scratch (one LANES-wide row each, at
+# compile-time offsets so that the vectoriser sees the rows apart): tangent and 1 / length
+# of segments i and i-1, the constraint value, the kink size and its angle factor, the
+# multiplier change, the moves of vertices i-1, i, i+1 (3 each)
+T_T, T_IL, T_P, T_IP, T_C, T_KINK, T_ANGLE = 0, 3, 4, 7, 8, 11, 12
+T_DLAM, T_PREV, T_CUR, T_NEXT = 13, 16, 19, 22
+T_ROWS = 25
+
+
 @njit(cache=True)
-def _project_bend(pos, inv_mass, bend_target, root_dir, compliance, lam, a, i):
-    # outputs: pos, lam
-    """XPBD vector constraint C = t_i - t_{i-1} - r_i (3 rows) at vertex i.
+def _ti(row, lane):
+    """Index of (row, lane) in the bending scratch (lane unsigned, as in the sweeps)."""
+    return np.uint64(row * LANES) + lane
+
+
+@njit(cache=True, error_model="numpy")
+def _store3(t, row, lane, a, b, c):  # outputs: t
+    t[_ti(row, lane)] = a
+    t[_ti(row + 1, lane)] = b
+    t[_ti(row + 2, lane)] = c
+
+
+@njit(cache=True, error_model="numpy")
+def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
+    # outputs: x (positions), w (W_LAM_BEND), t (scratch, T_ROWS x LANES)
+    """One Gauss-Seidel sweep, root to tip, of the XPBD vector constraints
+    C = t_i - t_{i-1} - r_i (3 rows) at each bending vertex, lane by lane, compliance
+    l_vor / EI (bend_k zero: no constraint). The rest targets (rows W_R) are zero for
+    straight hair.
 
     Gradients: dC/dx_{i+1} = P_i / l_i = B, dC/dx_{i-1} = P_{i-1} / l_{i-1} = A,
-    dC/dx_i = -(A + B), with P = I - t t^T (all symmetric)."""
-    tx, ty, tz, il = _edge(pos, i)
-    if i == a:
-        px, py, pz = root_dir[0], root_dir[1], root_dir[2]
-        ip = 0.0
-    else:
-        px, py, pz, ip = _edge(pos, i - 1)
-    cx = tx - px - bend_target[i, 0]
-    cy = ty - py - bend_target[i, 1]
-    cz = tz - pz - bend_target[i, 2]
-    # B and A as symmetric 3x3 (upper triangle)
-    b00 = (1.0 - tx * tx) * il
-    b01 = -tx * ty * il
-    b02 = -tx * tz * il
-    b11 = (1.0 - ty * ty) * il
-    b12 = -ty * tz * il
-    b22 = (1.0 - tz * tz) * il
-    a00 = (1.0 - px * px) * ip
-    a01 = -px * py * ip
-    a02 = -px * pz * ip
-    a11 = (1.0 - py * py) * ip
-    a12 = -py * pz * ip
-    a22 = (1.0 - pz * pz) * ip
-    wp = inv_mass[i - 1] if i > a else 0.0
-    wi = inv_mass[i]
-    wn = inv_mass[i + 1]
-    # J_i = -(A + B)
-    m00 = a00 + b00
-    m01 = a01 + b01
-    m02 = a02 + b02
-    m11 = a11 + b11
-    m12 = a12 + b12
-    m22 = a22 + b22
-    # S = wp A^2 + wi M^2 + wn B^2 + compliance I  (X^2 for symmetric X)
-    s00 = wp * (a00 * a00 + a01 * a01 + a02 * a02) + wi * (m00 * m00 + m01 * m01 + m02 * m02)
-    s00 += wn * (b00 * b00 + b01 * b01 + b02 * b02) + compliance
-    s01 = wp * (a00 * a01 + a01 * a11 + a02 * a12) + wi * (m00 * m01 + m01 * m11 + m02 * m12)
-    s01 += wn * (b00 * b01 + b01 * b11 + b02 * b12)
-    s02 = wp * (a00 * a02 + a01 * a12 + a02 * a22) + wi * (m00 * m02 + m01 * m12 + m02 * m22)
-    s02 += wn * (b00 * b02 + b01 * b12 + b02 * b22)
-    s11 = wp * (a01 * a01 + a11 * a11 + a12 * a12) + wi * (m01 * m01 + m11 * m11 + m12 * m12)
-    s11 += wn * (b01 * b01 + b11 * b11 + b12 * b12) + compliance
-    s12 = wp * (a01 * a02 + a11 * a12 + a12 * a22) + wi * (m01 * m02 + m11 * m12 + m12 * m22)
-    s12 += wn * (b01 * b02 + b11 * b12 + b12 * b22)
-    s22 = wp * (a02 * a02 + a12 * a12 + a22 * a22) + wi * (m02 * m02 + m12 * m12 + m22 * m22)
-    s22 += wn * (b02 * b02 + b12 * b12 + b22 * b22) + compliance
-    # E = c/2 psi^2 (see forces.angle_factor): stiffer by psi / sin(psi) at a large kink
-    compliance /= angle_factor(math.sqrt(cx * cx + cy * cy + cz * cz))
-    r0 = -cx - compliance * lam[i, 0]
-    r1 = -cy - compliance * lam[i, 1]
-    r2 = -cz - compliance * lam[i, 2]
-    d0, d1, d2 = _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2)
-    lam[i, 0] += d0
-    lam[i, 1] += d1
-    lam[i, 2] += d2
-    # dx_j = w_j J_j dlam
-    if wp > 0.0:
-        pos[i - 1, 0] += wp * (a00 * d0 + a01 * d1 + a02 * d2)
-        pos[i - 1, 1] += wp * (a01 * d0 + a11 * d1 + a12 * d2)
-        pos[i - 1, 2] += wp * (a02 * d0 + a12 * d1 + a22 * d2)
-    if wi > 0.0:
-        pos[i, 0] -= wi * (m00 * d0 + m01 * d1 + m02 * d2)
-        pos[i, 1] -= wi * (m01 * d0 + m11 * d1 + m12 * d2)
-        pos[i, 2] -= wi * (m02 * d0 + m12 * d1 + m22 * d2)
-    if wn > 0.0:
-        pos[i + 1, 0] += wn * (b00 * d0 + b01 * d1 + b02 * d2)
-        pos[i + 1, 1] += wn * (b01 * d0 + b11 * d1 + b12 * d2)
-        pos[i + 1, 2] += wn * (b02 * d0 + b12 * d1 + b22 * d2)
-
-
-@njit(cache=True)
-def _solve_stretch_direct(
-    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, length, lam, diag, upper, rhs
-):  # outputs: pos, lam; scratch tangent, length, diag, upper, rhs (strand a..b-1)
-    """All stretch constraints of a strand at once: one Newton step of the XPBD system
-    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain (neighbours
-    couple through their shared vertex: -w_{j+1} t_j . t_{j+1}), solved by the Thomas
-    algorithm. Gauss-Seidel needs O(n) sweeps to pass a tension along a strand; this
-    needs one."""
-    if b - 1 - a <= 0:
-        return
-    compute_edges(pos, a, b, tangent, length)
-    for j in range(a, b - 1):
-        alpha = inv_h2 / stretch_k[j]
-        diag[j] = inv_mass[j] + inv_mass[j + 1] + alpha
-        rhs[j] = -(length[j] - rest_length[j]) - alpha * lam[j]
-        if j + 1 < b - 1:
-            upper[j] = -inv_mass[j + 1] * (
-                tangent[j, 0] * tangent[j + 1, 0]
-                + tangent[j, 1] * tangent[j + 1, 1]
-                + tangent[j, 2] * tangent[j + 1, 2]
+    dC/dx_i = -(A + B), with P = I - t t^T (all symmetric). E = c/2 psi^2 (see
+    forces.angle_factor) makes the constraint stiffer by psi / sin(psi) at a large kink.
+    Per vertex, vector passes over the lanes take the geometry and the series angle
+    factor, lanes with a kink past ANGLE_SERIES_MAX get the closed form, a vector pass
+    computes every correction into the scratch rows and small passes apply them."""
+    x0 = x[X_POS]
+    x1 = x[X_POS + 1]
+    x2 = x[X_POS + 2]
+    inv_mass = q[Q_INV_MASS]
+    bend_k = q[Q_BEND]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    l0 = w[W_LAM_BEND]
+    l1 = w[W_LAM_BEND + 1]
+    l2 = w[W_LAM_BEND + 2]
+    unl = np.uint64(nl)  # unsigned lane indices: no wraparound select in the inner loops
+    for i in range(first, n - 1):
+        c0 = np.uint64(i) * unl
+        if i == 0:  # the clamp direction is t_{-1}; nothing before the root moves
+            for lane in range(unl):
+                rd = root_dir[s0 + np.int64(lane)]
+                _store3(t, T_P, lane, rd[0], rd[1], rd[2])
+                t[_ti(T_IP, lane)] = 0.0
+        else:
+            for lane in range(unl):
+                c = c0 + lane
+                px, py, pz, ip = _unit(
+                    x0[c] - x0[c - unl], x1[c] - x1[c - unl], x2[c] - x2[c - unl]
+                )
+                _store3(t, T_P, lane, px, py, pz)
+                t[_ti(T_IP, lane)] = ip
+        big = 0
+        for lane in range(unl):
+            c = c0 + lane
+            tx, ty, tz, il = _unit(x0[c + unl] - x0[c], x1[c + unl] - x1[c], x2[c + unl] - x2[c])
+            _store3(t, T_T, lane, tx, ty, tz)
+            t[_ti(T_IL, lane)] = il
+            cx = tx - t[_ti(T_P, lane)] - r0[c]
+            cy = ty - t[_ti(T_P + 1, lane)] - r1[c]
+            cz = tz - t[_ti(T_P + 2, lane)] - r2[c]
+            _store3(t, T_C, lane, cx, cy, cz)
+            d = math.sqrt(cx * cx + cy * cy + cz * cz)
+            t[_ti(T_KINK, lane)] = d
+            t[_ti(T_ANGLE, lane)] = angle_series(0.25 * d * d)
+            big |= d > ANGLE_SERIES_MAX
+        if big:
+            for lane in range(unl):
+                d = t[_ti(T_KINK, lane)]
+                if d > ANGLE_SERIES_MAX:
+                    t[_ti(T_ANGLE, lane)] = angle_factor(d)
+        for lane in range(unl):
+            c = c0 + lane
+            k = bend_k[c]
+            tx, ty, tz = t[_ti(T_T, lane)], t[_ti(T_T + 1, lane)], t[_ti(T_T + 2, lane)]
+            px, py, pz = t[_ti(T_P, lane)], t[_ti(T_P + 1, lane)], t[_ti(T_P + 2, lane)]
+            il = t[_ti(T_IL, lane)]
+            ip = t[_ti(T_IP, lane)]
+            compliance = inv_h2 / k
+            # B and A as symmetric 3x3 (upper triangle)
+            b00 = (1.0 - tx * tx) * il
+            b01 = -tx * ty * il
+            b02 = -tx * tz * il
+            b11 = (1.0 - ty * ty) * il
+            b12 = -ty * tz * il
+            b22 = (1.0 - tz * tz) * il
+            a00 = (1.0 - px * px) * ip
+            a01 = -px * py * ip
+            a02 = -px * pz * ip
+            a11 = (1.0 - py * py) * ip
+            a12 = -py * pz * ip
+            a22 = (1.0 - pz * pz) * ip
+            wp = inv_mass[c - unl] if i > 0 else 0.0
+            wi = inv_mass[c]
+            wn = inv_mass[c + unl]
+            # J_i = -(A + B)
+            m00 = a00 + b00
+            m01 = a01 + b01
+            m02 = a02 + b02
+            m11 = a11 + b11
+            m12 = a12 + b12
+            m22 = a22 + b22
+            # S = wp A^2 + wi M^2 + wn B^2 + compliance I  (X^2 for symmetric X)
+            s00 = wp * (a00 * a00 + a01 * a01 + a02 * a02) + wi * (
+                m00 * m00 + m01 * m01 + m02 * m02
             )
-    # Thomas: forward elimination (symmetric tridiagonal), then back substitution
-    for j in range(a + 1, b - 1):
-        w = upper[j - 1] / diag[j - 1]
-        diag[j] -= w * upper[j - 1]
-        rhs[j] -= w * rhs[j - 1]
-    rhs[b - 2] /= diag[b - 2]
-    for j in range(b - 3, a - 1, -1):
-        rhs[j] = (rhs[j] - upper[j] * rhs[j + 1]) / diag[j]
-    for j in range(a, b - 1):
-        d = rhs[j]
-        lam[j] += d
-        wa = inv_mass[j]
-        wb = inv_mass[j + 1]
-        for k in range(3):
-            pos[j, k] -= wa * d * tangent[j, k]
-            pos[j + 1, k] += wb * d * tangent[j, k]
+            s00 += wn * (b00 * b00 + b01 * b01 + b02 * b02) + compliance
+            s01 = wp * (a00 * a01 + a01 * a11 + a02 * a12) + wi * (
+                m00 * m01 + m01 * m11 + m02 * m12
+            )
+            s01 += wn * (b00 * b01 + b01 * b11 + b02 * b12)
+            s02 = wp * (a00 * a02 + a01 * a12 + a02 * a22) + wi * (
+                m00 * m02 + m01 * m12 + m02 * m22
+            )
+            s02 += wn * (b00 * b02 + b01 * b12 + b02 * b22)
+            s11 = wp * (a01 * a01 + a11 * a11 + a12 * a12) + wi * (
+                m01 * m01 + m11 * m11 + m12 * m12
+            )
+            s11 += wn * (b01 * b01 + b11 * b11 + b12 * b12) + compliance
+            s12 = wp * (a01 * a02 + a11 * a12 + a12 * a22) + wi * (
+                m01 * m02 + m11 * m12 + m12 * m22
+            )
+            s12 += wn * (b01 * b02 + b11 * b12 + b12 * b22)
+            s22 = wp * (a02 * a02 + a12 * a12 + a22 * a22) + wi * (
+                m02 * m02 + m12 * m12 + m22 * m22
+            )
+            s22 += wn * (b02 * b02 + b12 * b12 + b22 * b22) + compliance
+            compliance /= t[_ti(T_ANGLE, lane)]
+            d0, d1, d2 = _solve3_sym(
+                s00, s01, s02, s11, s12, s22,
+                -t[_ti(T_C, lane)] - compliance * l0[c],
+                -t[_ti(T_C + 1, lane)] - compliance * l1[c],
+                -t[_ti(T_C + 2, lane)] - compliance * l2[c],
+            )  # fmt: skip
+            if not k > 0.0:  # no constraint at this vertex
+                d0 = d1 = d2 = 0.0
+            _store3(t, T_DLAM, lane, d0, d1, d2)
+            # dx_j = w_j J_j dlam
+            _store3(
+                t, T_PREV, lane,
+                wp * (a00 * d0 + a01 * d1 + a02 * d2),
+                wp * (a01 * d0 + a11 * d1 + a12 * d2),
+                wp * (a02 * d0 + a12 * d1 + a22 * d2),
+            )  # fmt: skip
+            _store3(
+                t, T_CUR, lane,
+                wi * (m00 * d0 + m01 * d1 + m02 * d2),
+                wi * (m01 * d0 + m11 * d1 + m12 * d2),
+                wi * (m02 * d0 + m12 * d1 + m22 * d2),
+            )  # fmt: skip
+            _store3(
+                t, T_NEXT, lane,
+                wn * (b00 * d0 + b01 * d1 + b02 * d2),
+                wn * (b01 * d0 + b11 * d1 + b12 * d2),
+                wn * (b02 * d0 + b12 * d1 + b22 * d2),
+            )  # fmt: skip
+        for lane in range(unl):
+            c = c0 + lane
+            l0[c] += t[_ti(T_DLAM, lane)]
+            l1[c] += t[_ti(T_DLAM + 1, lane)]
+            l2[c] += t[_ti(T_DLAM + 2, lane)]
+        if i > 0:
+            for lane in range(unl):
+                c = c0 + lane - unl
+                x0[c] += t[_ti(T_PREV, lane)]
+                x1[c] += t[_ti(T_PREV + 1, lane)]
+                x2[c] += t[_ti(T_PREV + 2, lane)]
+        for lane in range(unl):
+            c = c0 + lane
+            x0[c] -= t[_ti(T_CUR, lane)]
+            x1[c] -= t[_ti(T_CUR + 1, lane)]
+            x2[c] -= t[_ti(T_CUR + 2, lane)]
+        for lane in range(unl):
+            c = c0 + lane + unl
+            x0[c] += t[_ti(T_NEXT, lane)]
+            x1[c] += t[_ti(T_NEXT + 1, lane)]
+            x2[c] += t[_ti(T_NEXT + 2, lane)]
 
 
 @njit(cache=True, parallel=True)
 def step_pbd(
     strand_offsets,
-    partition_strand_offsets,
-    mass,
-    inv_mass,
-    rest_length,
-    stretch_k,
-    bend_k,
-    bend_rest,
-    damping,
-    drag,
+    groups,
+    partition_group_offsets,
+    lane_param,
     clamped,
     curved,
     gravity,
@@ -488,67 +623,58 @@ def step_pbd(
     iterations,
     length_tolerance,
     finish,
-    tangent,
-    length,
-    bend_target,
-    pos_prev,
-    lam_stretch,
-    lam_bend,
-    diag,
-    upper,
-    rhs,
+    work,
+    lane_state,
+    flags,
+    bend_scratch,
     pos,
     vel,
     bad,
-):  # outputs: scratch (tangent .. rhs); pos, vel (state, in place); bad
+):  # outputs: work, lane_state, flags, bend_scratch (scratch); pos, vel (state); bad
     """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity and (implicit) drag,
     then per iteration a direct (tridiagonal) solve of the stretch constraints and a
     Gauss-Seidel sweep over the bending constraints from root to tip, with compliances
-    L/EA and l_vor/EI; v = (x - x_prev) / h. ``finish``: as step_explicit."""
+    L/EA and l_vor/EI; v = (x - x_prev) / h. Strands in lane groups (sim.kernels.lanes);
+    ``finish``: as step_explicit."""
     inv_h2 = 1.0 / (h * h)
-    count = 0
-    for p in prange(len(partition_strand_offsets) - 1):
-        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            a = strand_offsets[s]
-            b = strand_offsets[s + 1]
+    inv_h = 1.0 / h
+    root_dir = root_frame[:, 0]
+    first = 0 if clamped else 1
+    for p in prange(len(partition_group_offsets) - 1):
+        w = work[p]
+        x = lane_state[p]
+        fl = flags[p]
+        t = bend_scratch[p]
+        for g in range(partition_group_offsets[p], partition_group_offsets[p + 1]):
+            s0, nl, n, base = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
+            q = group_block(lane_param, Q_ROWS, base, n, nl)
+            load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
+            load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
+            load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
             if curved:
-                compute_edges(pos, a, b, tangent, length)
-                transport_bend_targets(
-                    tangent, bend_rest, root_frame[s], clamped, a, b, bend_target
-                )
-            for i in range(a, b):
-                m = mass[i]
-                cd = drag[i]
-                den = m + h * (cd + damping[i])
+                lane_edges(q, x, nl, n, w)
+                lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
+            else:
+                w[W_R : W_R + 3, : n * nl] = 0.0
+            lane_predict(q, gravity, 1.0, h, nl, n, x)
+            for lane in range(nl):
                 for k in range(3):
-                    pos_prev[i, k] = pos[i, k]
-                    if i > a:
-                        vel[i, k] = (
-                            m * vel[i, k] + h * (m * gravity[k] + cd * air_vel[i, k])
-                        ) / den
-                        pos[i, k] += h * vel[i, k]
-                    else:
-                        pos[i, k] = root_pos[s, k]
-            for j in range(a, b):
-                lam_stretch[j] = 0.0
-                lam_bend[j, 0] = 0.0
-                lam_bend[j, 1] = 0.0
-                lam_bend[j, 2] = 0.0
-            first_bend = a if clamped else a + 1
+                    x[X_POS + k, lane] = root_pos[s0 + lane, k]
+            for m in range(n * nl):
+                w[W_LAM, m] = 0.0
+                w[W_LAM_BEND, m] = 0.0
+                w[W_LAM_BEND + 1, m] = 0.0
+                w[W_LAM_BEND + 2, m] = 0.0
             for _ in range(iterations):
-                _solve_stretch_direct(
-                    pos, inv_mass, rest_length, stretch_k, inv_h2, a, b, tangent, length,
-                    lam_stretch, diag, upper, rhs,
-                )  # fmt: skip
-                for j in range(a, b - 1):
-                    if j >= first_bend and bend_k[j] > 0.0:
-                        _project_bend(
-                            pos, inv_mass, bend_target, root_frame[s, 0], inv_h2 / bend_k[j],
-                            lam_bend, a, j,
-                        )  # fmt: skip
-            for i in range(a, b):
-                for k in range(3):
-                    vel[i, k] = (pos[i, k] - pos_prev[i, k]) / h
+                lane_solve_stretch(q, inv_h2, nl, n, w, x)
+                lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
+            for k in range(3):
+                for m in range(n * nl):
+                    x[X_VEL + k, m] = (x[X_POS + k, m] - x[X_PREV + k, m]) / h
             if finish:
-                count += finish_strand(rest_length, length_tolerance, h, a, b, pos, vel, bad, s)
-    return count
+                finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
+                for lane in range(nl):
+                    bad[s0 + lane] = fl[lane]
+            store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
+            store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
+    return np.count_nonzero(bad) if finish else 0

@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from sim.kernels.constraints import length_target
+from sim.kernels.forces import _rest_target, _transport
 
 __all__ = [
     "LANES",
@@ -40,12 +41,20 @@ __all__ = [
     "Q_REST",
     "Q_ROWS",
     "Q_STRETCH",
+    "W_COMMON",
+    "W_INV_L",
+    "W_LEN",
+    "W_R",
+    "W_T",
+    "W_TENSION",
     "X_AIR",
     "X_POS",
+    "X_PREV",
     "X_ROWS",
     "X_VEL",
     "finish_lanes",
     "group_block",
+    "lane_bend_targets",
     "lane_edges",
     "lane_groups",
     "lane_major",
@@ -59,9 +68,15 @@ LANES = 8  # strands per group: two AVX2 vectors of float64, or one AVX-512 vect
 Q_MASS, Q_INV_MASS, Q_DAMPING, Q_DRAG, Q_REST, Q_STRETCH, Q_BEND = 0, 1, 2, 3, 4, 5, 6
 Q_BEND_REST = 7  # 3 rows: rest components (a, b, c) of t_i - t_{i-1}
 Q_ROWS = 10
-# rows of a group's state block (model dtype): position, velocity, air velocity (3 each)
-X_POS, X_VEL, X_AIR = 0, 3, 6
-X_ROWS = 9
+# rows of a group's state block (model dtype): position, velocity, air velocity, position
+# at the start of the step (3 each)
+X_POS, X_VEL, X_AIR, X_PREV = 0, 3, 6, 9
+X_ROWS = 12
+# rows of a group's float64 work block shared by the steppers: unit tangent (3),
+# 1 / length, length, tension k (l - L) of each segment, world rest targets (3); the
+# steppers' own rows follow from W_COMMON
+W_T, W_INV_L, W_LEN, W_TENSION, W_R = 0, 3, 4, 5, 6
+W_COMMON = 9
 # Stage kernels take these 2D blocks (q: static, x: state, w: float64 work) and make row
 # views inside: a call that is not inlined costs ~10 ns per array argument (passing and
 # reference counting), so few, large arguments keep per-group overhead small.
@@ -145,8 +160,8 @@ def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
 
 
 @njit(cache=True, error_model="numpy")
-def lane_edges(q, x, nl, n, w, row):  # outputs: w rows row .. row+4 (0 .. n-1; n-1 zero)
-    """Unit tangent (3 rows), 1 / length and tension k (l - L) of every segment
+def lane_edges(q, x, nl, n, w):  # outputs: w rows W_T .. W_TENSION (0 .. n-1; n-1 zero)
+    """Unit tangent, 1 / length, length and tension k (l - L) of every segment
     (forces.compute_edges and add_stretch_forces, lane by lane). Lengths are formed in
     float64."""
     rest_length = q[Q_REST]
@@ -157,11 +172,12 @@ def lane_edges(q, x, nl, n, w, row):  # outputs: w rows row .. row+4 (0 .. n-1; 
     y0 = x0[nl:]
     y1 = x1[nl:]
     y2 = x2[nl:]
-    tx = w[row]
-    ty = w[row + 1]
-    tz = w[row + 2]
-    inv_l = w[row + 3]
-    tension = w[row + 4]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    inv_l = w[W_INV_L]
+    length = w[W_LEN]
+    tension = w[W_TENSION]
     for m in range((n - 1) * nl):
         ex = float(y0[m]) - float(x0[m])
         ey = float(y1[m]) - float(x1[m])
@@ -172,13 +188,46 @@ def lane_edges(q, x, nl, n, w, row):  # outputs: w rows row .. row+4 (0 .. n-1; 
         ty[m] = ey * inv
         tz[m] = ez * inv
         inv_l[m] = inv
+        length[m] = ln
         tension[m] = stretch_k[m] * (ln - rest_length[m])
     for m in range((n - 1) * nl, n * nl):
         tx[m] = 0.0
         ty[m] = 0.0
         tz[m] = 0.0
         inv_l[m] = 0.0
+        length[m] = 0.0
         tension[m] = 0.0
+
+
+@njit(cache=True)
+def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
+    """forces.transport_bend_targets lane by lane: world rest targets from the rest
+    components (rows Q_BEND_REST) in the root frame transported along the current
+    tangents (rows W_T)."""
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    first = 0 if clamped else 1
+    for lane in range(nl):
+        f = root_frame[s0 + lane]
+        fx, fy, fz = f[0, 0], f[0, 1], f[0, 2]
+        ux, uy, uz = f[1, 0], f[1, 1], f[1, 2]
+        r0[lane] = r1[lane] = r2[lane] = 0.0
+        for i in range(first, n - 1):
+            m = i * nl + lane
+            if i > 0:
+                k = m - nl
+                ux, uy, uz = _transport(fx, fy, fz, tx[k], ty[k], tz[k], ux, uy, uz)
+                fx, fy, fz = tx[k], ty[k], tz[k]
+            r0[m], r1[m], r2[m] = _rest_target(
+                fx, fy, fz, ux, uy, uz,
+                q[Q_BEND_REST, m], q[Q_BEND_REST + 1, m], q[Q_BEND_REST + 2, m],
+            )  # fmt: skip
+        m = (n - 1) * nl + lane
+        r0[m] = r1[m] = r2[m] = 0.0
 
 
 @njit(cache=True, error_model="numpy")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.integrate import step_pbd
+from sim.kernels.integrate import T_ROWS, W_PBD_ROWS, step_pbd
+from sim.kernels.lanes import LANES, X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -17,14 +18,9 @@ class SolverPbd(Solver):
 
     def __init__(self, model: Model, *, iterations: int = 4) -> None:
         super().__init__(model)
-        V = model.vertex_count
         self.iterations = iterations
-        self.pos_prev = np.zeros((V, 3), dtype=model.dtype)
-        self.lam_stretch = np.zeros(V)
-        self.lam_bend = np.zeros((V, 3))
-        self.diag = np.zeros(V)
-        self.upper = np.zeros(V)
-        self.rhs = np.zeros(V)
+        self._lanes(work_rows=W_PBD_ROWS, state_rows=X_ROWS)
+        self.bend_scratch = np.zeros((model.partition_count, T_ROWS * LANES))
 
     def step(
         self,
@@ -35,25 +31,26 @@ class SolverPbd(Solver):
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
     ) -> int:
+        m = self.model
         return step_pbd(
-            **self._common(),
+            strand_offsets=m.strand_offsets,
+            groups=self.groups,
+            partition_group_offsets=self.partition_groups,
+            lane_param=self.lane_param,
+            clamped=m.clamped,
+            curved=m.has_rest_curvature,
             gravity=inputs.gravity,
             air_vel=inputs.air_vel,
             root_pos=inputs.root_pos,
             root_frame=inputs.root_frame,
             h=float(dt),
+            iterations=int(self.iterations),
             length_tolerance=float(length_tolerance),
             finish=bad is not None,
-            iterations=int(self.iterations),
-            tangent=self.tangent,
-            length=self.length,
-            bend_target=self.bend_target,
-            pos_prev=self.pos_prev,
-            lam_stretch=self.lam_stretch,
-            lam_bend=self.lam_bend,
-            diag=self.diag,
-            upper=self.upper,
-            rhs=self.rhs,
+            work=self.lane_work,
+            lane_state=self.lane_state,
+            flags=self.lane_flags,
+            bend_scratch=self.bend_scratch,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
             bad=self._no_flags if bad is None else bad,
