@@ -876,8 +876,8 @@ class SimulationDistributed:
                 self._take_checkpoint(*unpack_blob(data))
             else:
                 self._take_announcement(json.loads(data))
-        except (ValueError, KeyError, TypeError) as exc:
-            self._log_refusal(f"{kind}: ignored a malformed message ({exc})")
+        except (ValueError, KeyError, TypeError, RecursionError) as exc:
+            self._log_refusal(f"{kind}: ignored a malformed message ({exc!r})")
 
     def _take_part(self, part: Part, seq: int, parts: dict[int, Part]) -> None:
         if part.session != self.session_id or (part.first, part.end) not in self.ranges:
