@@ -286,7 +286,7 @@ def build_bsp_tree(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bsp_classify_point(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -309,7 +309,7 @@ def bsp_classify_point(
     return node == BSP_SOLID
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solid_leaf_parent(node_plane, node_front, node_back, x, y, z):
     """Like bsp_classify_point, but returns the node whose SOLID child holds the point
     (its plane is a face plane the point lies behind), or -1 if the point is outside."""
@@ -327,7 +327,7 @@ def _solid_leaf_parent(node_plane, node_front, node_back, x, y, z):
     return parent if node == BSP_SOLID else -1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def bsp_classify_points(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -343,7 +343,7 @@ def bsp_classify_points(
         out_inside[i] = inside  # outputs
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ray_exit(
     node_plane,
     node_front,
@@ -399,7 +399,7 @@ def _ray_exit(
         t1 = stack_t1[top]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bsp_ray_exit(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -432,7 +432,7 @@ def bsp_ray_exit(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _push_distance(
     node_plane,
     node_front,
@@ -479,7 +479,7 @@ def _push_distance(
     return max_t
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def collide_bsp(
     vertex_pos: np.ndarray,
     vertex_inv_mass: np.ndarray,

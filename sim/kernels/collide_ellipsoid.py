@@ -43,12 +43,12 @@ _NEWTON_RTOL = 1e-9
 _TIE_RTOL = 1e-12  # semi-axes this close to the smallest count as equal to it
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _square(v):
     return v * v
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _sum_and_slope(u, c0, c1, c2, d0, d1, d2):
     """S(u) = sum (c_i / (d_i + u))^2 and dS/du, with c_i = a_i |y_i|.
 
@@ -75,13 +75,13 @@ def _sum_and_slope(u, c0, c1, c2, d0, d1, d2):
     return s, ds
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _newton_step(u, s, ds):
     """Newton step for G(u) = S(u)^(-1/2) = 1 (see the module docstring)."""
     return u - 2.0 * s * (math.sqrt(s) - 1.0) / ds
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
     """Closest point of the ellipsoid surface to an INTERIOR point (float64 scalars).
 
@@ -180,7 +180,7 @@ def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
     return s0 * x0 * scale, s1 * x1 * scale, s2 * x2 * scale
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _radial_point(y0, y1, y2, a0, a1, a2, g):
     """Surface point on the centre-to-point ray; ``g`` = sum (y_i/a_i)^2 < 1."""
     if g == 0.0:
@@ -194,7 +194,7 @@ def _radial_point(y0, y1, y2, a0, a1, a2, g):
     return y0 * s, y1 * s, y2 * s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _collide_range(
     vertex_pos, vertex_inv_mass, begin, end, base_rot, base_pos, a0, a1, a2, closest
 ):
@@ -236,7 +236,7 @@ def _collide_range(
     return depth, count
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def collide_ellipsoid(
     vertex_pos,
     vertex_inv_mass,
@@ -285,7 +285,7 @@ def collide_ellipsoid(
         out_count[p] = count
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def project_radial(
     vertex_pos,
     vertex_inv_mass,

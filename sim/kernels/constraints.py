@@ -21,7 +21,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_frame):
     # outputs: root_pos (S, 3), root_frame (S, 3, 3)
     """World root positions and frames from the base pose (world = R local + p)."""
@@ -41,7 +41,7 @@ def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_fram
                 )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def length_target(ex, ey, ez, rest, tolerance):
     """(segment e out of (1 +- tolerance) rest length, its length, the nearer bound): the
     follow-the-leader decision for one segment (a zero-length segment is left alone)."""
@@ -51,7 +51,7 @@ def length_target(ex, ey, ez, rest, tolerance):
     return (l > hi or l < lo) and l >= 1e-30, l, hi if l > hi else lo
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
     # outputs: pos (strand a..b-1), vel (when inv_h > 0)
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
@@ -89,7 +89,7 @@ def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
             vel[j + 1, 2] += (pos[j + 1, 2] - x2) * inv_h
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def strand_is_finite(pos, vel, a, b):
     """True if every position and velocity of strand a..b-1 is finite."""
     bad = 0
@@ -100,7 +100,7 @@ def strand_is_finite(pos, vel, a, b):
     return bad == 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def finish_strand(rest_length, tolerance, h, a, b, pos, vel, bad, s):
     # outputs: pos, vel (strand a..b-1), bad[s]
     """The post-step stages of one strand without a collider, in the solver's pass: length
@@ -113,7 +113,7 @@ def finish_strand(rest_length, tolerance, h, a, b, pos, vel, bad, s):
     return flag
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def constrain_lengths(
     strand_offsets, partition_strand_offsets, rest_length, tolerance, pos
 ):  # outputs: pos
@@ -126,7 +126,7 @@ def constrain_lengths(
             )
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def correct_velocities(partition_vertex_offsets, pos_before, pos, inv_h, vel):  # outputs: vel
     """v += (x - x_before) / h for positions moved by collision or length projection."""
     for p in prange(len(partition_vertex_offsets) - 1):
@@ -135,7 +135,7 @@ def correct_velocities(partition_vertex_offsets, pos_before, pos, inv_h, vel):  
                 vel[i, k] += (pos[i, k] - pos_before[i, k]) * inv_h
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def find_nonfinite_strands(
     strand_offsets, partition_strand_offsets, pos, vel, bad
 ):  # outputs: bad (S,) uint8
@@ -149,7 +149,7 @@ def find_nonfinite_strands(
     return count
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def measure_strands(
     strand_offsets, partition_strand_offsets, rest_length, pos, vel, out_stretch, out_speed
 ):  # outputs: out_stretch (P,), out_speed (P,)
@@ -194,7 +194,7 @@ def gust_modes(seed: int, gust_length: float, gust_period: float) -> np.ndarray:
     return rows
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def compute_air_velocity(
     partition_vertex_offsets, pos, wind, amplitude, modes, t, air_vel
 ):  # outputs: air_vel (V, 3)

@@ -25,7 +25,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
     """Unit tangent (V, 3) and length (V,) of each segment j in a..b-2."""
     for j in range(a, b - 1):
@@ -40,7 +40,7 @@ def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
         length[j] = n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  # outputs: force
     """Hooke springs along each segment: f_{j+1} = -k (l - L) t, f_j = -f_{j+1}."""
     for j in range(a, b - 1):
@@ -63,7 +63,7 @@ ANGLE_FACTOR_MAX = 10.0
 ANGLE_SERIES_MAX = 0.5
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def angle_factor(d):
     """psi / sin(psi) for a kink |t_i - t_{i-1}| = d = 2 sin(psi / 2).
 
@@ -80,7 +80,7 @@ def angle_factor(d):
     return psi / sp
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def angle_series(y):
     """sum_n c_n y^n to n = 12 (Horner): angle_factor for y = d^2 / 4 <= ANGLE_SERIES_MAX^2 / 4.
     No branch and no call, so that a loop over kinks vectorises."""
@@ -99,14 +99,14 @@ def angle_series(y):
     return 1.0 + y * p
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _project_div(tx, ty, tz, inv_l, gx, gy, gz):
     """(I - t t^T) g / l."""
     d = tx * gx + ty * gy + tz * gz
     return (gx - d * tx) * inv_l, (gy - d * ty) * inv_l, (gz - d * tz) * inv_l
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def add_bend_forces(
     tangent, length, bend_k, bend_target, root_dir, clamped, a, b, force
 ):  # outputs: force
@@ -154,7 +154,7 @@ def add_bend_forces(
             force[i, 2] += qz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force):  # outputs: force
     """Gravity m g, air drag -c_d (v - v_air) and damping -c_m v on every vertex."""
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
@@ -167,7 +167,7 @@ def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
         force[i, 2] += m * gz - cd * (vel[i, 2] - air_vel[i, 2]) - cm * vel[i, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def transport_bend_targets(
     tangent, bend_rest, root_frame, clamped, a, b, bend_target
 ):  # outputs: bend_target
@@ -197,7 +197,7 @@ def transport_bend_targets(
     bend_target[b - 1, 2] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rest_target(tx, ty, tz, ux, uy, uz, ca, cb, cc):
     """r = ca t + cb u1 + cc u2 in the frame (t, u1, u2 = t x u1)."""
     vx = ty * uz - tz * uy
@@ -206,7 +206,7 @@ def _rest_target(tx, ty, tz, ux, uy, uz, ca, cb, cc):
     return ca * tx + cb * ux + cc * vx, ca * ty + cb * uy + cc * vy, ca * tz + cb * uz + cc * vz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     """Parallel transport of u (perpendicular to t) onto the new tangent n."""
     d = 1.0 + tx * nx + ty * ny + tz * nz
@@ -227,7 +227,7 @@ def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     return ux / m, uy / m, uz / m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs: bend_rest
     """Inverse of transport_bend_targets on a rest shape: the components (a, b, c) of
     t_i - t_{i-1} in the transported frame (t_{i-1}, u1, u2), so the rest shape has zero
@@ -255,7 +255,7 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
         bend_rest[i, 2] = dx * vx + dy * vy + dz * vz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def measure_bend_rest_all(
     rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest
 ):

@@ -25,7 +25,7 @@ __all__ = ["BAND", "banded_cholesky_solve", "step_implicit"]
 BAND = 8  # lower half-bandwidth in scalar rows (3 x 2 vertices + 2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def banded_cholesky_solve(band, rhs, n):  # outputs: band (factor), rhs (solution)
     """Solve A x = rhs in place; band[r, d] = A[r, r - d] for d in 0..BAND (lower band).
 
@@ -61,7 +61,7 @@ def banded_cholesky_solve(band, rhs, n):  # outputs: band (factor), rhs (solutio
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _band_add(bnd, a, p, q, B, scale):  # outputs: bnd
     """Add scale * B (3, 3) to the free-free block A[p, q] (p >= q, global vertex indices;
     free vertices are a+1.., row 3 (i - a - 1)); blocks touching the root are skipped."""
@@ -79,7 +79,7 @@ def _band_add(bnd, a, p, q, B, scale):  # outputs: bnd
                 bnd[rp + al, off + al - be] += scale * B[al, be]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _projector(t0, t1, t2, inv_l2, out):  # outputs: out = (I - t t^T) / l^2
     out[0, 0] = (1.0 - t0 * t0) * inv_l2
     out[1, 1] = (1.0 - t1 * t1) * inv_l2
@@ -89,14 +89,14 @@ def _projector(t0, t1, t2, inv_l2, out):  # outputs: out = (I - t t^T) / l^2
     out[1, 2] = out[2, 1] = -t1 * t2 * inv_l2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _project(t0, t1, t2, inv_l, x0, x1, x2):
     """(I - t t^T) x / l."""
     d = t0 * x0 + t1 * x1 + t2 * x2
     return (x0 - d * t0) * inv_l, (x1 - d * t1) * inv_l, (x2 - d * t2) * inv_l
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rhs_sub(r, a, i, scale, y0, y1, y2):  # outputs: r
     if i > a:
         q = 3 * (i - a - 1)
@@ -105,7 +105,7 @@ def _rhs_sub(r, a, i, scale, y0, y1, y2):  # outputs: r
         r[q + 2] -= scale * y2
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def step_implicit(
     strand_offsets,
     partition_strand_offsets,

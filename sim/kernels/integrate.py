@@ -54,7 +54,7 @@ from sim.kernels.lanes import (
 __all__ = ["step_explicit", "step_pbd", "strand_forces"]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def strand_forces(
     pos,
     vel,
@@ -90,7 +90,7 @@ def strand_forces(
     add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
     """dE/dx_{i+1} = P_i g / l_i and dE/dx_{i-1} = P_{i-1} g / l_{i-1} of the bending at i
     (forces.add_bend_forces), g = c d with c including the angle factor."""
@@ -111,7 +111,7 @@ W_B, W_Q = W_COMMON, W_COMMON + 3
 W_EXPLICIT_ROWS = W_COMMON + 6
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
     # outputs: w rows W_B, W_Q (3 each, vertices 0 .. n, zero where nothing bends)
     """Bending gradients of every vertex of a lane group (forces.add_bend_forces). The
@@ -207,7 +207,7 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
                 bc0[m], bc1[m], bc2[m], qc0[m], qc1[m], qc2[m] = g
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-1)
     """v += h f / m; x += h v with f the force on vertex i summed in the order of
     integrate.strand_forces (stretch of segments i-1 and i, bending at i-1, i, i+1, then
@@ -239,7 +239,7 @@ def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-
             xc[m] += h * vc[m]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def step_explicit(
     strand_offsets,
     groups,
@@ -297,7 +297,7 @@ def step_explicit(
     return np.count_nonzero(bad) if finish else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     """Solve the symmetric 3x3 system S x = r by cofactors."""
     c00 = s11 * s22 - s12 * s12
@@ -324,7 +324,7 @@ W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_ANGLE = (
 W_PBD_ROWS = W_COMMON + 8
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_predict(q, gravity, air_weight, h, nl, n, x):  # outputs: x (positions, velocities)
     """x_prev = x; v = (m v + h (m g + c_d v_air)) / (m + h (c_d + c_m)) (gravity explicit,
     drag and damping implicit); x += h v on every vertex but the roots."""
@@ -348,7 +348,7 @@ def lane_predict(q, gravity, air_weight, h, nl, n, x):  # outputs: x (positions,
             xc[m] += h * vc[m]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_LAM, scratch)
     """All stretch constraints of each strand at once: one Newton step of the XPBD system
     (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain (neighbours
@@ -410,7 +410,7 @@ def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_
             xk[m] -= inv_mass[m] * rhs[m] * t[m]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _unit(ex, ey, ez):
     n = math.sqrt(ex * ex + ey * ey + ez * ez)
     inv = 1.0 / n if n > 1e-30 else 0.0
@@ -426,20 +426,20 @@ T_DLAM, T_PREV, T_CUR, T_NEXT = 13, 16, 19, 22
 T_ROWS = 25
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ti(row, lane):
     """Index of (row, lane) in the bending scratch (lane unsigned, as in the sweeps)."""
     return np.uint64(row * LANES) + lane
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _store3(t, row, lane, a, b, c):  # outputs: t
     t[_ti(row, lane)] = a
     t[_ti(row + 1, lane)] = b
     t[_ti(row + 2, lane)] = c
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
     # outputs: x (positions), w (W_LAM_BEND), t (scratch, T_ROWS x LANES)
     """One Gauss-Seidel sweep, root to tip, of the XPBD vector constraints
@@ -607,7 +607,7 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
             x2[c] += t[_ti(T_NEXT + 2, lane)]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def step_pbd(
     strand_offsets,
     groups,

@@ -124,14 +124,14 @@ def lane_major(values: np.ndarray, strand_offsets: np.ndarray, groups: np.ndarra
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def group_block(flat, rows, base, n, nl):
     """The C-contiguous (rows, n nl) block of a group in a lane_major array (a view: a
     strided slice of a 2D array would make every row access strided and unvectorisable)."""
     return flat[base * rows : (base + n * nl) * rows].reshape((rows, n * nl))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def load_lanes(src, strand_offsets, s0, nl, n, x, row):  # outputs: x[row .. row+2]
     """x[row + k, i nl + l] = src[first vertex of strand s0 + l + i, k]."""
     d0 = x[row]
@@ -145,7 +145,7 @@ def load_lanes(src, strand_offsets, s0, nl, n, x, row):  # outputs: x[row .. row
             d2[i * nl + lane] = src[a + i, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
     """Inverse of load_lanes."""
     d0 = x[row]
@@ -159,7 +159,7 @@ def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
             dst[a + i, 2] = d2[i * nl + lane]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_edges(q, x, nl, n, w):  # outputs: w rows W_T .. W_TENSION (0 .. n-1; n-1 zero)
     """Unit tangent, 1 / length, length and tension k (l - L) of every segment
     (forces.compute_edges and add_stretch_forces, lane by lane). Lengths are formed in
@@ -199,7 +199,7 @@ def lane_edges(q, x, nl, n, w):  # outputs: w rows W_T .. W_TENSION (0 .. n-1; n
         tension[m] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
     """forces.transport_bend_targets lane by lane: world rest targets from the rest
     components (rows Q_BEND_REST) in the root frame transported along the current
@@ -230,7 +230,7 @@ def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows 
         r0[m] = r1[m] = r2[m] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def finish_lanes(q, tolerance, inv_h, nl, n, x, bad):  # outputs: x (positions, velocities), bad
     """constraints.finish_strand lane by lane: follow-the-leader length projection within
     tolerance (0: none) with the velocity taking the move / h, then the non-finite flag

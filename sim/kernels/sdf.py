@@ -84,7 +84,7 @@ def sdf_grid_key(mesh: MeshData, resolution: int, pad: float) -> str:
 # ---------------------------------------------------------------- distance kernels
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def point_triangle_distance2(
     px: float,
     py: float,
@@ -192,7 +192,7 @@ def _build_bvh(tri: np.ndarray) -> tuple[np.ndarray, ...]:
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _box_distance2(px, py, pz, node_lo, node_hi, n):
     """Squared distance [m^2] from p to the box of BVH node n (0 inside)."""
     ex = max(node_lo[n, 0] - px, 0.0, px - node_hi[n, 0])
@@ -201,7 +201,7 @@ def _box_distance2(px, py, pz, node_lo, node_hi, n):
     return ex * ex + ey * ey + ez * ez
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _closest_distance2(
     px, py, pz, tri, node_lo, node_hi, node_child, node_start, node_count, order, best, stack
 ):
@@ -249,7 +249,7 @@ def _closest_distance2(
     return best
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _fill_sdf(
     origin,
     spacing,
@@ -414,7 +414,7 @@ def build_or_load_sdf_grid(
 # ---------------------------------------------------------------- collision kernels
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sdf_sample(
     sdf_origin: np.ndarray, sdf_spacing: float, sdf_values: np.ndarray, x: float, y: float, z: float
 ) -> float:
@@ -437,7 +437,7 @@ def sdf_sample(
     return c0 * (1.0 - fw) + c1 * fw
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
     """Move (x, y, z) out to the level set phi = margin by Newton steps along the
     normalised gradient; writes the result to ``out_point`` (3,)."""
@@ -468,7 +468,7 @@ def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
     out_point[2] = z  # outputs
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def collide_sdf(
     vertex_pos: np.ndarray,
     vertex_inv_mass: np.ndarray,
