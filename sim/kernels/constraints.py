@@ -17,6 +17,7 @@ __all__ = [
     "measure_strands",
     "place_roots",
     "project_strand_lengths",
+    "projection_step",
     "strand_is_finite",
 ]
 
@@ -52,6 +53,21 @@ def length_target(ex, ey, ez, rest, tolerance):
 
 
 @njit(cache=True, nogil=True)
+def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
+    """Follow-the-leader for one segment e (child minus parent vertex) whose parent
+    segment is p: (move, direction, factor), the child going to parent + direction *
+    factor. A zero-length segment of non-zero rest length (two neighbours on one point, as
+    a blow-up's rounding leaves them) has no direction to restore along: it takes the
+    parent segment's (the caller passes -z at the root)."""
+    move, l, target = length_target(ex, ey, ez, rest, tolerance)
+    if not move and l < 1e-30 < rest:
+        ex, ey, ez = px, py, pz
+        l = math.sqrt(ex * ex + ey * ey + ez * ez)
+        move, target = l >= 1e-30, rest
+    return move, ex, ey, ez, target / l if move else 0.0
+
+
+@njit(cache=True, nogil=True)
 def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
     # outputs: pos (strand a..b-1), vel (when inv_h > 0)
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
@@ -60,23 +76,17 @@ def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
     length. With inv_h > 0 a moved vertex's velocity takes the move / h (the velocity
     correction of a projection that directly follows the solver step)."""
     for j in range(a, b - 1):
-        ex = pos[j + 1, 0] - pos[j, 0]
-        ey = pos[j + 1, 1] - pos[j, 1]
-        ez = pos[j + 1, 2] - pos[j, 2]
-        move, l, target = length_target(ex, ey, ez, rest_length[j], tolerance)
-        if not move and l < 1e-30 < rest_length[j]:
-            # two neighbours on one point (a blow-up's rounding leaves them so) have no
-            # direction to restore along: take the parent segment's, -z at the root
-            ex, ey, ez = 0.0, 0.0, -1.0
-            if j > a:
-                ex = pos[j, 0] - pos[j - 1, 0]
-                ey = pos[j, 1] - pos[j - 1, 1]
-                ez = pos[j, 2] - pos[j - 1, 2]
-            l = math.sqrt(ex * ex + ey * ey + ez * ez)
-            move, target = l >= 1e-30, rest_length[j]
+        px, py, pz = 0.0, 0.0, -1.0
+        if j > a:
+            px = pos[j, 0] - pos[j - 1, 0]
+            py = pos[j, 1] - pos[j - 1, 1]
+            pz = pos[j, 2] - pos[j - 1, 2]
+        move, ex, ey, ez, f = projection_step(
+            pos[j + 1, 0] - pos[j, 0], pos[j + 1, 1] - pos[j, 1], pos[j + 1, 2] - pos[j, 2],
+            px, py, pz, rest_length[j], tolerance,
+        )  # fmt: skip
         if not move:
             continue
-        f = target / l
         x0 = pos[j + 1, 0]
         x1 = pos[j + 1, 1]
         x2 = pos[j + 1, 2]

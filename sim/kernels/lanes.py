@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-from sim.kernels.constraints import length_target
+from sim.kernels.constraints import length_target, projection_step
 from sim.kernels.forces import _rest_target, _transport
 
 __all__ = [
@@ -253,10 +253,10 @@ def finish_lanes(q, tolerance, inv_h, nl, n, x, bad):  # outputs: x (positions, 
     out = 0
     if tolerance > 0.0:
         for m in range((n - 1) * nl):
-            move, _, _ = length_target(
+            move, ln, _ = length_target(
                 y0[m] - x0[m], y1[m] - x1[m], y2[m] - x2[m], rest_length[m], tolerance
             )
-            out |= move
+            out |= move | (ln < 1e-30)  # a zero-length segment may need restoring
     unl = np.uint64(nl)  # unsigned lane indices: no wraparound select in the inner loop
     if out:
         for i in range(1, n):
@@ -264,12 +264,16 @@ def finish_lanes(q, tolerance, inv_h, nl, n, x, bad):  # outputs: x (positions, 
             for lane in range(unl):
                 c = c0 + lane
                 p = c - unl
-                ex = x0[c] - x0[p]
-                ey = x1[c] - x1[p]
-                ez = x2[c] - x2[p]
-                move, ln, target = length_target(ex, ey, ez, rest_length[p], tolerance)
+                qx, qy, qz = 0.0, 0.0, -1.0  # the parent segment (-z at the root)
+                if i > 1:
+                    qx = x0[p] - x0[p - unl]
+                    qy = x1[p] - x1[p - unl]
+                    qz = x2[p] - x2[p - unl]
+                move, ex, ey, ez, f = projection_step(
+                    x0[c] - x0[p], x1[c] - x1[p], x2[c] - x2[p], qx, qy, qz, rest_length[p],
+                    tolerance,
+                )  # fmt: skip
                 if move:
-                    f = target / ln
                     o0 = x0[c]
                     o1 = x1[c]
                     o2 = x2[c]
