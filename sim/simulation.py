@@ -272,7 +272,8 @@ class Simulation:
         props = self.base.properties
         for key in (*PROPERTY_KEYS, "length"):
             if key in hair and getattr(old, key) != 0:
-                props[key] = props[key] * (hair[key] / getattr(old, key))
+                # relative first: new / old overflows for a tiny (subnormal) old value
+                props[key] = props[key] / getattr(old, key) * hair[key]
             elif key in hair:
                 props[key] = np.full_like(props[key], hair[key])
         if "color" in hair:

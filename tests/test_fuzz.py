@@ -1388,3 +1388,13 @@ def test_found_blow_up_keeps_every_segment_length(control_bus: tuple[Loop, Any, 
     ]
     run_batch(control_bus, [json.dumps(c).encode() for c in batch], "loop.extreme")
     assert loop.sim.measure()["max_speed"] > 1e6  # it did blow up (finite)
+
+
+def test_found_a_tiny_property_then_a_large_one(control_bus: tuple[Loop, Any, str]) -> None:
+    """hair.damping 5e-324 (a subnormal, in range) then 1e4: the per-strand values were
+    scaled by new / old = inf, and the rebuild refused the model on the loop's thread."""
+    loop, _, _ = control_bus
+    batch = [{"hair": {"damping": 5e-324}}, {"hair": {"damping": 1e4}}]
+    run_batch(control_bus, [json.dumps(c).encode() for c in batch], "loop.extreme")
+    m = loop.sim.model
+    np.testing.assert_allclose(m.vertex_damping, 1e4 * m.vertex_mass, rtol=1e-6)
