@@ -1,4 +1,4 @@
-"""The banded implicit step against a dense NumPy solve of the same linear system."""
+"""The implicit step (block-pentadiagonal solve) against a dense NumPy solve of the same\nlinear system."""
 
 from __future__ import annotations
 
@@ -6,37 +6,74 @@ import numpy as np
 import pytest
 
 from sim.kernels.constraints import place_roots
-from sim.kernels.implicit import BAND, banded_cholesky_solve
+from sim.kernels.implicit import C_D, C_E, C_F, C_R, C_ROWS, lane_block_cholesky
+from sim.kernels.lanes import LANES
 from sim.scene import parse_scene
 from sim.simulation import Simulation
 from tests.reference import forces_ref as ref
 from tests.reference.implicit_ref import implicit_step, stiffness
 
 
-def test_banded_cholesky_matches_dense_solve() -> None:
+def block_system(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A random SPD matrix over the free vertices 1 .. n-1 of a strand, block-pentadiagonal
+    in 3x3 blocks (a strand's implicit system)."""
+    N = 3 * (n - 1)
+    M = np.zeros((N, N))
+    for d in range(9):  # lower band of half-width 8 scalar rows
+        M += np.diag(rng.normal(size=N - d), -d)
+    A = M @ M.T
+    near = np.abs(np.subtract.outer(np.arange(N) // 3, np.arange(N) // 3)) <= 2
+    A = np.where(near, A, 0.0)
+    return A + np.eye(N) * np.abs(A).sum(axis=1).max()  # diagonally dominant: SPD
+
+
+def write_blocks(A: np.ndarray, b: np.ndarray, lane: int, chol: np.ndarray) -> None:
+    """A lane's system in the lane_assemble layout (vertex i in slot i + 1)."""
+    n = A.shape[0] // 3 + 1
+    for i in range(1, n):
+        base = (i + 1) * C_ROWS * LANES + lane
+        r = 3 * (i - 1)
+        blk = A[r : r + 3, r : r + 3]
+        for k, (ra, cb) in enumerate([(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]):
+            chol[base + (C_D + k) * LANES] = blk[ra, cb]
+        for row, off in ((C_E, 1), (C_F, 2)):
+            blk = A[r : r + 3, r - 3 * off : r - 3 * off + 3] if i - off >= 1 else np.zeros((3, 3))
+            for k in range(9):
+                chol[base + (row + k) * LANES] = blk[k // 3, k % 3]
+        for k in range(3):
+            chol[base + (C_R + k) * LANES] = b[r + k]
+
+
+def test_block_cholesky_matches_dense_solve() -> None:
     rng = np.random.default_rng(1)
-    n = 30
-    M = np.zeros((n, n))
-    for d in range(BAND + 1):
-        v = rng.normal(size=n - d)
-        M += np.diag(v, -d) + (np.diag(v, d) if d else 0)
-    A = M @ M.T + n * np.eye(n)  # SPD; bandwidth 2 * BAND after the product: truncate
-    A = np.where(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= BAND, A, 0.0)
-    A += np.eye(n) * np.abs(A).sum(axis=1).max()  # keep it positive definite
-    band = np.zeros((n, BAND + 1))
-    for r in range(n):
-        for d in range(min(r, BAND) + 1):
-            band[r, d] = A[r, r - d]
-    b = rng.normal(size=n)
-    x = b.copy()
-    assert banded_cholesky_solve(band, x, n)
-    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12)
+    n, nl = 12, 5
+    chol = np.zeros((n + 3) * C_ROWS * LANES)
+    systems = []
+    for lane in range(nl):
+        A, b = block_system(rng, n), rng.normal(size=3 * (n - 1))
+        write_blocks(A, b, lane, chol)
+        systems.append((A, b))
+    ok = np.zeros(LANES, dtype=np.uint8)
+    lane_block_cholesky(nl, n, chol, ok)
+    assert ok[:nl].all()
+    for lane, (A, b) in enumerate(systems):
+        x = np.array([chol[(i + 1) * C_ROWS * LANES + (C_R + k) * LANES + lane]
+                      for i in range(1, n) for k in range(3)])  # fmt: skip
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12)
 
 
-def test_banded_cholesky_reports_indefinite() -> None:
-    band = np.zeros((3, BAND + 1))
-    band[:, 0] = [1.0, -1.0, 1.0]
-    assert not banded_cholesky_solve(band, np.ones(3), 3)
+def test_block_cholesky_reports_indefinite() -> None:
+    rng = np.random.default_rng(2)
+    n = 6
+    chol = np.zeros((n + 3) * C_ROWS * LANES)
+    A = block_system(rng, n)
+    write_blocks(A, np.ones(3 * (n - 1)), 0, chol)
+    B = A.copy()
+    B[7, 7] = -1.0  # not positive definite
+    write_blocks(B, np.ones(3 * (n - 1)), 1, chol)
+    ok = np.zeros(LANES, dtype=np.uint8)
+    lane_block_cholesky(2, n, chol, ok)
+    assert ok[0] == 1 and ok[1] == 0
 
 
 @pytest.mark.parametrize("root", ["clamped", "spring"])

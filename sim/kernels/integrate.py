@@ -105,10 +105,11 @@ def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
     )  # fmt: skip
 
 
-# the explicit step's own float64 work rows: bending gradients b (3, dE/dx_{i+1}) and
-# q (3, dE/dx_{i-1}) at each vertex
-W_B, W_Q = W_COMMON, W_COMMON + 3
-W_EXPLICIT_ROWS = W_COMMON + 6
+# float64 work rows of the force stages (explicit and implicit): bending gradients b (3,
+# dE/dx_{i+1}) and q (3, dE/dx_{i-1}) at each vertex, the bending stiffness times the
+# angle factor at each vertex, the force on each vertex (3)
+W_B, W_Q, W_BEND_EFF, W_F = W_COMMON, W_COMMON + 3, W_COMMON + 6, W_COMMON + 7
+W_FORCE_ROWS = W_COMMON + 10
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -133,10 +134,12 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
     q0 = w[W_Q]
     q1 = w[W_Q + 1]
     q2 = w[W_Q + 2]
+    ceff = w[W_BEND_EFF]
     for lane in range(nl):  # vertex 0: the clamp direction is t_{-1}, nothing before it
         c = bend_k[lane] if clamped else 0.0
         b0[lane] = b1[lane] = b2[lane] = 0.0
         q0[lane] = q1[lane] = q2[lane] = 0.0
+        ceff[lane] = 0.0
         if c != 0.0:
             px, py, pz = root_dir[s0 + lane, 0], root_dir[s0 + lane, 1], root_dir[s0 + lane, 2]
             dx = tx[lane] - px
@@ -147,12 +150,14 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
                 dy -= r1[lane]
                 dz -= r2[lane]
             c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
+            ceff[lane] = c
             g = _bend_gradient(tx[lane], ty[lane], tz[lane], inv_l[lane], px, py, pz, 0.0,
                                dx, dy, dz, c)  # fmt: skip
             b0[lane], b1[lane], b2[lane] = g[0], g[1], g[2]
     for m in range((n - 1) * nl, (n + 1) * nl):
         b0[m] = b1[m] = b2[m] = 0.0
         q0[m] = q1[m] = q2[m] = 0.0
+        ceff[m] = 0.0
     if n < 3:
         return
     # vertices 1 .. n-2 at m + nl: their tangent at m + nl, the previous one at m
@@ -170,6 +175,7 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
     qc0 = q0[nl:]
     qc1 = q1[nl:]
     qc2 = q2[nl:]
+    ec = ceff[nl:]
     big = 0
     for m in range((n - 2) * nl):
         dx = tcx[m] - tx[m]
@@ -182,6 +188,7 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
         d = math.sqrt(dx * dx + dy * dy + dz * dz)
         big |= d > ANGLE_SERIES_MAX
         c = kc[m] * angle_series(0.25 * d * d)
+        ec[m] = c
         g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m], inv_l[m],
                            dx, dy, dz, c)  # fmt: skip
         bc0[m] = g[0]
@@ -202,19 +209,19 @@ def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             if d > ANGLE_SERIES_MAX:
                 c = kc[m] * angle_factor(d)
+                ec[m] = c
                 g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m],
                                    inv_l[m], dx, dy, dz, c)  # fmt: skip
                 bc0[m], bc1[m], bc2[m], qc0[m], qc1[m], qc2[m] = g
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-1)
-    """v += h f / m; x += h v with f the force on vertex i summed in the order of
-    integrate.strand_forces (stretch of segments i-1 and i, bending at i-1, i, i+1, then
-    gravity, drag and damping); one loop per component."""
+def lane_forces(q, w, gravity, nl, n, x):  # outputs: w rows W_F (vertices 1 .. n-1)
+    """The force on every vertex but the root, summed in the order of the force kernels
+    (stretch of segments i-1 and i, bending at i-1, i, i+1, then gravity, drag and
+    damping: forces.py); one loop per component."""
     # vertex i at m + nl; its segment and bending at m + nl, those of i-1 at m, i+1 at m + 2 nl
     mc = q[Q_MASS, nl:]
-    wc = q[Q_INV_MASS, nl:]
     dc = q[Q_DAMPING, nl:]
     cc = q[Q_DRAG, nl:]
     tension = w[W_TENSION]
@@ -229,13 +236,24 @@ def lane_kick_drift(q, w, gravity, h, nl, n, x):  # outputs: x (vertices 1 .. n-
         qc = qq[nl:]
         qn = qq[2 * nl :]
         ac = x[X_AIR + k, nl:]
-        xc = x[X_POS + k, nl:]
         vc = x[X_VEL + k, nl:]
+        fc = w[W_F + k, nl:]
         for m in range((n - 1) * nl):
             u = vc[m]
             f = (0.0 - tension[m] * t[m]) + sc[m] * tc[m] - b[m] + bc[m] + qc[m] - qn[m]
-            f += mc[m] * gk - cc[m] * (u - ac[m]) - dc[m] * u
-            vc[m] = u + h * wc[m] * f
+            fc[m] = f + (mc[m] * gk - cc[m] * (u - ac[m]) - dc[m] * u)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_kick_drift(q, w, h, nl, n, x):  # outputs: x (vertices 1 .. n-1)
+    """v += h f / m; x += h v (with v as stored)."""
+    wc = q[Q_INV_MASS, nl:]
+    for k in range(3):
+        fc = w[W_F + k, nl:]
+        xc = x[X_POS + k, nl:]
+        vc = x[X_VEL + k, nl:]
+        for m in range((n - 1) * nl):
+            vc[m] = vc[m] + h * wc[m] * fc[m]
             xc[m] += h * vc[m]
 
 
@@ -283,7 +301,8 @@ def step_explicit(
             if curved:
                 lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
             lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
-            lane_kick_drift(q, w, gravity, h, nl, n, x)
+            lane_forces(q, w, gravity, nl, n, x)
+            lane_kick_drift(q, w, h, nl, n, x)
             for lane in range(nl):  # roots: kinematic, at the end-of-step pose
                 for k in range(3):
                     x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.integrate import W_EXPLICIT_ROWS, step_explicit
+from sim.kernels.integrate import W_FORCE_ROWS, step_explicit
 from sim.kernels.lanes import X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
@@ -18,7 +18,7 @@ class SolverExplicit(Solver):
 
     def __init__(self, model: Model) -> None:
         super().__init__(model)
-        self._lanes(work_rows=W_EXPLICIT_ROWS, state_rows=X_ROWS)
+        self._lanes(work_rows=W_FORCE_ROWS, state_rows=X_ROWS)
 
     def step(
         self,

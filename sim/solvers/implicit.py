@@ -1,10 +1,11 @@
-"""Linearly implicit backward Euler with a per-strand banded Cholesky solve."""
+"""Linearly implicit backward Euler with a per-strand block-pentadiagonal Cholesky solve."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.implicit import BAND, step_implicit
+from sim.kernels.implicit import C_ROWS, W_IMPLICIT_ROWS, step_implicit
+from sim.kernels.lanes import LANES, X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -17,13 +18,12 @@ class SolverImplicit(Solver):
 
     def __init__(self, model: Model) -> None:
         super().__init__(model)
-        V, P = model.vertex_count, model.partition_count
-        rows = 3 * max(model.max_strand_vertices - 1, 1)
-        self.force = np.zeros((V, 3), dtype=model.dtype)
-        self.vel_tilde = np.zeros((V, 3), dtype=model.dtype)
-        self.band = np.zeros((P, rows, BAND + 1))
-        self.rhs = np.zeros((P, rows))
-        self.blocks = np.zeros((P, 6, 3, 3))
+        self._lanes(work_rows=W_IMPLICIT_ROWS, state_rows=X_ROWS)
+        P = model.partition_count
+        slots = model.max_strand_vertices + 3
+        self.chol = np.zeros((P, slots * C_ROWS * LANES))
+        self.solved = np.zeros((P, LANES), dtype=np.uint8)
+        self.partition_failures = np.zeros(P, dtype=np.int64)
         self.failures = 0  # strands whose system was not positive definite (kept explicit)
 
     def step(
@@ -35,8 +35,14 @@ class SolverImplicit(Solver):
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
     ) -> int:
+        m = self.model
         failures, flagged = step_implicit(
-            **self._common(),
+            strand_offsets=m.strand_offsets,
+            groups=self.groups,
+            partition_group_offsets=self.partition_groups,
+            lane_param=self.lane_param,
+            clamped=m.clamped,
+            curved=m.has_rest_curvature,
             gravity=inputs.gravity,
             air_vel=inputs.air_vel,
             root_pos=inputs.root_pos,
@@ -44,14 +50,12 @@ class SolverImplicit(Solver):
             h=float(dt),
             length_tolerance=float(length_tolerance),
             finish=bad is not None,
-            tangent=self.tangent,
-            length=self.length,
-            bend_target=self.bend_target,
-            force=self.force,
-            vel_tilde=self.vel_tilde,
-            band=self.band,
-            rhs=self.rhs,
-            blocks=self.blocks,
+            work=self.lane_work,
+            lane_state=self.lane_state,
+            flags=self.lane_flags,
+            chol=self.chol,
+            solved=self.solved,
+            failures=self.partition_failures,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
             bad=self._no_flags if bad is None else bad,
