@@ -536,7 +536,7 @@ def test_fuzz_extreme_valid_commands_keep_the_state_finite(
 
 def to_toml(doc: dict[str, Any]) -> str:
     """A TOML document of nested dicts (tables), lists, strings, numbers (nan/inf too),
-    booleans and datetimes; enough for scene files."""
+    booleans and datetimes; enough for scene files. TOML has no null: a None is left out."""
 
     def string(v: str) -> str:  # JSON's escapes are TOML's, but for the astral plane and DEL
         return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
@@ -560,15 +560,16 @@ def to_toml(doc: dict[str, Any]) -> str:
         if isinstance(v, datetime.date | datetime.time):
             return v.isoformat()
         if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
+            return "[" + ", ".join(value(x) for x in v if x is not None) + "]"
         if isinstance(v, dict):
-            return "{" + ", ".join(f"{key(k)} = {value(x)}" for k, x in v.items()) + "}"
+            items = [f"{key(k)} = {value(x)}" for k, x in v.items() if x is not None]
+            return "{" + ", ".join(items) + "}"
         raise TypeError(type(v))
 
     lines: list[str] = []
 
     def table(path: list[str], d: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict) and v is not None}
         tables = {k: v for k, v in d.items() if isinstance(v, dict)}
         if path and (scalars or not tables):
             lines.append(f"[{'.'.join(key(p) for p in path)}]")
