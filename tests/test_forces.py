@@ -1,5 +1,6 @@
-"""Forces: the Numba kernels against their NumPy twins, against finite differences of
-the energy, and their invariants (sum to zero, no net torque)."""
+"""Forces: the Numba kernels (one strand as a lane group) against their NumPy twins,
+against finite differences of the energy, and their invariants (sum to zero, no net
+torque)."""
 
 from __future__ import annotations
 
@@ -7,11 +8,24 @@ import numpy as np
 import pytest
 
 from sim.kernels.forces import (
-    add_bend_forces,
-    add_stretch_forces,
+    W_F,
+    W_FORCE_ROWS,
     compute_edges,
+    lane_bend_gradients,
+    lane_bend_targets,
+    lane_forces,
     measure_bend_rest,
-    transport_bend_targets,
+)
+from sim.kernels.lanes import (
+    Q_BEND,
+    Q_BEND_REST,
+    Q_REST,
+    Q_ROWS,
+    Q_STRETCH,
+    W_R,
+    X_POS,
+    X_ROWS,
+    lane_edges,
 )
 from tests.reference import forces_ref as ref
 
@@ -25,16 +39,35 @@ def random_strand(rng: np.random.Generator, n: int = 12) -> np.ndarray:
     return np.vstack([np.zeros(3), np.cumsum(0.01 * steps, axis=0)])
 
 
-def kernel_forces(x, rest, k, c, target, root_dir, clamped):
+def lane_blocks(x: np.ndarray, rest, k, c, clamped: bool):
+    """One strand as a lane group of one lane: static rows q, state x, work w, with the
+    bending stiffness masked as the solvers mask it (no bending at the tip, nor at a
+    spring root)."""
     n = len(x)
-    tangent = np.zeros((n, 3))
-    length = np.zeros(n)
-    compute_edges(x, 0, n, tangent, length)
-    fs = np.zeros((n, 3))
-    add_stretch_forces(tangent, length, np.append(rest, 0.0), np.append(k, 0.0), 0, n, fs)
-    fb = np.zeros((n, 3))
-    add_bend_forces(tangent, length, c, target, root_dir, clamped, 0, n, fb)
-    return fs, fb
+    q = np.zeros((Q_ROWS, n))
+    q[Q_REST, : n - 1] = rest
+    q[Q_STRETCH, : n - 1] = k
+    q[Q_BEND] = c
+    q[Q_BEND, -1] = 0.0
+    if not clamped:
+        q[Q_BEND, 0] = 0.0
+    xb = np.zeros((X_ROWS, n + 1))
+    xb[X_POS : X_POS + 3, :n] = x.T
+    return q, xb, np.zeros((W_FORCE_ROWS, n + 1))
+
+
+def kernel_forces(x, rest, k, c, target, root_dir, clamped):
+    """(stretch, bending) forces on every vertex from the lane kernels."""
+    n = len(x)
+    out = []
+    for ks, cs in ((k, np.zeros(n)), (np.zeros(n - 1), c)):
+        q, xb, w = lane_blocks(x, rest, ks, cs, clamped)
+        lane_edges(q, xb, 1, n, w)
+        w[W_R : W_R + 3, :n] = target.T
+        lane_bend_gradients(q, w, root_dir[None, :], True, clamped, 0, 1, n)
+        lane_forces(q, w, np.zeros(3), 1, n, xb)
+        out.append(w[W_F : W_F + 3, :n].T.copy())
+    return out[0], out[1]
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -108,7 +141,7 @@ def test_bending_is_smooth_at_the_straight_shape() -> None:
 
 
 def test_rest_shape_has_zero_bending_force() -> None:
-    """measure_bend_rest then transport_bend_targets reproduce the rest shape's kinks:
+    """measure_bend_rest then lane_bend_targets reproduce the rest shape's kinks:
     a curly rest shape, rotated rigidly, feels no bending force."""
     rng = np.random.default_rng(3)
     x = random_strand(rng, 16)
@@ -127,11 +160,13 @@ def test_rest_shape_has_zero_bending_force() -> None:
     if np.linalg.det(R) < 0:
         R[:, 0] *= -1
     y = x @ R.T + 0.3
-    compute_edges(y, 0, n, tangent, length)
-    target = np.zeros((n, 3))
     rframe = frame @ R.T
-    transport_bend_targets(tangent, bend_rest, rframe, True, 0, n, target)
     c = np.full(n, 1e-6)
     c[-1] = 0
+    q, xb, w = lane_blocks(y, np.full(n - 1, 0.01), np.ones(n - 1), c, True)
+    q[Q_BEND_REST : Q_BEND_REST + 3] = bend_rest.T
+    lane_edges(q, xb, 1, n, w)
+    lane_bend_targets(q, w, rframe[None], True, 0, 1, n)
+    target = w[W_R : W_R + 3, :n].T.copy()
     _, fb = kernel_forces(y, np.full(n - 1, 0.01), np.ones(n - 1), c, target, rframe[0], True)
     assert np.abs(fb).max() < 1e-12

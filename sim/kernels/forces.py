@@ -1,13 +1,20 @@
-"""Forces on one strand (vertices a..b-1, root at a), one physical term per kernel.
+"""Forces on strands, one physical term per kernel.
 
 Energies (SI), with e_j = x_{j+1} - x_j, l_j = |e_j|, t_j = e_j / l_j:
-- stretch: E_j = k_j / 2 (l_j - L_j)^2, k_j = EA / L_j.
+- stretch: E_j = k_j / 2 (l_j - L_j)^2, k_j = EA / L_j (its tension k (l - L) comes from
+  lanes.lane_edges).
 - bending at vertex i: E_i = c_i / 2 |t_i - t_{i-1} - r_i|^2 with c_i = EI / l_vor,i, which
-  is EI / 2 * psi^2 / l_vor for a small turning angle psi (the discrete elastica). Smooth at
-  the straight shape, translation invariant (forces on i-1, i, i+1 sum to zero). A clamped
-  root uses t_{-1} = root direction and half a Voronoi cell, c_0 = 2 EI / L_0: the tangent of
-  segment 0 lives at its midpoint, L_0/2 from the clamp.
+  is EI / 2 * psi^2 / l_vor for a small turning angle psi (the discrete elastica), made
+  exactly c/2 psi^2 by the angle factor. Smooth at the straight shape, translation
+  invariant (forces on i-1, i, i+1 sum to zero). A clamped root uses t_{-1} = root
+  direction and half a Voronoi cell, c_0 = 2 EI / L_0: the tangent of segment 0 lives at
+  its midpoint, L_0/2 from the clamp. Rest targets r_i come from rest components in a
+  frame transported along the strand.
 - external: gravity m g, drag -c_d (v - v_air), damping -c_m v.
+
+The stepping kernels work on lane groups (sim.kernels.lanes: vertex i of lane l at
+column i nl + l of a group's blocks); ``compute_edges`` and ``measure_bend_rest`` work on
+one strand of a flat array (the builder measures rest shapes with them).
 """
 
 from __future__ import annotations
@@ -16,12 +23,37 @@ import math
 
 from numba import njit
 
+from sim.kernels.lanes import (
+    Q_BEND,
+    Q_BEND_REST,
+    Q_DAMPING,
+    Q_DRAG,
+    Q_MASS,
+    W_COMMON,
+    W_INV_L,
+    W_R,
+    W_T,
+    W_TENSION,
+    X_AIR,
+    X_VEL,
+)
+
 __all__ = [
-    "add_bend_forces",
-    "add_external_forces",
-    "add_stretch_forces",
+    "ANGLE_FACTOR_MAX",
+    "ANGLE_SERIES_MAX",
+    "W_B",
+    "W_BEND_EFF",
+    "W_F",
+    "W_FORCE_ROWS",
+    "W_Q",
+    "angle_factor",
+    "angle_series",
     "compute_edges",
-    "transport_bend_targets",
+    "lane_bend_gradients",
+    "lane_bend_targets",
+    "lane_forces",
+    "measure_bend_rest",
+    "measure_bend_rest_all",
 ]
 
 
@@ -38,22 +70,6 @@ def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
         tangent[j, 1] = ey * inv
         tangent[j, 2] = ez * inv
         length[j] = n
-
-
-@njit(cache=True, nogil=True)
-def add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force):  # outputs: force
-    """Hooke springs along each segment: f_{j+1} = -k (l - L) t, f_j = -f_{j+1}."""
-    for j in range(a, b - 1):
-        s = stretch_k[j] * (length[j] - rest_length[j])
-        fx = s * tangent[j, 0]
-        fy = s * tangent[j, 1]
-        fz = s * tangent[j, 2]
-        force[j, 0] += fx
-        force[j, 1] += fy
-        force[j, 2] += fz
-        force[j + 1, 0] -= fx
-        force[j + 1, 1] -= fy
-        force[j + 1, 2] -= fz
 
 
 ANGLE_FACTOR_MAX = 10.0
@@ -97,104 +113,6 @@ def angle_series(y):
     p = 8.0 / 15.0 + y * p
     p = 2.0 / 3.0 + y * p
     return 1.0 + y * p
-
-
-@njit(cache=True, nogil=True)
-def _project_div(tx, ty, tz, inv_l, gx, gy, gz):
-    """(I - t t^T) g / l."""
-    d = tx * gx + ty * gy + tz * gz
-    return (gx - d * tx) * inv_l, (gy - d * ty) * inv_l, (gz - d * tz) * inv_l
-
-
-@njit(cache=True, nogil=True)
-def add_bend_forces(
-    tangent, length, bend_k, bend_target, root_dir, clamped, a, b, force
-):  # outputs: force
-    """Bending forces -dE/dx of E_i = c_i/2 |t_i - t_{i-1} - r_i|^2 on i-1, i, i+1.
-
-    bend_target (V, 3) holds r_i in world coordinates (zeros for straight hair); root_dir (3,)
-    is the clamp direction t_{-1}, used when ``clamped``.
-    """
-    first = a if clamped else a + 1
-    for i in range(first, b - 1):
-        c = bend_k[i]
-        if c == 0.0:
-            continue
-        tx, ty, tz = tangent[i, 0], tangent[i, 1], tangent[i, 2]
-        if i == a:
-            px, py, pz = root_dir[0], root_dir[1], root_dir[2]
-        else:
-            px, py, pz = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
-        dx = tx - px - bend_target[i, 0]
-        dy = ty - py - bend_target[i, 1]
-        dz = tz - pz - bend_target[i, 2]
-        c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
-        gx = c * dx
-        gy = c * dy
-        gz = c * dz
-        # dE/dx_{i+1} = P_i g / l_i ; dE/dx_{i-1} = P_{i-1} g / l_{i-1}; dE/dx_i = -(both)
-        li = length[i]
-        inv_li = 1.0 / li if li > 1e-30 else 0.0
-        bx, by, bz = _project_div(tx, ty, tz, inv_li, gx, gy, gz)
-        force[i + 1, 0] -= bx
-        force[i + 1, 1] -= by
-        force[i + 1, 2] -= bz
-        force[i, 0] += bx
-        force[i, 1] += by
-        force[i, 2] += bz
-        if i > a:
-            lp = length[i - 1]
-            inv_lp = 1.0 / lp if lp > 1e-30 else 0.0
-            qx, qy, qz = _project_div(px, py, pz, inv_lp, gx, gy, gz)
-            force[i - 1, 0] -= qx
-            force[i - 1, 1] -= qy
-            force[i - 1, 2] -= qz
-            force[i, 0] += qx
-            force[i, 1] += qy
-            force[i, 2] += qz
-
-
-@njit(cache=True, nogil=True)
-def add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force):  # outputs: force
-    """Gravity m g, air drag -c_d (v - v_air) and damping -c_m v on every vertex."""
-    gx, gy, gz = gravity[0], gravity[1], gravity[2]
-    for i in range(a, b):
-        m = mass[i]
-        cd = drag[i]
-        cm = damping[i]
-        force[i, 0] += m * gx - cd * (vel[i, 0] - air_vel[i, 0]) - cm * vel[i, 0]
-        force[i, 1] += m * gy - cd * (vel[i, 1] - air_vel[i, 1]) - cm * vel[i, 1]
-        force[i, 2] += m * gz - cd * (vel[i, 2] - air_vel[i, 2]) - cm * vel[i, 2]
-
-
-@njit(cache=True, nogil=True)
-def transport_bend_targets(
-    tangent, bend_rest, root_frame, clamped, a, b, bend_target
-):  # outputs: bend_target
-    """World rest targets r_i from rest components in a frame transported along the strand.
-
-    The root frame (rows: direction, u1, u2) is parallel-transported (Bishop frame, minimal
-    rotation) along the current tangents, so a curl keeps its shape relative to the strand;
-    frames are lagged (held fixed during a step). bend_rest[i] = (a, b, c) means
-    r_i = a t_{i-1} + b u1_{i-1} + c u2_{i-1}.
-    """
-    tx, ty, tz = root_frame[0, 0], root_frame[0, 1], root_frame[0, 2]
-    ux, uy, uz = root_frame[1, 0], root_frame[1, 1], root_frame[1, 2]
-    bend_target[a, 0] = 0.0
-    bend_target[a, 1] = 0.0
-    bend_target[a, 2] = 0.0
-    first = a if clamped else a + 1
-    for i in range(first, b - 1):
-        if i > a:  # frame of segment i-1, transported from the previous one
-            nx, ny, nz = tangent[i - 1, 0], tangent[i - 1, 1], tangent[i - 1, 2]
-            ux, uy, uz = _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz)
-            tx, ty, tz = nx, ny, nz
-        bend_target[i, 0], bend_target[i, 1], bend_target[i, 2] = _rest_target(
-            tx, ty, tz, ux, uy, uz, bend_rest[i, 0], bend_rest[i, 1], bend_rest[i, 2]
-        )
-    bend_target[b - 1, 0] = 0.0
-    bend_target[b - 1, 1] = 0.0
-    bend_target[b - 1, 2] = 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -266,3 +184,200 @@ def measure_bend_rest_all(
         b = strand_offsets[s + 1]
         compute_edges(rest_pos, a, b, tangent, length)
         measure_bend_rest(tangent, root_frame[s], clamped, a, b, bend_rest)
+
+
+@njit(cache=True, nogil=True)
+def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
+    """World rest targets r_i from the rest components (rows Q_BEND_REST: r_i = a t_{i-1} +
+    b u1_{i-1} + c u2_{i-1}) in the root frame (rows: direction, u1, u2) parallel-
+    transported (Bishop frame, minimal rotation) along the current tangents (rows W_T), so
+    a curl keeps its shape relative to the strand; frames are lagged (held fixed during a
+    step). The inverse of measure_bend_rest."""
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    first = 0 if clamped else 1
+    for lane in range(nl):
+        f = root_frame[s0 + lane]
+        fx, fy, fz = f[0, 0], f[0, 1], f[0, 2]
+        ux, uy, uz = f[1, 0], f[1, 1], f[1, 2]
+        r0[lane] = r1[lane] = r2[lane] = 0.0
+        for i in range(first, n - 1):
+            m = i * nl + lane
+            if i > 0:
+                k = m - nl
+                ux, uy, uz = _transport(fx, fy, fz, tx[k], ty[k], tz[k], ux, uy, uz)
+                fx, fy, fz = tx[k], ty[k], tz[k]
+            r0[m], r1[m], r2[m] = _rest_target(
+                fx, fy, fz, ux, uy, uz,
+                q[Q_BEND_REST, m], q[Q_BEND_REST + 1, m], q[Q_BEND_REST + 2, m],
+            )  # fmt: skip
+        m = (n - 1) * nl + lane
+        r0[m] = r1[m] = r2[m] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
+    """dE/dx_{i+1} = P_i g / l_i and dE/dx_{i-1} = P_{i-1} g / l_{i-1} (dE/dx_i = -both)
+    of the bending at i, P = I - t t^T, g = c d with c including the angle factor."""
+    g0 = c * dx
+    g1 = c * dy
+    g2 = c * dz
+    gt = tx * g0 + ty * g1 + tz * g2
+    gp = px * g0 + py * g1 + pz * g2
+    return (
+        (g0 - gt * tx) * il, (g1 - gt * ty) * il, (g2 - gt * tz) * il,
+        (g0 - gp * px) * ilp, (g1 - gp * py) * ilp, (g2 - gp * pz) * ilp,
+    )  # fmt: skip
+
+
+# float64 work rows of the force stages (explicit and implicit): bending gradients b (3,
+# dE/dx_{i+1}) and q (3, dE/dx_{i-1}) at each vertex, the bending stiffness times the
+# angle factor at each vertex, the force on each vertex (3)
+W_B, W_Q, W_BEND_EFF, W_F = W_COMMON, W_COMMON + 3, W_COMMON + 6, W_COMMON + 7
+W_FORCE_ROWS = W_COMMON + 10
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
+    # outputs: w rows W_B, W_Q (3 each, vertices 0 .. n, zero where nothing bends)
+    """Bending gradients -dE/dx of E_i = c_i/2 |t_i - t_{i-1} - r_i|^2 (times the angle
+    factor) at every vertex of a lane group, and c_i times the angle factor. The
+    static bend_k row is zero where a vertex does not bend (the tip, a spring root); the
+    rest targets (rows W_R) are used when ``curved``; root_dir (S, 3) are the clamp
+    directions. Kinks past ANGLE_SERIES_MAX are redone with the closed-form angle factor
+    after the vector loop."""
+    bend_k = q[Q_BEND]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    inv_l = w[W_INV_L]
+    r0 = w[W_R]
+    r1 = w[W_R + 1]
+    r2 = w[W_R + 2]
+    b0 = w[W_B]
+    b1 = w[W_B + 1]
+    b2 = w[W_B + 2]
+    q0 = w[W_Q]
+    q1 = w[W_Q + 1]
+    q2 = w[W_Q + 2]
+    ceff = w[W_BEND_EFF]
+    for lane in range(nl):  # vertex 0: the clamp direction is t_{-1}, nothing before it
+        c = bend_k[lane] if clamped else 0.0
+        b0[lane] = b1[lane] = b2[lane] = 0.0
+        q0[lane] = q1[lane] = q2[lane] = 0.0
+        ceff[lane] = 0.0
+        if c != 0.0:
+            px, py, pz = root_dir[s0 + lane, 0], root_dir[s0 + lane, 1], root_dir[s0 + lane, 2]
+            dx = tx[lane] - px
+            dy = ty[lane] - py
+            dz = tz[lane] - pz
+            if curved:
+                dx -= r0[lane]
+                dy -= r1[lane]
+                dz -= r2[lane]
+            c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
+            ceff[lane] = c
+            g = _bend_gradient(tx[lane], ty[lane], tz[lane], inv_l[lane], px, py, pz, 0.0,
+                               dx, dy, dz, c)  # fmt: skip
+            b0[lane], b1[lane], b2[lane] = g[0], g[1], g[2]
+    for m in range((n - 1) * nl, (n + 1) * nl):
+        b0[m] = b1[m] = b2[m] = 0.0
+        q0[m] = q1[m] = q2[m] = 0.0
+        ceff[m] = 0.0
+    if n < 3:
+        return
+    # vertices 1 .. n-2 at m + nl: their tangent at m + nl, the previous one at m
+    tcx = tx[nl:]
+    tcy = ty[nl:]
+    tcz = tz[nl:]
+    ilc = inv_l[nl:]
+    kc = bend_k[nl:]
+    rc0 = r0[nl:]
+    rc1 = r1[nl:]
+    rc2 = r2[nl:]
+    bc0 = b0[nl:]
+    bc1 = b1[nl:]
+    bc2 = b2[nl:]
+    qc0 = q0[nl:]
+    qc1 = q1[nl:]
+    qc2 = q2[nl:]
+    ec = ceff[nl:]
+    big = 0
+    for m in range((n - 2) * nl):
+        dx = tcx[m] - tx[m]
+        dy = tcy[m] - ty[m]
+        dz = tcz[m] - tz[m]
+        if curved:
+            dx -= rc0[m]
+            dy -= rc1[m]
+            dz -= rc2[m]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        big |= d > ANGLE_SERIES_MAX
+        c = kc[m] * angle_series(0.25 * d * d)
+        ec[m] = c
+        g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m], inv_l[m],
+                           dx, dy, dz, c)  # fmt: skip
+        bc0[m] = g[0]
+        bc1[m] = g[1]
+        bc2[m] = g[2]
+        qc0[m] = g[3]
+        qc1[m] = g[4]
+        qc2[m] = g[5]
+    if big:
+        for m in range((n - 2) * nl):
+            dx = tcx[m] - tx[m]
+            dy = tcy[m] - ty[m]
+            dz = tcz[m] - tz[m]
+            if curved:
+                dx -= rc0[m]
+                dy -= rc1[m]
+                dz -= rc2[m]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d > ANGLE_SERIES_MAX:
+                c = kc[m] * angle_factor(d)
+                ec[m] = c
+                g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m],
+                                   inv_l[m], dx, dy, dz, c)  # fmt: skip
+                bc0[m], bc1[m], bc2[m], qc0[m], qc1[m], qc2[m] = g
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_forces(q, w, gravity, nl, n, x):  # outputs: w rows W_F (vertices 0 .. n-1)
+    """The force on every vertex, summed in this order: stretch of segments i-1 and i,
+    bending at i-1, i, i+1, then gravity, drag and damping; one loop per component."""
+    # vertex i at m + nl; its segment and bending at m + nl, those of i-1 at m, i+1 at m + 2 nl
+    mass = q[Q_MASS]
+    damping = q[Q_DAMPING]
+    drag = q[Q_DRAG]
+    mc = mass[nl:]
+    dc = damping[nl:]
+    cc = drag[nl:]
+    tension = w[W_TENSION]
+    sc = tension[nl:]
+    for k in range(3):
+        gk = gravity[k]
+        t = w[W_T + k]
+        b = w[W_B + k]
+        qq = w[W_Q + k]
+        tc = t[nl:]
+        bc = b[nl:]
+        qc = qq[nl:]
+        qn = qq[2 * nl :]
+        a = x[X_AIR + k]
+        v = x[X_VEL + k]
+        ac = a[nl:]
+        vc = v[nl:]
+        f = w[W_F + k]
+        fc = f[nl:]
+        for lane in range(nl):  # the root: no segment or bending before it
+            u = v[lane]
+            f0 = (0.0 + tension[lane] * t[lane]) + b[lane] - qq[nl + lane]
+            f[lane] = f0 + (mass[lane] * gk - drag[lane] * (u - a[lane]) - damping[lane] * u)
+        for m in range((n - 1) * nl):
+            u = vc[m]
+            f1 = (0.0 - tension[m] * t[m]) + sc[m] * tc[m] - b[m] + bc[m] + qc[m] - qn[m]
+            fc[m] = f1 + (mc[m] * gk - cc[m] * (u - ac[m]) - dc[m] * u)

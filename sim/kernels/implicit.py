@@ -23,11 +23,12 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.integrate import (
+from sim.kernels.forces import (
     W_BEND_EFF,
     W_F,
     W_FORCE_ROWS,
     lane_bend_gradients,
+    lane_bend_targets,
     lane_forces,
 )
 from sim.kernels.lanes import (
@@ -45,7 +46,6 @@ from sim.kernels.lanes import (
     X_VEL,
     finish_lanes,
     group_block,
-    lane_bend_targets,
     lane_edges,
     load_lanes,
     store_lanes,

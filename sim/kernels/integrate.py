@@ -15,13 +15,12 @@ from numba import njit, prange
 
 from sim.kernels.forces import (
     ANGLE_SERIES_MAX,
-    add_bend_forces,
-    add_external_forces,
-    add_stretch_forces,
+    W_F,
     angle_factor,
     angle_series,
-    compute_edges,
-    transport_bend_targets,
+    lane_bend_gradients,
+    lane_bend_targets,
+    lane_forces,
 )
 from sim.kernels.lanes import (
     LANES,
@@ -34,214 +33,21 @@ from sim.kernels.lanes import (
     Q_ROWS,
     Q_STRETCH,
     W_COMMON,
-    W_INV_L,
     W_LEN,
     W_R,
     W_T,
-    W_TENSION,
     X_AIR,
     X_POS,
     X_PREV,
     X_VEL,
     finish_lanes,
     group_block,
-    lane_bend_targets,
     lane_edges,
     load_lanes,
     store_lanes,
 )
 
-__all__ = ["step_explicit", "step_pbd", "strand_forces"]
-
-
-@njit(cache=True, nogil=True)
-def strand_forces(
-    pos,
-    vel,
-    mass,
-    rest_length,
-    stretch_k,
-    bend_k,
-    bend_rest,
-    damping,
-    drag,
-    air_vel,
-    gravity,
-    root_frame,
-    clamped,
-    curved,
-    a,
-    b,
-    tangent,
-    length,
-    bend_target,
-    force,
-):  # outputs: tangent, length, bend_target, force
-    """All forces on strand a..b-1 at (pos, vel)."""
-    for i in range(a, b):
-        force[i, 0] = 0.0
-        force[i, 1] = 0.0
-        force[i, 2] = 0.0
-    compute_edges(pos, a, b, tangent, length)
-    if curved:
-        transport_bend_targets(tangent, bend_rest, root_frame, clamped, a, b, bend_target)
-    add_stretch_forces(tangent, length, rest_length, stretch_k, a, b, force)
-    add_bend_forces(tangent, length, bend_k, bend_target, root_frame[0], clamped, a, b, force)
-    add_external_forces(vel, mass, damping, drag, air_vel, gravity, a, b, force)
-
-
-@njit(cache=True, nogil=True)
-def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
-    """dE/dx_{i+1} = P_i g / l_i and dE/dx_{i-1} = P_{i-1} g / l_{i-1} of the bending at i
-    (forces.add_bend_forces), g = c d with c including the angle factor."""
-    g0 = c * dx
-    g1 = c * dy
-    g2 = c * dz
-    gt = tx * g0 + ty * g1 + tz * g2
-    gp = px * g0 + py * g1 + pz * g2
-    return (
-        (g0 - gt * tx) * il, (g1 - gt * ty) * il, (g2 - gt * tz) * il,
-        (g0 - gp * px) * ilp, (g1 - gp * py) * ilp, (g2 - gp * pz) * ilp,
-    )  # fmt: skip
-
-
-# float64 work rows of the force stages (explicit and implicit): bending gradients b (3,
-# dE/dx_{i+1}) and q (3, dE/dx_{i-1}) at each vertex, the bending stiffness times the
-# angle factor at each vertex, the force on each vertex (3)
-W_B, W_Q, W_BEND_EFF, W_F = W_COMMON, W_COMMON + 3, W_COMMON + 6, W_COMMON + 7
-W_FORCE_ROWS = W_COMMON + 10
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n):
-    # outputs: w rows W_B, W_Q (3 each, vertices 0 .. n, zero where nothing bends)
-    """Bending gradients of every vertex of a lane group (forces.add_bend_forces). The
-    static bend_k row is zero where a vertex does not bend (the tip, a spring root); the
-    rest targets (rows W_R) are used when ``curved``; root_dir (S, 3) are the clamp
-    directions. Kinks past ANGLE_SERIES_MAX are redone with the closed-form angle factor
-    after the vector loop."""
-    bend_k = q[Q_BEND]
-    tx = w[W_T]
-    ty = w[W_T + 1]
-    tz = w[W_T + 2]
-    inv_l = w[W_INV_L]
-    r0 = w[W_R]
-    r1 = w[W_R + 1]
-    r2 = w[W_R + 2]
-    b0 = w[W_B]
-    b1 = w[W_B + 1]
-    b2 = w[W_B + 2]
-    q0 = w[W_Q]
-    q1 = w[W_Q + 1]
-    q2 = w[W_Q + 2]
-    ceff = w[W_BEND_EFF]
-    for lane in range(nl):  # vertex 0: the clamp direction is t_{-1}, nothing before it
-        c = bend_k[lane] if clamped else 0.0
-        b0[lane] = b1[lane] = b2[lane] = 0.0
-        q0[lane] = q1[lane] = q2[lane] = 0.0
-        ceff[lane] = 0.0
-        if c != 0.0:
-            px, py, pz = root_dir[s0 + lane, 0], root_dir[s0 + lane, 1], root_dir[s0 + lane, 2]
-            dx = tx[lane] - px
-            dy = ty[lane] - py
-            dz = tz[lane] - pz
-            if curved:
-                dx -= r0[lane]
-                dy -= r1[lane]
-                dz -= r2[lane]
-            c *= angle_factor(math.sqrt(dx * dx + dy * dy + dz * dz))
-            ceff[lane] = c
-            g = _bend_gradient(tx[lane], ty[lane], tz[lane], inv_l[lane], px, py, pz, 0.0,
-                               dx, dy, dz, c)  # fmt: skip
-            b0[lane], b1[lane], b2[lane] = g[0], g[1], g[2]
-    for m in range((n - 1) * nl, (n + 1) * nl):
-        b0[m] = b1[m] = b2[m] = 0.0
-        q0[m] = q1[m] = q2[m] = 0.0
-        ceff[m] = 0.0
-    if n < 3:
-        return
-    # vertices 1 .. n-2 at m + nl: their tangent at m + nl, the previous one at m
-    tcx = tx[nl:]
-    tcy = ty[nl:]
-    tcz = tz[nl:]
-    ilc = inv_l[nl:]
-    kc = bend_k[nl:]
-    rc0 = r0[nl:]
-    rc1 = r1[nl:]
-    rc2 = r2[nl:]
-    bc0 = b0[nl:]
-    bc1 = b1[nl:]
-    bc2 = b2[nl:]
-    qc0 = q0[nl:]
-    qc1 = q1[nl:]
-    qc2 = q2[nl:]
-    ec = ceff[nl:]
-    big = 0
-    for m in range((n - 2) * nl):
-        dx = tcx[m] - tx[m]
-        dy = tcy[m] - ty[m]
-        dz = tcz[m] - tz[m]
-        if curved:
-            dx -= rc0[m]
-            dy -= rc1[m]
-            dz -= rc2[m]
-        d = math.sqrt(dx * dx + dy * dy + dz * dz)
-        big |= d > ANGLE_SERIES_MAX
-        c = kc[m] * angle_series(0.25 * d * d)
-        ec[m] = c
-        g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m], inv_l[m],
-                           dx, dy, dz, c)  # fmt: skip
-        bc0[m] = g[0]
-        bc1[m] = g[1]
-        bc2[m] = g[2]
-        qc0[m] = g[3]
-        qc1[m] = g[4]
-        qc2[m] = g[5]
-    if big:
-        for m in range((n - 2) * nl):
-            dx = tcx[m] - tx[m]
-            dy = tcy[m] - ty[m]
-            dz = tcz[m] - tz[m]
-            if curved:
-                dx -= rc0[m]
-                dy -= rc1[m]
-                dz -= rc2[m]
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if d > ANGLE_SERIES_MAX:
-                c = kc[m] * angle_factor(d)
-                ec[m] = c
-                g = _bend_gradient(tcx[m], tcy[m], tcz[m], ilc[m], tx[m], ty[m], tz[m],
-                                   inv_l[m], dx, dy, dz, c)  # fmt: skip
-                bc0[m], bc1[m], bc2[m], qc0[m], qc1[m], qc2[m] = g
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def lane_forces(q, w, gravity, nl, n, x):  # outputs: w rows W_F (vertices 1 .. n-1)
-    """The force on every vertex but the root, summed in the order of the force kernels
-    (stretch of segments i-1 and i, bending at i-1, i, i+1, then gravity, drag and
-    damping: forces.py); one loop per component."""
-    # vertex i at m + nl; its segment and bending at m + nl, those of i-1 at m, i+1 at m + 2 nl
-    mc = q[Q_MASS, nl:]
-    dc = q[Q_DAMPING, nl:]
-    cc = q[Q_DRAG, nl:]
-    tension = w[W_TENSION]
-    sc = tension[nl:]
-    for k in range(3):
-        gk = gravity[k]
-        t = w[W_T + k]
-        b = w[W_B + k]
-        qq = w[W_Q + k]
-        tc = t[nl:]
-        bc = b[nl:]
-        qc = qq[nl:]
-        qn = qq[2 * nl :]
-        ac = x[X_AIR + k, nl:]
-        vc = x[X_VEL + k, nl:]
-        fc = w[W_F + k, nl:]
-        for m in range((n - 1) * nl):
-            u = vc[m]
-            f = (0.0 - tension[m] * t[m]) + sc[m] * tc[m] - b[m] + bc[m] + qc[m] - qn[m]
-            fc[m] = f + (mc[m] * gk - cc[m] * (u - ac[m]) - dc[m] * u)
+__all__ = ["W_PBD_ROWS", "step_explicit", "step_pbd"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

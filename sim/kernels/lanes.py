@@ -28,7 +28,6 @@ import numpy as np
 from numba import njit
 
 from sim.kernels.constraints import length_target, projection_step
-from sim.kernels.forces import _rest_target, _transport
 
 __all__ = [
     "LANES",
@@ -54,7 +53,6 @@ __all__ = [
     "X_VEL",
     "finish_lanes",
     "group_block",
-    "lane_bend_targets",
     "lane_edges",
     "lane_groups",
     "lane_major",
@@ -197,37 +195,6 @@ def lane_edges(q, x, nl, n, w):  # outputs: w rows W_T .. W_TENSION (0 .. n-1; n
         inv_l[m] = 0.0
         length[m] = 0.0
         tension[m] = 0.0
-
-
-@njit(cache=True, nogil=True)
-def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
-    """forces.transport_bend_targets lane by lane: world rest targets from the rest
-    components (rows Q_BEND_REST) in the root frame transported along the current
-    tangents (rows W_T)."""
-    tx = w[W_T]
-    ty = w[W_T + 1]
-    tz = w[W_T + 2]
-    r0 = w[W_R]
-    r1 = w[W_R + 1]
-    r2 = w[W_R + 2]
-    first = 0 if clamped else 1
-    for lane in range(nl):
-        f = root_frame[s0 + lane]
-        fx, fy, fz = f[0, 0], f[0, 1], f[0, 2]
-        ux, uy, uz = f[1, 0], f[1, 1], f[1, 2]
-        r0[lane] = r1[lane] = r2[lane] = 0.0
-        for i in range(first, n - 1):
-            m = i * nl + lane
-            if i > 0:
-                k = m - nl
-                ux, uy, uz = _transport(fx, fy, fz, tx[k], ty[k], tz[k], ux, uy, uz)
-                fx, fy, fz = tx[k], ty[k], tz[k]
-            r0[m], r1[m], r2[m] = _rest_target(
-                fx, fy, fz, ux, uy, uz,
-                q[Q_BEND_REST, m], q[Q_BEND_REST + 1, m], q[Q_BEND_REST + 2, m],
-            )  # fmt: skip
-        m = (n - 1) * nl + lane
-        r0[m] = r1[m] = r2[m] = 0.0
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

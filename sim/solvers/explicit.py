@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.integrate import W_FORCE_ROWS, step_explicit
+from sim.kernels.forces import W_FORCE_ROWS
+from sim.kernels.integrate import step_explicit
 from sim.kernels.lanes import X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
