@@ -12,7 +12,6 @@ __all__ = [
     "constrain_lengths",
     "correct_velocities",
     "find_nonfinite_strands",
-    "finish_strand",
     "length_target",
     "measure_strands",
     "place_roots",
@@ -68,13 +67,11 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
 
 
 @njit(cache=True, nogil=True)
-def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
-    # outputs: pos (strand a..b-1), vel (when inv_h > 0)
+def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (strand a..b-1)
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
     moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
     al. 2012): one sweep satisfies every segment, so collision response never changes hair
-    length. With inv_h > 0 a moved vertex's velocity takes the move / h (the velocity
-    correction of a projection that directly follows the solver step)."""
+    length (the solvers' own pass does the same per lane: lanes.finish_lanes)."""
     for j in range(a, b - 1):
         px, py, pz = 0.0, 0.0, -1.0
         if j > a:
@@ -87,16 +84,9 @@ def project_strand_lengths(rest_length, tolerance, inv_h, a, b, pos, vel):
         )  # fmt: skip
         if not move:
             continue
-        x0 = pos[j + 1, 0]
-        x1 = pos[j + 1, 1]
-        x2 = pos[j + 1, 2]
         pos[j + 1, 0] = pos[j, 0] + ex * f
         pos[j + 1, 1] = pos[j, 1] + ey * f
         pos[j + 1, 2] = pos[j, 2] + ez * f
-        if inv_h > 0.0:
-            vel[j + 1, 0] += (pos[j + 1, 0] - x0) * inv_h
-            vel[j + 1, 1] += (pos[j + 1, 1] - x1) * inv_h
-            vel[j + 1, 2] += (pos[j + 1, 2] - x2) * inv_h
 
 
 @njit(cache=True, nogil=True)
@@ -110,19 +100,6 @@ def strand_is_finite(pos, vel, a, b):
     return bad == 0
 
 
-@njit(cache=True, nogil=True)
-def finish_strand(rest_length, tolerance, h, a, b, pos, vel, bad, s):
-    # outputs: pos, vel (strand a..b-1), bad[s]
-    """The post-step stages of one strand without a collider, in the solver's pass: length
-    projection (tolerance > 0) with the velocity taking the move / h, then the guard.
-    Returns bad[s] (1 if the strand holds a non-finite value)."""
-    if tolerance > 0.0:
-        project_strand_lengths(rest_length, tolerance, 1.0 / h, a, b, pos, vel)
-    flag = 0 if strand_is_finite(pos, vel, a, b) else 1
-    bad[s] = flag
-    return flag
-
-
 @njit(cache=True, nogil=True, parallel=True)
 def constrain_lengths(
     strand_offsets, partition_strand_offsets, rest_length, tolerance, pos
@@ -132,7 +109,7 @@ def constrain_lengths(
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
             project_strand_lengths(
-                rest_length, tolerance, 0.0, strand_offsets[s], strand_offsets[s + 1], pos, pos
+                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos
             )
 
 

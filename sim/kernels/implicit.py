@@ -93,12 +93,6 @@ def _slot(s):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _sym(a00, a10, a11, a20, a21, a22, s):
-    """The lower triangle of a symmetric 3x3 scaled by s."""
-    return a00 * s, a10 * s, a11 * s, a20 * s, a21 * s, a22 * s
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def lane_segment_terms(q, h, nl, n, w, x):  # outputs: w rows W_S, W_Y, W_P2 (0 .. n-1)
     """Per segment j: S_j (g = max(0, 1 - L/l)), y_j = S_j (v~_{j+1} - v~_j) and
     P_j / l_j^2 (lengths floored at 1e-30); row n-1 zero."""
