@@ -27,6 +27,7 @@ import dataclasses
 import json
 import logging
 import math
+import sys
 import threading
 import time
 import tomllib
@@ -575,7 +576,8 @@ class Loop:
             "dt": float(sim.spec.simulation.dt),
             "strands": int(sim.model.strand_count),
             "vertices": int(sim.model.vertex_count),
-            **{k: float(v) for k, v in self._measures.items()},
+            # a blow-up that overflows (inf) reads as the largest float: stats stay valid JSON
+            **{k: min(float(v), sys.float_info.max) for k, v in self._measures.items()},
             "resets": int(sim.stats.nonfinite_resets),
             "steps": int(sim.stats.steps),
             "paused": paused,

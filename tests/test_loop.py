@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -451,3 +452,11 @@ def test_recorder_object_with_on_record(calm_path: Path) -> None:
     reply = loop.submit_command({"record": {"stop": True}})
     assert reply == {"ok": False, "error": "record.stop: not recording"}
     assert loop.stats()["commands_refused"] == 1
+
+
+def test_stats_stay_valid_json_when_a_measure_overflows(calm_path: Path) -> None:
+    loop = _loop(calm_path)
+    loop._measures["max_speed"] = float("inf")  # a finite blow-up whose speed overflowed
+    stats = loop.stats()
+    assert stats["max_speed"] == sys.float_info.max
+    json.loads(json.dumps(stats, allow_nan=False))
