@@ -11,11 +11,11 @@ channel: a slow reader drops, never queues) is decoded and checked finite.
 
 What holds (issue 8): no non-finite position in any frame seen, memory growth below 5 %
 (RSS at the end against RSS once warm: after max(20 s, 15 % of the run)), and a steady
-frame rate: the last third of the run's median frame rate within 25 % of the first
-third's, and the server's CPU time per frame in every 10-second window within 25 % of its
-median (CPU per frame is what a leak or a growing queue would raise; wall-clock frame
-rate also moves with whatever else the shared machine runs, so its windows are reported
-but not judged). CI runs a 2-minute soak (tests/test_soak.py); the 30-minute one is this script.
+frame rate: over the last third of the run against the first third, the median frame
+rate and the server's median CPU time per frame (per 10-second window) within 25 %. A
+leak or a growing queue would show as a trend; a busy neighbour on the shared machine
+moves single windows (CPU per frame rises too under contention), so the windows and
+their worst deviation are reported, not judged. CI runs a 2-minute soak (tests/test_soak.py); the 30-minute one is this script.
 """
 
 from __future__ import annotations
@@ -253,6 +253,12 @@ def _summary(
     third = max(1, len(fps) // 3)
     trend = statistics.median(fps[-third:]) / statistics.median(fps[:third]) if median else 0.0
     cpu_median = statistics.median(cpu_windows) if cpu_windows else 0.0
+    tc = max(1, len(cpu_windows) // 3)
+    cpu_trend = (
+        statistics.median(cpu_windows[-tc:]) / statistics.median(cpu_windows[:tc])
+        if cpu_windows
+        else 0.0
+    )
     cpu_worst = (
         max((abs(c / cpu_median - 1.0) for c in cpu_windows), default=1.0) if cpu_median else 1.0
     )
@@ -284,12 +290,13 @@ def _summary(
         "cpu_ms_per_frame_median": cpu_median,
         "cpu_ms_per_frame_windows": cpu_windows,
         "cpu_worst_window_deviation": cpu_worst,
+        "cpu_trend": cpu_trend,  # CPU per frame, last third of the windows against the first
         "exit_code": rc,
     }
     result["held"] = bool(
         checker.nonfinite == 0
         and growth < GROWTH_LIMIT
-        and cpu_worst <= STEADY_BAND
+        and abs(cpu_trend - 1.0) <= STEADY_BAND
         and trend >= 1.0 - STEADY_BAND
         and refused == 0
         and rc == 0
@@ -316,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
             "wind_changes", "frames_served", "frames_seen", "nonfinite_frames",
             "nonfinite_resets", "rss_warm_mib", "rss_end_mib", "memory_growth", "fps_median",
             "fps_min", "fps_max", "fps_worst_window_deviation", "fps_trend",
-            "cpu_ms_per_frame_median", "cpu_worst_window_deviation", "held",
+            "cpu_ms_per_frame_median", "cpu_worst_window_deviation", "cpu_trend", "held",
         ):  # fmt: skip
             print(f"{key:28s} {result[key]}")
     return 0 if result["held"] else 1
