@@ -54,8 +54,9 @@ __all__ = ["BusSource", "View", "register", "start_view"]
 
 log = logging.getLogger("hairsim.web")
 
-# [s] longest wait for the pages to take the previous hair update before the next.
-CATCH_UP_TIMEOUT_S = 0.5
+# [s] longest wait for a page to take the previous hair update before the next (a safety
+# valve: the pages' send cursors are read from a private structure of viser's).
+CATCH_UP_TIMEOUT_S = 5.0
 DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the camera
 
 
@@ -432,11 +433,11 @@ class View:
 
     # -- drawing -----------------------------------------------------------------------
     def _draw_loop(self) -> None:
-        """Draw the newest frame whenever the pages have taken the previous update.
+        """Draw the newest frame whenever a page has taken the previous update.
 
         viser keeps one unsent value per property (newer replaces older), so sending
-        faster than a page reads only burns CPU here: the loop waits until every
-        client's send cursor has passed the last hair update (bounded by
+        faster than the pages read only burns CPU here: the loop waits until the fastest
+        page's send cursor has passed the last hair update (bounded by
         `CATCH_UP_TIMEOUT_S`), then takes the newest frame. With no page open it
         parks the newest frame and draws it when a page connects.
         """
@@ -466,9 +467,11 @@ class View:
                     )
 
     def _send_cursor_lag(self) -> int:
-        """Messages between the last hair update and the slowest page's send cursor
-        (0: every page has taken it). Reads viser's broadcast buffer, a private
-        structure: anything unexpected counts as caught up."""
+        """Messages between the last hair update and the *fastest* page's send cursor (0:
+        some page has taken it). A page that stalls or renders slowly costs the service
+        nothing extra: the others set the pace, and it gets the newest value when it reads
+        again (viser keeps one unsent value per property). Reads viser's broadcast buffer,
+        a private structure: anything unexpected counts as caught up."""
         try:
             buffer = self.server._websock_server._broadcast_buffer  # type: ignore[attr-defined]
             cursors = list(buffer.generator_cursors.values())
@@ -476,7 +479,7 @@ class View:
             return 0
         if not cursors or self._last_message_id is None:
             return 0
-        return max(0, self._last_message_id - min(cursors))
+        return max(0, self._last_message_id - max(cursors))
 
     def _wait_for_clients(self) -> None:
         end = time.monotonic() + CATCH_UP_TIMEOUT_S
