@@ -143,7 +143,7 @@ def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
 
 # the XPBD step's own float64 work rows: stretch multipliers, bending multipliers (3),
 # the tridiagonal stretch system (diagonal, upper, right-hand side), angle factors
-W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_ANGLE = (
+W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_COMPLIANCE = (
     W_COMMON, W_COMMON + 1, W_COMMON + 4, W_COMMON + 5, W_COMMON + 6, W_COMMON + 7,
 )  # fmt: skip
 W_PBD_ROWS = W_COMMON + 8
@@ -331,7 +331,7 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
             px, py, pz = t[_ti(T_P, lane)], t[_ti(T_P + 1, lane)], t[_ti(T_P + 2, lane)]
             il = t[_ti(T_IL, lane)]
             ip = t[_ti(T_IP, lane)]
-            compliance = inv_h2 / k
+            compliance = w[W_COMPLIANCE, c]
             # B and A as symmetric 3x3 (upper triangle)
             b00 = (1.0 - tx * tx) * il
             b01 = -tx * ty * il
@@ -490,6 +490,7 @@ def step_pbd(
                 w[W_LAM_BEND, m] = 0.0
                 w[W_LAM_BEND + 1, m] = 0.0
                 w[W_LAM_BEND + 2, m] = 0.0
+                w[W_COMPLIANCE, m] = inv_h2 / q[Q_BEND, m]  # inf where no constraint
             for _ in range(iterations):
                 lane_solve_stretch(q, inv_h2, nl, n, w, x)
                 lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
