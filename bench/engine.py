@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+import sim.scene  # noqa: F401  (sim sets OMP_WAIT_POLICY=PASSIVE before numba starts threads)
+
 STRANDS = 5000
 VERTICES = 32
 
