@@ -81,7 +81,13 @@ def _open_tabs(browser: Any, url: str, tabs: int, timeout: float) -> tuple[list[
 
 
 def run(
-    scene: str, seconds: float, cycles: int, tabs: int, subscribers: int, nice: int
+    scene: str,
+    seconds: float,
+    cycles: int,
+    tabs: int,
+    subscribers: int,
+    nice: int,
+    view_process: bool = False,
 ) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
@@ -97,8 +103,22 @@ def run(
     session = open_session(listen=[endpoint])
     loop = Loop(sim)
     bus = Bus(loop, session)
-    view = start_view(loop, port=0)
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    viewer: subprocess.Popen[str] | None = None
+    if view_process:  # `hairsim serve --headless` + `hairsim view --connect` (its own process)
+        view = None
+        view_port = _free_port()
+        viewer = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "view", "--connect", endpoint,
+             "--name", loop.name, "--port", str(view_port)],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        assert viewer.stdout is not None
+        viewer.stdout.readline()  # "hairsim view: URL ..."
+        url = f"http://127.0.0.1:{view_port}"
+    else:  # as `hairsim serve` runs it: the view in the loop's process
+        view = start_view(loop, port=0)
+        url = view.url
     command = ["nice", "-n", str(nice), sys.executable, "-c", textwrap.dedent(SUBSCRIBER)]
     children = [
         subprocess.Popen(
@@ -133,7 +153,7 @@ def run(
                 print(f"load: cycle {cycle + 1}/{cycles} solo", file=sys.stderr, flush=True)
                 solo.append(_rate(loop, seconds))
                 print(f"load: cycle {cycle + 1}/{cycles} loaded", file=sys.stderr, flush=True)
-                pages, n = _open_tabs(browser, view.url, tabs, timeout=60.0)
+                pages, n = _open_tabs(browser, url, tabs, timeout=60.0)
                 shown.append(n)
                 print(f"load: {n}/{tabs} tabs show the page", file=sys.stderr, flush=True)
                 _tell(children[:-1], "on")
@@ -146,13 +166,24 @@ def run(
                     stalled.send_signal(signal.SIGCONT)
                 counts = [json.loads(a) for a in _tell(children, "off")]
                 received.append([c["frames"] / (seconds + 1.0) for c in counts])
-                print(f"load: {loaded[-1]:.1f} fps loaded, {solo[-1]:.1f} solo", file=sys.stderr, flush=True)
+                print(
+                    f"load: {loaded[-1]:.1f} fps loaded, {solo[-1]:.1f} solo",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 for page in pages:
                     page.close()
                 time.sleep(1.0)
             browser.close()
     finally:
-        view.close()
+        if view is not None:
+            view.close()
+        if viewer is not None:
+            viewer.send_signal(signal.SIGINT)
+            try:
+                viewer.wait(10)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
         loop.stop()
         bus.close()
         for child in children:
@@ -183,7 +214,8 @@ def run(
         "subscriber_fps": [statistics.median(col) for col in zip(*received, strict=True)],
         "bus_frames_dropped": bus.sink.dropped
         - dropped0,  # replaced before the Zenoh put took them
-        "view_updates": view.updates,
+        "view_process": view_process,
+        "view_updates": view.updates if view is not None else None,
         "load_average": os.getloadavg(),
     }
 
@@ -196,9 +228,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tabs", type=int, default=8)
     p.add_argument("--subscribers", type=int, default=8)
     p.add_argument("--nice", type=int, default=19)
+    p.add_argument(
+        "--view-process",
+        action="store_true",
+        help="the view in a process of its own (hairsim view --connect), not the loop's",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    r = run(args.scene, args.seconds, args.cycles, args.tabs, args.subscribers, args.nice)
+    r = run(
+        args.scene, args.seconds, args.cycles, args.tabs, args.subscribers, args.nice,
+        view_process=args.view_process,
+    )  # fmt: skip
     if args.json:
         print(json.dumps(r, indent=2))
     else:
