@@ -62,12 +62,16 @@ def _chromium_wrapper(directory: Path, nice: int) -> str:
 def _open_tabs(browser: Any, url: str, tabs: int, timeout: float) -> tuple[list[Any], int]:
     """`tabs` pages on the view; how many show hair (a hair node drawn) within `timeout`."""
     pages = []
+    deadline = time.monotonic() + timeout  # for all the tabs together
     for _ in range(tabs):
         page = browser.new_page(viewport={"width": 800, "height": 600})
-        page.goto(url, wait_until="domcontentloaded", timeout=timeout * 1000)
+        try:
+            left = max(1.0, deadline - time.monotonic())
+            page.goto(url, wait_until="commit", timeout=left * 1000)
+        except Exception:  # a starved browser: the tab still loads while we measure
+            pass
         pages.append(page)
     shown = 0
-    deadline = time.monotonic() + timeout
     for page in pages:
         try:
             left = max(1.0, deadline - time.monotonic())
