@@ -7,7 +7,7 @@ import pytest
 
 from sim.kernels.constraints import place_roots
 from sim.kernels.implicit import C_D, C_E, C_F, C_R, C_ROWS, lane_block_cholesky
-from sim.kernels.lanes import LANES
+from sim.kernels.lanes import SWEEP_LANES as LANES
 from sim.scene import parse_scene
 from sim.simulation import Simulation
 from tests.reference import forces_ref as ref

@@ -32,13 +32,13 @@ from sim.kernels.forces import (
     lane_forces,
 )
 from sim.kernels.lanes import (
-    LANES,
     Q_DAMPING,
     Q_DRAG,
     Q_MASS,
     Q_REST,
     Q_ROWS,
     Q_STRETCH,
+    SWEEP_LANES,
     W_LEN,
     W_T,
     X_AIR,
@@ -84,12 +84,12 @@ C_ROWS = 30
 @njit(cache=True, nogil=True)
 def _ci(base, row, lane):
     """Index of a slot's row for one lane (base: the slot's first index, unsigned)."""
-    return base + np.uint64(row * LANES) + lane
+    return base + np.uint64(row * SWEEP_LANES) + lane
 
 
 @njit(cache=True, nogil=True)
 def _slot(s):
-    return np.uint64(s * C_ROWS * LANES)
+    return np.uint64(s * C_ROWS * SWEEP_LANES)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -338,7 +338,7 @@ def lane_block_cholesky(nl, n, chol, ok):  # outputs: chol (factors, solution), 
     unl = np.uint64(nl)
     for s in (0, 1, n + 1, n + 2):  # padding: identity factors, zero blocks and solution
         base = _slot(s)
-        for lane in range(LANES):
+        for lane in range(SWEEP_LANES):
             ul = np.uint64(lane)
             for r in range(C_ROWS):
                 chol[_ci(base, r, ul)] = 0.0

@@ -23,7 +23,6 @@ from sim.kernels.forces import (
     lane_forces,
 )
 from sim.kernels.lanes import (
-    LANES,
     Q_BEND,
     Q_DAMPING,
     Q_DRAG,
@@ -32,6 +31,7 @@ from sim.kernels.lanes import (
     Q_REST,
     Q_ROWS,
     Q_STRETCH,
+    SWEEP_LANES,
     W_COMMON,
     W_LEN,
     W_R,
@@ -242,7 +242,7 @@ def _unit(ex, ey, ez):
     return ex * inv, ey * inv, ez * inv, inv
 
 
-# rows of the bending projection's per-vertex scratch (one LANES-wide row each, at
+# rows of the bending projection's per-vertex scratch (one SWEEP_LANES-wide row each, at
 # compile-time offsets so that the vectoriser sees the rows apart): tangent and 1 / length
 # of segments i and i-1, the constraint value, the kink size and its angle factor, the
 # multiplier change, the moves of vertices i-1, i, i+1 (3 each)
@@ -254,7 +254,7 @@ T_ROWS = 25
 @njit(cache=True, nogil=True)
 def _ti(row, lane):
     """Index of (row, lane) in the bending scratch (lane unsigned, as in the sweeps)."""
-    return np.uint64(row * LANES) + lane
+    return np.uint64(row * SWEEP_LANES) + lane
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -266,7 +266,7 @@ def _store3(t, row, lane, a, b, c):  # outputs: t
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
-    # outputs: x (positions), w (W_LAM_BEND), t (scratch, T_ROWS x LANES)
+    # outputs: x (positions), w (W_LAM_BEND), t (scratch, T_ROWS x SWEEP_LANES)
     """One Gauss-Seidel sweep, root to tip, of the XPBD vector constraints
     C = t_i - t_{i-1} - r_i (3 rows) at each bending vertex, lane by lane, compliance
     l_vor / EI (bend_k zero: no constraint). The rest targets (rows W_R) are zero for

@@ -40,6 +40,7 @@ __all__ = [
     "Q_REST",
     "Q_ROWS",
     "Q_STRETCH",
+    "SWEEP_LANES",
     "W_COMMON",
     "W_INV_L",
     "W_LEN",
@@ -60,7 +61,10 @@ __all__ = [
     "store_lanes",
 ]
 
-LANES = 8  # strands per group: two AVX2 vectors of float64, or one AVX-512 vector
+LANES = 8  # strands per group of the flat stages: two AVX2 vectors of float64
+# strands per group of the sweeps along a strand (the XPBD bending sweep, the implicit
+# factorisation): each vertex's lane loop is short, so wider groups spread its overhead
+SWEEP_LANES = 16
 
 # rows of the lane-major static data (model dtype, built once by the solver)
 Q_MASS, Q_INV_MASS, Q_DAMPING, Q_DRAG, Q_REST, Q_STRETCH, Q_BEND = 0, 1, 2, 3, 4, 5, 6

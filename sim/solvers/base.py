@@ -37,14 +37,14 @@ class Solver:
         self.bend_target = np.zeros((V, 3), dtype=dt)
         self._no_flags = np.zeros(0, dtype=np.uint8)
 
-    def _lanes(self, work_rows: int, state_rows: int) -> None:
+    def _lanes(self, work_rows: int, state_rows: int, lanes: int = LANES) -> None:
         """Lane groups (sim.kernels.lanes), the model's per-vertex data in lane-major rows
         (mass, inv_mass, damping, drag, rest_length, stretch_k, bend_k with zeros where a
         vertex does not bend, bend_rest x 3) and per-partition lane scratch: work_rows of
-        float64 and state_rows of the model dtype."""
+        float64 and state_rows of the model dtype; groups of up to ``lanes`` strands."""
         m = self.model
         so = m.strand_offsets
-        self.groups, self.partition_groups = lane_groups(so, m.partition_strand_offsets)
+        self.groups, self.partition_groups = lane_groups(so, m.partition_strand_offsets, lanes)
         bend_k = m.vertex_bend_k.copy()
         bend_k[so[1:] - 1] = 0.0  # the tip has no bending
         if not m.clamped:
@@ -54,10 +54,10 @@ class Solver:
             m.segment_rest_length, m.segment_stretch_k, bend_k, m.vertex_bend_rest,
         ]).astype(m.dtype)  # fmt: skip
         self.lane_param = lane_major(rows, so, self.groups)
-        P, width = m.partition_count, (m.max_strand_vertices + 1) * LANES
+        P, width = m.partition_count, (m.max_strand_vertices + 1) * lanes
         self.lane_work = np.zeros((P, work_rows, width))
         self.lane_state = np.zeros((P, state_rows, width), dtype=m.dtype)
-        self.lane_flags = np.zeros((P, LANES), dtype=np.uint8)
+        self.lane_flags = np.zeros((P, lanes), dtype=np.uint8)
 
     def step(
         self,

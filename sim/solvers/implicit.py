@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim.kernels.implicit import C_ROWS, W_IMPLICIT_ROWS, step_implicit
-from sim.kernels.lanes import LANES, X_ROWS
+from sim.kernels.lanes import SWEEP_LANES, X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -18,11 +18,11 @@ class SolverImplicit(Solver):
 
     def __init__(self, model: Model) -> None:
         super().__init__(model)
-        self._lanes(work_rows=W_IMPLICIT_ROWS, state_rows=X_ROWS)
+        self._lanes(work_rows=W_IMPLICIT_ROWS, state_rows=X_ROWS, lanes=SWEEP_LANES)
         P = model.partition_count
         slots = model.max_strand_vertices + 3
-        self.chol = np.zeros((P, slots * C_ROWS * LANES))
-        self.solved = np.zeros((P, LANES), dtype=np.uint8)
+        self.chol = np.zeros((P, slots * C_ROWS * SWEEP_LANES))
+        self.solved = np.zeros((P, SWEEP_LANES), dtype=np.uint8)
         self.partition_failures = np.zeros(P, dtype=np.int64)
         self.failures = 0  # strands whose system was not positive definite (kept explicit)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim.kernels.integrate import T_ROWS, W_PBD_ROWS, step_pbd
-from sim.kernels.lanes import LANES, X_ROWS
+from sim.kernels.lanes import SWEEP_LANES, X_ROWS
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -19,8 +19,8 @@ class SolverPbd(Solver):
     def __init__(self, model: Model, *, iterations: int = 4) -> None:
         super().__init__(model)
         self.iterations = iterations
-        self._lanes(work_rows=W_PBD_ROWS, state_rows=X_ROWS)
-        self.bend_scratch = np.zeros((model.partition_count, T_ROWS * LANES))
+        self._lanes(work_rows=W_PBD_ROWS, state_rows=X_ROWS, lanes=SWEEP_LANES)
+        self.bend_scratch = np.zeros((model.partition_count, T_ROWS * SWEEP_LANES))
 
     def step(
         self,
