@@ -157,6 +157,7 @@ class Simulation:
         self.air_vel = np.zeros((V, 3), dtype=model.dtype)
         self.root_pos = np.zeros((S, 3))
         self.root_frame = np.zeros((S, 3, 3))
+        self._roots_pose = b""  # base pose root_pos / root_frame were placed at
         self.pos_before = np.zeros((V, 3), dtype=model.dtype)
         self._bad = np.zeros(S, dtype=np.uint8)
         self._depth = np.zeros(P)
@@ -361,9 +362,13 @@ class Simulation:
             else:
                 bp, bq = p0 + u * (p1 - p0), quat_slerp(q0, q1, u)
             R = quat_to_matrix(bq)
-            place_roots(
-                m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos, self.root_frame
-            )
+            pose = np.asarray(bp, dtype=np.float64).tobytes() + np.asarray(bq).tobytes()
+            if pose != self._roots_pose:  # a resting base keeps its roots: no kernel launch
+                place_roots(
+                    m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos,
+                    self.root_frame,
+                )  # fmt: skip
+                self._roots_pose = pose
             # without a collider the solver finishes each strand in its own pass (c, d)
             finish = collider is None
             bad = self.solver.step(
