@@ -409,11 +409,6 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
                 wn * (b01 * d0 + b11 * d1 + b12 * d2),
                 wn * (b02 * d0 + b12 * d1 + b22 * d2),
             )  # fmt: skip
-        for lane in range(unl):
-            c = c0 + lane
-            l0[c] += t[_ti(T_DLAM, lane)]
-            l1[c] += t[_ti(T_DLAM + 1, lane)]
-            l2[c] += t[_ti(T_DLAM + 2, lane)]
         if i > 0:
             for lane in range(unl):
                 c = c0 + lane - unl
@@ -422,6 +417,9 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
                 x2[c] += t[_ti(T_PREV + 2, lane)]
         for lane in range(unl):
             c = c0 + lane
+            l0[c] += t[_ti(T_DLAM, lane)]
+            l1[c] += t[_ti(T_DLAM + 1, lane)]
+            l2[c] += t[_ti(T_DLAM + 2, lane)]
             x0[c] -= t[_ti(T_CUR, lane)]
             x1[c] -= t[_ti(T_CUR + 1, lane)]
             x2[c] -= t[_ti(T_CUR + 2, lane)]

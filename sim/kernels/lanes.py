@@ -8,11 +8,17 @@ operations a lone strand would, in the same order (no reduction across lanes, no
 fastmath), so a strand's result does not depend on its group, its partition or the
 thread count.
 
-What keeps the loops vectorisable (checked in tests/test_lanes.py): every loop index
-starts at 0 (neighbours are reached through views such as ``x[nl:]``), since an index
-that might be negative gets a wraparound select that stops the vectoriser; arrays a loop
-writes are separate 1D arrays; kernels use the numpy error model (a division by zero
-gives inf or nan, which the non-finite guard catches, instead of raising).
+What keeps the loops vectorisable (found by reading the generated code; a loop that
+breaks one rule silently runs scalar and 3-4x slower): every loop index starts at 0
+(neighbours are reached through views such as ``x[nl:]``, sweeps along a strand use
+unsigned lane indices), since an index that might be negative gets a wraparound select
+that stops the vectoriser; arrays a loop writes are separate 1D rows, few per loop;
+row blocks are C-contiguous (a strided 2D slice makes every access strided); per-vertex
+scratch of the sweeps sits at compile-time row offsets (SWEEP_LANES wide); calls inside
+a vector loop are small enough to be inlined, and the rare closed-form angle factor
+(asin, sin) runs in a separate fix-up pass; kernels use the numpy error model (a
+division by zero gives inf or nan, which the non-finite guard catches, instead of
+raising).
 
 Layout: ``lane_groups`` cuts each partition's strands into groups (row g: first strand,
 lane count nl, vertex count n, offset of the group in lane-major arrays); static
