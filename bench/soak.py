@@ -25,7 +25,6 @@ import json
 import math
 import os
 import random
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,17 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from bench.bench_service import _free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 
 GROWTH_LIMIT = 0.05
 STEADY_BAND = 0.25
 WINDOW_S = 10.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def cpu_seconds(pid: int) -> float:

@@ -17,6 +17,36 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
 
 
+# A nodding ellipsoid head (scripted base, collisions in a moving frame), float64, 40
+# strands: the scene of the worker and fault tests.
+NODDING = """
+[simulation]
+integrator = "implicit"
+frame_rate = 60
+substeps = 2
+dtype = "float64"
+[wind]
+velocity = [0.0, -1.0, 0.0]
+turbulence = 0.3
+[hair]
+preset = "wisp"
+length = 0.2
+segments = 10
+[base]
+kind = "ellipsoid"
+center = [0.0, 0.0, 1.6]
+semi_axes = [0.08, 0.10, 0.115]
+phi = [0.0, 2.0]
+theta = [0.0, 6.283185307179586]
+strand_count = 40
+seed = 3
+[base.motion]
+kind = "nod"
+amplitude = 0.4
+frequency = 1.5
+"""
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free now."""
     with socket.socket() as s:

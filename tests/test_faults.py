@@ -39,36 +39,11 @@ from sim.frame import decode_frame, encode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
 from tests import processes
-from tests.processes import free_port
+from tests.processes import NODDING, free_port
 
 # A nodding head (scripted base, collisions in a moving frame), float32 so that the float32
 # frames on the wire are the simulation's own numbers: comparisons are bit for bit.
-SCENE = """
-[simulation]
-integrator = "implicit"
-frame_rate = 60
-substeps = 2
-dtype = "float32"
-[wind]
-velocity = [0.0, -1.0, 0.0]
-turbulence = 0.3
-[hair]
-preset = "wisp"
-length = 0.2
-segments = 10
-[base]
-kind = "ellipsoid"
-center = [0.0, 0.0, 1.6]
-semi_axes = [0.08, 0.10, 0.115]
-phi = [0.0, 2.0]
-theta = [0.0, 6.283185307179586]
-strand_count = 40
-seed = 3
-[base.motion]
-kind = "nod"
-amplitude = 0.4
-frequency = 1.5
-"""
+SCENE = NODDING.replace('dtype = "float64"', 'dtype = "float32"')
 
 
 class Proc(processes.Proc):

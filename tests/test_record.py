@@ -304,8 +304,7 @@ def test_full_disk_stops_recording_and_the_simulation_runs_on(
 
 
 def test_dev_full_is_a_real_enospc(caplog: pytest.LogCaptureFixture) -> None:
-    if not os.path.exists("/dev/full"):
-        pytest.skip("no /dev/full")
+    assert os.path.exists("/dev/full"), "Linux's /dev/full is the real ENOSPC under test"
     caplog.set_level(logging.ERROR, logger="hairsim.record")
     made, sink = record("/dev/full", 5)
     assert len(made) == 6
@@ -413,9 +412,10 @@ def test_cli_record_user_errors(tmp_path: Path, args: list[str], message: str) -
 
 
 def test_serve_hooks_record_a_loop(tmp_path: Path) -> None:
-    loop_module = pytest.importorskip("server.loop")
+    from server.loop import Loop
+
     sim = Simulation(load_scene(SCENE))
-    loop = loop_module.Loop(sim, warm_up=True)
+    loop = Loop(sim, warm_up=True)
     control = RecordControl(loop, directory=tmp_path / "recordings")
     loop.recorder = control
     for bad in ("../x", "/etc/passwd", ".hidden", "a/b.mcap", ""):

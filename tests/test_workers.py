@@ -37,35 +37,8 @@ from sim.frame import Frame, decode_frame, encode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
 from tests import processes
+from tests.processes import NODDING
 from tests.processes import free_port as _free_port
-
-# A nodding ellipsoid head (collisions in a moving frame), float64, 40 strands.
-NODDING = """
-[simulation]
-integrator = "implicit"
-frame_rate = 60
-substeps = 2
-dtype = "float64"
-[wind]
-velocity = [0.0, -1.0, 0.0]
-turbulence = 0.3
-[hair]
-preset = "wisp"
-length = 0.2
-segments = 10
-[base]
-kind = "ellipsoid"
-center = [0.0, 0.0, 1.6]
-semi_axes = [0.08, 0.10, 0.115]
-phi = [0.0, 2.0]
-theta = [0.0, 6.283185307179586]
-strand_count = 40
-seed = 3
-[base.motion]
-kind = "nod"
-amplitude = 0.4
-frequency = 1.5
-"""
 
 # Commands before frame k (1-based): each kind of edit, including rebuilds.
 COMMANDS: dict[int, dict[str, Any]] = {

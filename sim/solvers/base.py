@@ -30,11 +30,6 @@ class Solver:
 
     def __init__(self, model: Model) -> None:
         self.model = model
-        V = model.vertex_count
-        dt = model.dtype
-        self.tangent = np.zeros((V, 3), dtype=dt)
-        self.length = np.zeros(V, dtype=dt)
-        self.bend_target = np.zeros((V, 3), dtype=dt)
         self._no_flags = np.zeros(0, dtype=np.uint8)
 
     def _lanes(self, work_rows: int, state_rows: int, lanes: int = LANES) -> None:
@@ -78,19 +73,35 @@ class Solver:
     def reset(self) -> None:
         """Forget solver memory carried between steps (after a reset of the state)."""
 
-    def _common(self) -> dict:
+    def _lane_args(
+        self,
+        state: State,
+        inputs: StepInputs,
+        dt: float,
+        length_tolerance: float,
+        bad: np.ndarray | None,
+    ) -> dict:
+        """The arguments every lane step kernel takes (sim.kernels: step_explicit,
+        step_pbd, step_implicit), for one step of ``state``."""
         m = self.model
         return dict(
             strand_offsets=m.strand_offsets,
-            partition_strand_offsets=m.partition_strand_offsets,
-            mass=m.vertex_mass,
-            inv_mass=m.vertex_inv_mass,
-            rest_length=m.segment_rest_length,
-            stretch_k=m.segment_stretch_k,
-            bend_k=m.vertex_bend_k,
-            bend_rest=m.vertex_bend_rest,
-            damping=m.vertex_damping,
-            drag=m.vertex_drag,
+            groups=self.groups,
+            partition_group_offsets=self.partition_groups,
+            lane_param=self.lane_param,
             clamped=m.clamped,
             curved=m.has_rest_curvature,
+            gravity=inputs.gravity,
+            air_vel=inputs.air_vel,
+            root_pos=inputs.root_pos,
+            root_frame=inputs.root_frame,
+            h=float(dt),
+            length_tolerance=float(length_tolerance),
+            finish=bad is not None,
+            work=self.lane_work,
+            lane_state=self.lane_state,
+            flags=self.lane_flags,
+            pos=state.vertex_pos,
+            vel=state.vertex_vel,
+            bad=self._no_flags if bad is None else bad,
         )

@@ -31,27 +31,8 @@ class SolverPbd(Solver):
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
     ) -> int:
-        m = self.model
         return step_pbd(
-            strand_offsets=m.strand_offsets,
-            groups=self.groups,
-            partition_group_offsets=self.partition_groups,
-            lane_param=self.lane_param,
-            clamped=m.clamped,
-            curved=m.has_rest_curvature,
-            gravity=inputs.gravity,
-            air_vel=inputs.air_vel,
-            root_pos=inputs.root_pos,
-            root_frame=inputs.root_frame,
-            h=float(dt),
+            **self._lane_args(state, inputs, dt, length_tolerance, bad),
             iterations=int(self.iterations),
-            length_tolerance=float(length_tolerance),
-            finish=bad is not None,
-            work=self.lane_work,
-            lane_state=self.lane_state,
-            flags=self.lane_flags,
             bend_scratch=self.bend_scratch,
-            pos=state.vertex_pos,
-            vel=state.vertex_vel,
-            bad=self._no_flags if bad is None else bad,
         )
