@@ -318,6 +318,21 @@ def test_two_tabs_share_one_simulation_then_one_browser_disconnects(
         frames_before = loop.frames
         for i in range(4):
             press(ta if i % 2 else tb, "ArrowLeft", times=3)
+
+        def agreed() -> bool:
+            # The two browsers' messages reach the server in either order: whichever it
+            # applies last, the simulation and both tabs end up on that one value.
+            shown = {ta.get_attribute("aria-valuenow"), tb.get_attribute("aria-valuenow")}
+            return len(shown) == 1 and abs(float(shown.pop()) - service.sim.control.turbulence) < 1e-9
+
+        try:
+            _wait(agreed, 10, "both tabs and the simulation agree")
+        except AssertionError:
+            raise AssertionError(
+                f"A {ta.get_attribute('aria-valuenow')} B {tb.get_attribute('aria-valuenow')} "
+                f"sim {service.sim.control.turbulence} handle {view.controls.turbulence.value}"
+            ) from None
+        assert service.sim.control.turbulence < 1.0
         press(tb, "Home")
         _wait(lambda: service.sim.control.turbulence == 0.0, 10, "the last value wins")
         _wait(lambda: ta.get_attribute("aria-valuenow") == "0", 10, "tab A shows the last value")

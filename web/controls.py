@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import viser
+from viser._messages import GuiUpdateMessage
 
 log = logging.getLogger("hairsim.web")
 
@@ -315,6 +316,7 @@ class Controls:
         self.settings: dict[str, Any] = {}
         self._touched: dict[str, float] = {}
         self._lock = threading.Lock()
+        self._callbacks = threading.Lock()  # viser runs callbacks on a thread pool
         gui = server.gui
         s = settings
         speed, az, el = wind_to_polar(s.get("wind", {}).get("velocity", (0, 0, 0)))
@@ -558,7 +560,10 @@ class Controls:
                 with self._lock:
                     self._touched[str(id(target))] = time.monotonic()
             try:
-                fn(event)
+                # One at a time: each reads the handle's current value and queues it, so
+                # the command queued last carries the value the server holds last.
+                with self._callbacks:
+                    fn(event)
             except Exception as exc:
                 log.warning("GUI callback failed: %s", exc, exc_info=True)
                 self.set_status(f"error: {exc}", ok=False)
@@ -722,6 +727,20 @@ class Controls:
         with self._lock:
             return now - self._touched.get(str(id(handle)), -1e9) > SYNC_HOLD_S
 
+    def _settle(self, handle: Any) -> None:
+        """Once edits of a control have gone quiet, send its value to every tab.
+
+        viser echoes a tab's edit to the other tabs only, and each tab sends its edits
+        late (throttled); when two tabs edit one control at once, the tab whose edit the
+        server applied first can keep showing it after the other tab's edit won."""
+        with self._lock:
+            if self._touched.pop(str(id(handle)), None) is None:
+                return
+        impl = handle._impl  # viser has no public "resend to all" for an unchanged value
+        impl.gui_api._websock_interface.queue_message(
+            GuiUpdateMessage(impl.uuid, {"value": handle.value})
+        )
+
     def sync(self, settings: dict[str, Any], *, force: bool = False) -> None:
         """Show applied settings in the controls (not ones a person touched just now)."""
         if not self.live:
@@ -733,8 +752,12 @@ class Controls:
         self.settings = merged
 
         def put(handle: Any, value: Any) -> None:
-            if (force or self._free(handle, now)) and handle.value != value:
+            if not (force or self._free(handle, now)):
+                return
+            if handle.value != value:
                 handle.value = value
+            else:
+                self._settle(handle)
 
         wind = merged.get("wind", {})
         if "velocity" in wind:
