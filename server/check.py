@@ -57,12 +57,15 @@ def run_check(
             "strands": sim.model.strand_count,
             "vertices": sim.model.vertex_count,
             "nonfinite_resets": sim.stats.nonfinite_resets,
+            "runaway_resets": sim.stats.runaway_resets,
             **m,
         }
     )
     checks = [
         ("finite", finite and sim.stats.nonfinite_resets == 0,
          f"{sim.stats.nonfinite_resets} strand reset(s) for non-finite values"),
+        ("bounded", sim.stats.runaway_resets == 0,
+         f"{sim.stats.runaway_resets} strand reset(s) for a finite blow-up"),
         ("max_stretch", m["max_stretch"] <= max_stretch,
          f"max stretch {m['max_stretch']:.3g} (limit {max_stretch:g})"),
         ("max_penetration", m["max_penetration"] <= max_penetration,

@@ -104,6 +104,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         "vertex_steps_per_s": sim.model.vertex_count * sim.stats.steps / wall if wall > 0 else 0,
         **measures,
         "nonfinite_resets": sim.stats.nonfinite_resets,
+        "runaway_resets": sim.stats.runaway_resets,
         "solver_failures": sim.stats.solver_failures,
         "warnings": sim.stats.warnings,
     }

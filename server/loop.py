@@ -361,7 +361,14 @@ class Loop:
                 return reply
             if not edit:
                 return reply
-        return {**reply, **self._enqueue(edit)}
+        reply = {**reply, **self._enqueue(edit)}
+        if reply.get("ok") and ("dt" in edit or "integrator" in edit):
+            check = getattr(self.sim, "check_stability", None)
+            warnings = check(edit.get("integrator"), edit.get("dt")) if check else []
+            if warnings:  # accepted (a study may want it), but said, and the guard holds it
+                reply["warning"] = warnings[0]
+                log.warning("accepted command %s: %s", edit, warnings[0])
+        return reply
 
     def _record(self, edit: dict[str, Any]) -> dict[str, Any]:
         recorder = self.recorder
@@ -578,7 +585,7 @@ class Loop:
             "vertices": int(sim.model.vertex_count),
             # a blow-up that overflows (inf) reads as the largest float: stats stay valid JSON
             **{k: min(float(v), sys.float_info.max) for k, v in self._measures.items()},
-            "resets": int(sim.stats.nonfinite_resets),
+            "resets": int(sim.stats.nonfinite_resets + sim.stats.runaway_resets),
             "steps": int(sim.stats.steps),
             "paused": paused,
             "dropped_frames": int(self.sinks.dropped),

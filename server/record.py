@@ -1117,6 +1117,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                         "steps": sim.stats.steps,
                         "step_ms": sim.stats.step_seconds * 1e3,
                         "nonfinite_resets": sim.stats.nonfinite_resets,
+                        "runaway_resets": sim.stats.runaway_resets,
                         "frames_dropped": sink.frames_dropped,
                         **sim.measure(),
                     },

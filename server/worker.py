@@ -173,7 +173,7 @@ class SimulationPartial(Simulation):
             "frame_index": int(self.frame_index),
             "pending_frames": int(self._pending_frames),
             "steps": int(self.stats.steps),
-            "resets": int(self.stats.nonfinite_resets),
+            "resets": int(self.stats.nonfinite_resets + self.stats.runaway_resets),
             "vertex_range": [a, b],
             "vertex_count": int(self.model.vertex_count),
         }
@@ -209,7 +209,8 @@ class SimulationPartial(Simulation):
         self.frame_index = int(scalars["frame_index"])
         self._pending_frames = int(scalars["pending_frames"])
         self.stats.steps = int(scalars["steps"])
-        self.stats.nonfinite_resets = int(scalars["resets"])
+        # a checkpoint carries the guard's resets of both kinds as one count
+        self.stats.nonfinite_resets, self.stats.runaway_resets = int(scalars["resets"]), 0
         self.solver.reset()
 
 
@@ -347,7 +348,7 @@ def encode_part(
         a,
         b - a,
         sim.full_model.vertex_count,
-        int(sim.stats.nonfinite_resets),
+        int(sim.stats.nonfinite_resets + sim.stats.runaway_resets),  # guard resets, both kinds
         int(sim.stats.steps),
         *np.asarray(frame.base_pos, dtype=np.float64).tolist(),
         *np.asarray(frame.base_quat, dtype=np.float64).tolist(),
@@ -1033,6 +1034,7 @@ class SimulationDistributed:
             self._index, self._time = head.index, head.time
             self._base = (head.base_pos, head.base_quat)
             self.stats.steps = max(p.steps for p in ordered)
+            # the workers report the guard's resets of both kinds as one count
             self.stats.nonfinite_resets = sum(p.resets for p in ordered)
             if not math.isnan(head.measures[0]):
                 self._measures = {

@@ -34,6 +34,7 @@ from sim.kernels.constraints import (
     constrain_lengths,
     correct_velocities,
     find_nonfinite_strands,
+    find_runaway_strands,
     gust_modes,
     measure_strands,
     place_roots,
@@ -51,6 +52,9 @@ TOPOLOGY_KEYS = ("length", "segments")
 # hair is carried along rigidly instead of being dragged through the base
 TELEPORT_DISTANCE = 0.25  # [m] per frame (15 m/s at 60 frames/s)
 TELEPORT_ANGLE = math.pi / 3  # [rad] per frame
+# the guard resets a strand that is non-finite, or finite but blown up: a vertex faster
+# than this (hair in a storm on a fast head moves at tens of m/s), or stretched past 100 %
+RUNAWAY_SPEED = 1000.0  # [m/s]
 PROPERTY_KEYS = ("mass_per_length", "bend_stiffness", "stretch_stiffness", "damping", "drag")
 
 
@@ -58,7 +62,8 @@ PROPERTY_KEYS = ("mass_per_length", "bend_stiffness", "stretch_stiffness", "damp
 class StepStats:
     frames: int = 0
     steps: int = 0
-    nonfinite_resets: int = 0
+    nonfinite_resets: int = 0  # strands the guard reset for a non-finite value
+    runaway_resets: int = 0  # ... for a finite blow-up (see RUNAWAY_SPEED)
     solver_failures: int = 0
     collisions: int = 0  # vertex push-outs, summed
     max_push: float = 0.0  # [m] largest push-out in the last frame
@@ -196,15 +201,18 @@ class Simulation:
             f"{float(dist.max() - margin):.3g} m) and were moved out with their strands"
         ]
 
-    def check_stability(self) -> list[str]:
-        """Warnings about the chosen step: explicit past its stability limit."""
+    def check_stability(self, integrator: str | None = None, dt: float | None = None) -> list[str]:
+        """Warnings about the chosen step (or the one an edit would choose): explicit past
+        its stability limit."""
         sim = self.spec.simulation
-        if sim.integrator != "explicit":
+        integrator = sim.integrator if integrator is None else integrator
+        dt = sim.dt if dt is None else dt
+        if integrator != "explicit":
             return []
         limit = stable_dt(self.model)
-        if sim.dt > limit:
+        if dt > limit:
             return [
-                f"explicit integrator: dt = {sim.dt:.3g} s exceeds its stability limit "
+                f"explicit integrator: dt = {dt:.3g} s exceeds its stability limit "
                 f"{limit:.3g} s (from stiffness and mass); the run will blow up and strands "
                 f"will be reset: use dt <= {limit:.3g} s, more substeps, or 'implicit'/'pbd'"
             ]
@@ -402,9 +410,14 @@ class Simulation:
                     self._bad,
                 )  # fmt: skip
             if bad:
-                self._reset_strands(np.flatnonzero(self._bad), R, bp)
+                self._reset_strands(np.flatnonzero(self._bad), R, bp, "non-finite values")
             st.time += h
             self.stats.steps += 1
+        if steps and find_runaway_strands(
+            m.strand_offsets, m.partition_strand_offsets, m.strand_length, self.root_pos,
+            st.vertex_pos, st.vertex_vel, RUNAWAY_SPEED, self._bad,
+        ):  # fmt: skip
+            self._reset_strands(np.flatnonzero(self._bad), R, bp, "a finite blow-up")
         self.stats.frames += 1
         self.stats.solver_failures = getattr(self.solver, "failures", 0)
         dt_wall = time.perf_counter() - t0
@@ -428,19 +441,22 @@ class Simulation:
         self.solver.reset()
         log.info("base teleported by %.3g m: hair carried along", float(np.linalg.norm(p1 - p0)))
 
-    def _reset_strands(self, strands: np.ndarray, R: np.ndarray, p: np.ndarray) -> None:
+    def _reset_strands(self, strands: np.ndarray, R: np.ndarray, p: np.ndarray, why: str) -> None:
         m, st = self.model, self.state
         for s in strands:
             a, b = m.strand_offsets[s], m.strand_offsets[s + 1]
             st.vertex_pos[a:b] = m.vertex_rest_local[a:b] @ R.T + p
             st.vertex_vel[a:b] = 0.0
-        self.stats.nonfinite_resets += len(strands)
+        if why == "non-finite values":
+            self.stats.nonfinite_resets += len(strands)
+        else:
+            self.stats.runaway_resets += len(strands)
         self.solver.reset()
         now = time.monotonic()
         if now - self._last_reset_log > 5.0:  # rate-limited: a blow-up must not flood the log
             log.warning(
-                "reset %d strand(s) with non-finite values (%d so far)",
-                len(strands), self.stats.nonfinite_resets,
+                "reset %d strand(s) with %s (%d non-finite, %d blown up so far)",
+                len(strands), why, self.stats.nonfinite_resets, self.stats.runaway_resets,
             )  # fmt: skip
             self._last_reset_log = now
 

@@ -323,7 +323,9 @@ def test_two_tabs_share_one_simulation_then_one_browser_disconnects(
             # The two browsers' messages reach the server in either order: whichever it
             # applies last, the simulation and both tabs end up on that one value.
             shown = {ta.get_attribute("aria-valuenow"), tb.get_attribute("aria-valuenow")}
-            return len(shown) == 1 and abs(float(shown.pop()) - service.sim.control.turbulence) < 1e-9
+            return (
+                len(shown) == 1 and abs(float(shown.pop()) - service.sim.control.turbulence) < 1e-9
+            )
 
         try:
             _wait(agreed, 10, "both tabs and the simulation agree")

@@ -19,10 +19,10 @@ def test_passing_scene_writes_both_reports(tmp_path) -> None:
     assert res.returncode == 0, res.stderr
     report = json.loads(rep.read_text())
     assert report["passed"] and {c["name"] for c in report["checks"]} == {
-        "finite", "max_stretch", "max_penetration"}  # fmt: skip
+        "finite", "bounded", "max_stretch", "max_penetration"}  # fmt: skip
     assert report["max_stretch"] < 1e-3 and report["real_time_factor"] > 0
     suite = ET.parse(junit).getroot()
-    assert suite.get("tests") == "3" and suite.get("failures") == "0"
+    assert suite.get("tests") == "4" and suite.get("failures") == "0"
 
 
 def test_failing_limit_exits_one(tmp_path) -> None:

@@ -8,9 +8,10 @@ import numba
 import numpy as np
 import pytest
 
+from sim.kernels.constraints import find_runaway_strands
 from sim.model import partition_strands
 from sim.scene import parse_scene
-from sim.simulation import Simulation, stable_dt
+from sim.simulation import RUNAWAY_SPEED, Simulation, stable_dt
 from tests.reference import forces_ref as ref
 from tests.reference.elastica import cantilever_tip
 
@@ -183,6 +184,40 @@ def test_nonfinite_strand_is_reset_and_counted() -> None:
     assert np.all(np.isfinite(sim.state.vertex_pos)) and np.all(np.isfinite(sim.state.vertex_vel))
     np.testing.assert_allclose(sim.state.vertex_pos[a:b], sim.model.vertex_rest_local[a:b])
     assert np.abs(sim.state.vertex_pos[:a] - before[:a]).max() < 1e-3  # others go on
+
+
+def test_finite_blow_up_is_reset_and_counted() -> None:
+    base = {"kind": "explicit", "roots": [[0, 0.01 * i, 0] for i in range(4)],
+            "directions": [[1, 0, 0]]}  # fmt: skip
+    sim = make_sim(hair={"length": 0.1, "segments": 8}, simulation={"dt": 1e-3}, base=base)
+    sim.advance(5)
+    before = sim.state.vertex_pos.copy()
+    a, b = sim.model.strand_offsets[1], sim.model.strand_offsets[2]
+    sim.state.vertex_vel[b - 1, 2] = 5e4  # finite, and far past any motion of real hair
+    sim.advance(1)
+    assert (sim.stats.runaway_resets, sim.stats.nonfinite_resets) == (1, 0)
+    np.testing.assert_allclose(sim.state.vertex_pos[a:b], sim.model.vertex_rest_local[a:b])
+    assert np.abs(sim.state.vertex_pos[b:] - before[b:]).max() < 1e-3  # others go on
+    # the kernel's other two rules: over 100 % stretch, a first vertex off its root
+    m, st = sim.model, sim.state
+    flags = np.zeros(m.strand_count, dtype=np.uint8)
+    pos, vel = st.vertex_pos.copy(), np.zeros_like(st.vertex_vel)
+    args = (m.strand_offsets, m.partition_strand_offsets, m.strand_length, sim.root_pos)
+    assert find_runaway_strands(*args, pos, vel, RUNAWAY_SPEED, flags) == 0
+    pos[b + 2] += [0.0, 0.0, 0.21]  # 0.21 m from its first vertex: a 0.1 m strand
+    pos[m.strand_offsets[3] : m.strand_offsets[4]] += [0.0, 0.0, 0.11]  # rigidly off its root
+    assert find_runaway_strands(*args, pos, vel, RUNAWAY_SPEED, flags) == 2
+    assert flags.tolist() == [0, 0, 1, 1]
+
+
+def test_explicit_past_its_stability_limit_is_held_by_the_guard() -> None:
+    sim = make_sim(hair={"preset": "human"}, simulation={"integrator": "explicit", "dt": 1e-4})
+    L = sim.model.strand_length.max()
+    for _ in range(40):
+        sim.step_frame()
+        reach = np.linalg.norm(sim.state.vertex_pos - sim.state.base_pos, axis=1).max()
+        assert np.isfinite(reach) and reach < 3 * L + 0.2  # no frame leaves with a blow-up
+    assert sim.stats.runaway_resets + sim.stats.nonfinite_resets > 0
 
 
 def test_explicit_past_its_stability_limit_is_warned() -> None:

@@ -31,7 +31,7 @@ def run_checked(sim: Simulation, frames: int, *, stretch: float = 0.02) -> None:
         sim.step_frame()
     m = sim.measure()
     assert np.all(np.isfinite(sim.state.vertex_pos))
-    assert sim.stats.nonfinite_resets == 0
+    assert sim.stats.nonfinite_resets == 0 and sim.stats.runaway_resets == 0
     assert m["max_stretch"] <= stretch, m
     assert m["max_penetration"] <= 1e-3, m
     # bounded: no more energy than the fall from rest plus the wind's work allows
@@ -68,6 +68,7 @@ def test_storm_gust_of_fifty_metres_per_second(integrator: str) -> None:
         m = sim.measure()
         assert m["max_penetration"] <= 1e-3 and m["max_stretch"] <= 0.02, m
     assert np.all(np.isfinite(sim.state.vertex_pos)) and sim.stats.nonfinite_resets == 0
+    assert sim.stats.runaway_resets == 0
 
 
 @pytest.mark.parametrize("integrator", ["implicit", "pbd"])

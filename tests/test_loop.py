@@ -19,7 +19,7 @@ from server.loop import Loop, RefusalLog, TokenBucket
 from server.sinks import FanOut, LatestSlot, SinkLatest, SinkNull
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
-from sim.simulation import Simulation, StepStats
+from sim.simulation import Simulation, StepStats, stable_dt
 
 CALM = """
 [simulation]
@@ -460,3 +460,14 @@ def test_stats_stay_valid_json_when_a_measure_overflows(calm_path: Path) -> None
     stats = loop.stats()
     assert stats["max_speed"] == sys.float_info.max
     json.loads(json.dumps(stats, allow_nan=False))
+
+
+def test_explicit_step_past_its_limit_is_accepted_with_a_warning(calm_path: Path) -> None:
+    loop = _loop(calm_path)
+    limit = stable_dt(loop.sim.model)
+    reply = loop.submit_command({"integrator": "explicit", "dt": 20 * limit})
+    assert reply["ok"] and "exceeds its stability limit" in reply["warning"], reply
+    assert f"{limit:.3g}" in reply["warning"]  # names the step that would be stable
+    reply = loop.submit_command({"integrator": "explicit", "dt": 0.5 * limit})
+    assert reply["ok"] and "warning" not in reply, reply
+    assert "warning" not in loop.submit_command({"integrator": "implicit", "dt": 1e-3})

@@ -12,6 +12,7 @@ __all__ = [
     "constrain_lengths",
     "correct_velocities",
     "find_nonfinite_strands",
+    "find_runaway_strands",
     "length_target",
     "measure_strands",
     "place_roots",
@@ -131,6 +132,41 @@ def find_nonfinite_strands(
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
             flag = 0 if strand_is_finite(pos, vel, strand_offsets[s], strand_offsets[s + 1]) else 1
+            bad[s] = flag
+            count += flag
+    return count
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def find_runaway_strands(
+    strand_offsets, partition_strand_offsets, strand_length, root_pos, pos, vel, max_speed, bad
+):  # outputs: bad (S,) uint8
+    """Flag strands that blew up without (yet) turning non-finite: a vertex faster than
+    max_speed [m/s], a vertex farther than twice the strand's length from its first
+    vertex (more than 100 % stretch), or a first vertex a strand length off its root.
+    NaN fails every comparison, so a non-finite strand is flagged too. Returns the count."""
+    count = 0
+    v2max = max_speed * max_speed
+    for p in prange(len(partition_strand_offsets) - 1):
+        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
+            a = strand_offsets[s]
+            L = strand_length[s]
+            r2max = 4.0 * L * L
+            d0 = (
+                (pos[a, 0] - root_pos[s, 0]) ** 2
+                + (pos[a, 1] - root_pos[s, 1]) ** 2
+                + (pos[a, 2] - root_pos[s, 2]) ** 2
+            )
+            ok = d0 <= L * L
+            for i in range(a, strand_offsets[s + 1]):
+                v2 = vel[i, 0] ** 2 + vel[i, 1] ** 2 + vel[i, 2] ** 2
+                r2 = (
+                    (pos[i, 0] - pos[a, 0]) ** 2
+                    + (pos[i, 1] - pos[a, 1]) ** 2
+                    + (pos[i, 2] - pos[a, 2]) ** 2
+                )
+                ok = ok and v2 <= v2max and r2 <= r2max
+            flag = 0 if ok else 1
             bad[s] = flag
             count += flag
     return count
