@@ -5,6 +5,7 @@ Key expressions, all under ``hairsim/<name>/`` (DESIGN §4):
     frame          every frame in the wire format (sim/frame.py, docs/WIRE.md)
     stats          loop figures, JSON, once a second (`server.loop.Loop.stats`)
     info           queryable: the info object, JSON (`server.loop.info_json`)
+    settings       queryable: the applied controls, JSON (`server.loop.applied_settings`)
     control        queryable: a get whose payload is a JSON command -> the JSON reply;
                    a put of a JSON command is answered on control/reply
     control/reply  one JSON reply per command that arrived as a put
@@ -237,6 +238,10 @@ class Keys:
     @property
     def info(self) -> str:
         return f"{self.prefix}/info"
+
+    @property
+    def settings(self) -> str:
+        return f"{self.prefix}/settings"
 
     @property
     def control(self) -> str:
@@ -495,6 +500,7 @@ class Bus:
             priority=zenoh.Priority.INTERACTIVE_HIGH,
         )
         self._info_q = session.declare_queryable(self.keys.info, self._on_info)
+        self._settings_q = session.declare_queryable(self.keys.settings, self._on_settings)
         self._control_q = session.declare_queryable(self.keys.control, self._on_control_query)
         self._control_sub = session.declare_subscriber(self.keys.control, self._on_control_put)
         self.sink = SinkLatest(self._publish_frame, name=f"zenoh:{self.keys.frame}")
@@ -569,6 +575,15 @@ class Bus:
             return
         query.reply(self.keys.info, payload)
 
+    def _on_settings(self, query: zenoh.Query) -> None:
+        try:
+            payload = json.dumps(self.loop.settings(), separators=(",", ":"))
+        except Exception as exc:
+            log.exception("settings failed")
+            query.reply_err(json.dumps({"ok": False, "error": str(exc)}))
+            return
+        query.reply(self.keys.settings, payload)
+
     def close(self) -> None:
         """Stop publishing and undeclare everything (the session stays open); idempotent."""
         if self._closed:
@@ -581,6 +596,7 @@ class Bus:
         for entity in (
             self._control_sub,
             self._control_q,
+            self._settings_q,
             self._info_q,
             self._applied_pub,
             self._reply_pub,

@@ -41,7 +41,7 @@ from server.sinks import FanOut
 from sim.frame import WIRE_VERSION, Frame, encode_frame
 from sim.simulation import StepStats
 
-__all__ = ["Loop", "RefusalLog", "Stepper", "TokenBucket", "info_json"]
+__all__ = ["Loop", "RefusalLog", "Stepper", "TokenBucket", "applied_settings", "info_json"]
 
 log = logging.getLogger("hairsim.loop")
 
@@ -214,6 +214,38 @@ def info_json(
             "collision_iterations": simulation.collision_iterations,
         },
         "info_seq": info_seq,
+    }
+
+
+def applied_settings(sim: Any) -> dict[str, Any]:
+    """The applied settings of a simulation (``spec`` and ``control``), in the vocabulary
+    of the commands: what the view's controls show, and the ``settings`` queryable."""
+    spec, c = sim.spec, sim.control
+    hair = spec.hair
+    return {
+        "wind": {"velocity": [float(v) for v in c.wind_velocity], "turbulence": c.turbulence},
+        "gravity": [float(v) for v in c.gravity],
+        "hair": {
+            "bend_stiffness": hair.bend_stiffness,
+            "stretch_stiffness": hair.stretch_stiffness,
+            "damping": hair.damping,
+            "drag": hair.drag,
+            "mass_per_length": hair.mass_per_length,
+            "color": [float(v) for v in hair.color],
+            "length": hair.length,
+            "segments": hair.segments,
+        },
+        "integrator": spec.simulation.integrator,
+        "substeps": spec.simulation.substeps,
+        "dt": spec.simulation.dt,
+        "paused": bool(c.paused),
+        "base": {
+            "position": [float(v) for v in c.base_pos],
+            "orientation": [float(v) for v in c.base_quat],
+            "scripted": bool(c.base_scripted),
+        },
+        "scripted_motion": spec.base.motion.kind != "none",
+        "base_kind": spec.base.kind,
     }
 
 
@@ -605,6 +637,11 @@ class Loop:
         if callable(status):
             out["workers"] = status()
         return out
+
+    def settings(self) -> dict[str, Any]:
+        """The applied settings (`applied_settings`), read between or during frames: an
+        edit being applied shows on the next read."""
+        return applied_settings(self.sim)
 
     def info(self) -> dict[str, Any]:
         """The `info` object (see `info_json`); cached until the model or scene changes."""

@@ -181,6 +181,22 @@ def test_control_queryable_answers_ok_and_refusals(served: tuple) -> None:
     assert huge == {"ok": False, "error": "payload of 100002 bytes exceeds 16384"}
 
 
+def test_settings_queryable_shows_what_any_client_applied(served: tuple) -> None:
+    loop, bus, _, client = served
+    before = query_json(client, bus.keys.settings)
+    assert before == json.loads(json.dumps(loop.settings()))
+    assert before["integrator"] == loop.sim.spec.simulation.integrator
+    reply = loop.submit_command({"wind": {"velocity": [1.5, -2.0, 0.25]}})  # another client
+    assert reply["ok"], reply
+    deadline = time.monotonic() + 5.0
+    while loop.sim.control.wind_velocity[0] != 1.5 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    after = query_json(client, bus.keys.settings)
+    assert after["wind"]["velocity"] == [1.5, -2.0, 0.25]
+    assert after["hair"] == before["hair"] and after["gravity"] == before["gravity"]
+    loop.submit_command({"wind": {"velocity": [0.0, 0.0, 0.0]}})
+
+
 def test_control_puts_are_answered_on_control_reply(served: tuple) -> None:
     _, bus, _, client = served
     replies = RingSubscriber(client, bus.keys.control_reply, capacity=4)

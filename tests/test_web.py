@@ -390,8 +390,12 @@ def test_attach_over_zenoh(served: Any) -> None:
         _wait(lambda: served.sim.control.gravity[2] == -5.0, 10, "gravity over the bus")
         bad = source.submit_command({"gravity": [0.0, 0.0]})
         assert bad["ok"] is False and "gravity" in bad["error"]
+        # a change made by another client (here: in the server's process) shows here too
+        assert served.loop.submit_command({"wind": {"turbulence": 0.35}})["ok"]
+        _wait(lambda: view.controls.turbulence.value == 0.35, 10, "another client's change")
+        assert source.settings()["wind"]["turbulence"] == 0.35
     finally:
-        served.loop.submit_command({"gravity": [0.0, 0.0, -9.81]})
+        served.loop.submit_command({"gravity": [0.0, 0.0, -9.81], "wind": {"turbulence": 0.0}})
         view.close()
         source.close()
         client_session.close()

@@ -45,7 +45,6 @@ from web.controls import (
     CommandSender,
     Controls,
     apply_edit_to_settings,
-    settings_from_simulation,
 )
 from web.draw import HairGeometry, Shading
 from web.timeline import BusPlayer, ReplayerPlayer, Timeline
@@ -283,13 +282,10 @@ class View:
 
     # -- set-up ------------------------------------------------------------------------
     def _read_settings(self) -> dict[str, Any]:
-        """The applied settings: from the simulation in-process, else from the source's
-        `settings()`, else from the scene in `info` and the loop's stats."""
+        """The applied settings: the source's `settings()` (a loop in-process, or its
+        ``settings`` queryable over the bus), else the scene in `info` and the stats."""
         src = self.source
         try:
-            sim = getattr(src, "sim", None)
-            if sim is not None and getattr(sim, "control", None) is not None:
-                return settings_from_simulation(sim)
             if callable(getattr(src, "settings", None)):
                 settings = dict(src.settings())
                 if settings:
@@ -781,6 +777,18 @@ class BusSource:
     def stats(self) -> dict[str, Any]:
         """The last stats the service published (empty before the first)."""
         return dict(self._stats)
+
+    def settings(self) -> dict[str, Any]:
+        """The service's applied controls (its ``settings`` queryable), so that a change
+        made by any client shows here; empty when it does not answer (a replay)."""
+        from server.bus import BusError, query_json
+
+        try:
+            obj = query_json(self.session, self.keys.settings, timeout=min(self.timeout, 1.0))
+        except BusError as exc:
+            log.debug("settings query: %s", exc)
+            return {}
+        return obj if isinstance(obj, dict) else {}
 
     def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
         """Send a command as a query on ``control``; the service's reply."""

@@ -42,7 +42,6 @@ __all__ = [
     "ControlRange",
     "Controls",
     "apply_edit_to_settings",
-    "settings_from_simulation",
     "srgb_to_linear",
     "wind_from_polar",
     "wind_to_polar",
@@ -96,37 +95,6 @@ def linear_to_srgb255(rgb: Any) -> tuple[int, int, int]:
 
 
 # -- settings: the applied state the controls show ---------------------------------------
-def settings_from_simulation(sim: Any) -> dict[str, Any]:
-    """The applied settings of a `sim.simulation.Simulation`, in command vocabulary."""
-    spec, c = sim.spec, sim.control
-    hair = spec.hair
-    return {
-        "wind": {"velocity": [float(v) for v in c.wind_velocity], "turbulence": c.turbulence},
-        "gravity": [float(v) for v in c.gravity],
-        "hair": {
-            "bend_stiffness": hair.bend_stiffness,
-            "stretch_stiffness": hair.stretch_stiffness,
-            "damping": hair.damping,
-            "drag": hair.drag,
-            "mass_per_length": hair.mass_per_length,
-            "color": [float(v) for v in hair.color],
-            "length": hair.length,
-            "segments": hair.segments,
-        },
-        "integrator": spec.simulation.integrator,
-        "substeps": spec.simulation.substeps,
-        "dt": spec.simulation.dt,
-        "paused": bool(c.paused),
-        "base": {
-            "position": [float(v) for v in c.base_pos],
-            "orientation": [float(v) for v in c.base_quat],
-            "scripted": bool(c.base_scripted),
-        },
-        "scripted_motion": spec.base.motion.kind != "none",
-        "base_kind": spec.base.kind,
-    }
-
-
 def apply_edit_to_settings(settings: dict[str, Any], edit: dict[str, Any]) -> None:
     """Update a settings dict in place with an accepted command (for sources that
     cannot report their applied settings)."""
@@ -289,7 +257,7 @@ class Controls:
     Args:
         server: the viser server (GUI handles on it are shared by every tab).
         sender: queue through which every command leaves.
-        settings: the applied settings to start from (`settings_from_simulation` shape).
+        settings: the applied settings to start from (`server.loop.applied_settings` shape).
         base_position: where the gizmo starts when the settings do not say [m].
         gizmo_scale: size of the base gizmo [m].
         density_supported: whether the command vocabulary has a density command.
