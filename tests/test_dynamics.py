@@ -171,12 +171,17 @@ def test_partitions_are_balanced_by_vertex_count() -> None:
     assert per.max() - per.min() <= 2 * counts.max()
 
 
-def test_nonfinite_strand_is_reset_and_counted() -> None:
+def _four_moving_strands() -> tuple[Simulation, np.ndarray]:
+    """Four horizontal 0.1 m strands five steps after release, and their positions."""
     base = {"kind": "explicit", "roots": [[0, 0.01 * i, 0] for i in range(4)],
             "directions": [[1, 0, 0]]}  # fmt: skip
     sim = make_sim(hair={"length": 0.1, "segments": 8}, simulation={"dt": 1e-3}, base=base)
     sim.advance(5)
-    before = sim.state.vertex_pos.copy()
+    return sim, sim.state.vertex_pos.copy()
+
+
+def test_nonfinite_strand_is_reset_and_counted() -> None:
+    sim, before = _four_moving_strands()
     a, b = sim.model.strand_offsets[2], sim.model.strand_offsets[3]
     sim.state.vertex_vel[a + 3, 1] = np.nan
     sim.advance(1)
@@ -187,11 +192,7 @@ def test_nonfinite_strand_is_reset_and_counted() -> None:
 
 
 def test_finite_blow_up_is_reset_and_counted() -> None:
-    base = {"kind": "explicit", "roots": [[0, 0.01 * i, 0] for i in range(4)],
-            "directions": [[1, 0, 0]]}  # fmt: skip
-    sim = make_sim(hair={"length": 0.1, "segments": 8}, simulation={"dt": 1e-3}, base=base)
-    sim.advance(5)
-    before = sim.state.vertex_pos.copy()
+    sim, before = _four_moving_strands()
     a, b = sim.model.strand_offsets[1], sim.model.strand_offsets[2]
     sim.state.vertex_vel[b - 1, 2] = 5e4  # finite, and far past any motion of real hair
     sim.advance(1)
