@@ -17,6 +17,25 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "PYTHONUNBUFFERED": "1"}
 
 
+# Four still strands hanging from fixed roots, pbd: a cheap scene for loop and service tests.
+CALM = """
+[simulation]
+integrator = "pbd"
+frame_rate = 60
+substeps = 2
+iterations = 4
+[wind]
+velocity = [0.0, 0.0, 0.0]
+[hair]
+preset = "wisp"
+length = 0.3
+segments = 20
+[base]
+kind = "explicit"
+roots = [[0.0, 0.0, 0.0], [0.0, 0.05, 0.0], [0.0, 0.10, 0.0], [0.0, 0.15, 0.0]]
+directions = [[0.0, 0.0, -1.0]]
+"""
+
 # A nodding ellipsoid head (scripted base, collisions in a moving frame), float64, 40
 # strands: the scene of the worker and fault tests.
 NODDING = """

@@ -31,32 +31,9 @@ from sim.frame import decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
 from tests.processes import free_port as _free_port
+from tests.processes import listening_sockets
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _listening_tcp(pid: int | str = "self") -> list[tuple[str, int]]:
-    """(address hex, port) of the TCP sockets in LISTEN state that `pid` holds."""
-    import os
-
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(int(target[8:-1]))
-    out = []
-    for table in ("tcp", "tcp6"):
-        with open(f"/proc/{pid}/net/{table}") as fh:
-            next(fh)
-            for line in fh:
-                f = line.split()
-                if f[3] == "0A" and int(f[9]) in inodes:  # 0A: LISTEN
-                    address, port = f[1].split(":")
-                    out.append((address, int(port, 16)))
-    return out
 
 
 # --- configuration -------------------------------------------------------------------------
@@ -120,9 +97,9 @@ def test_no_udp_socket_and_loopback_only() -> None:
     try:
         assert proc.stdout is not None and proc.stdin is not None
         udp = json.loads(proc.stdout.readline())
-        listening = _listening_tcp(proc.pid)
+        listening = listening_sockets(proc.pid)
         assert process_udp_sockets(proc.pid) == [] and udp == []
-        assert listening == [("0100007F", port)], listening  # 127.0.0.1 only
+        assert listening == [("127.0.0.1", port)], listening  # 127.0.0.1 only
         proc.stdin.write("\n")
         proc.stdin.flush()
         assert proc.wait(10) == 0

@@ -20,25 +20,7 @@ from server.sinks import FanOut, LatestSlot, SinkLatest, SinkNull
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation, StepStats, stable_dt
-
-CALM = """
-[simulation]
-integrator = "pbd"
-frame_rate = 60
-substeps = 2
-iterations = 4
-[wind]
-velocity = [0.0, 0.0, 0.0]
-[hair]
-preset = "wisp"
-length = 0.3
-segments = 20
-[base]
-kind = "explicit"
-roots = [[0.0, 0.0, 0.0], [0.0, 0.05, 0.0], [0.0, 0.10, 0.0], [0.0, 0.15, 0.0]]
-directions = [[0.0, 0.0, -1.0]]
-"""
-
+from tests.processes import CALM
 
 SMALL_HEAD = """
 [simulation]

@@ -26,26 +26,8 @@ from server.loop import Loop
 from sim.frame import Frame, decode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
-from tests.processes import ENV, ROOT, Proc, listening_sockets
+from tests.processes import CALM, ENV, ROOT, Proc, listening_sockets
 from tests.processes import free_port as _free_port
-
-CALM = """
-[simulation]
-integrator = "pbd"
-frame_rate = 60
-substeps = 2
-iterations = 4
-[wind]
-velocity = [0.0, 0.0, 0.0]
-[hair]
-preset = "wisp"
-length = 0.3
-segments = 20
-[base]
-kind = "explicit"
-roots = [[0.0, 0.0, 0.0], [0.0, 0.05, 0.0], [0.0, 0.10, 0.0], [0.0, 0.15, 0.0]]
-directions = [[0.0, 0.0, -1.0]]
-"""
 
 
 def _big_scene(strands: int = 400, segments: int = 63) -> str:
