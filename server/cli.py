@@ -135,6 +135,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from bench import engine
 
         return engine.main(quick=args.quick, as_json=args.json)
+    if args.what == "peers":
+        from bench import peers
+
+        return peers.main(quick=args.quick, out_dir=args.out, as_json=args.json)
     from bench import accuracy
 
     return accuracy.main(quick=args.quick, out_dir=args.out, as_json=args.json)
@@ -186,10 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
         "without Numba's cache. accuracy: work-precision chart (error against wall time per "
         "simulated second) of every integrator on a released strand and a head in a gust, "
         "and the cantilever's spatial convergence; writes accuracy.json and "
-        "work_precision.png to --out. --quick runs a reduced set.",
+        "work_precision.png to --out. peers: the released hair and the cantilever in hairsim, "
+        "PyElastica and MuJoCo's 1D flex rod with the same physics (needs the extras: uv sync "
+        "--extra peers); writes peers.json and peers.png to --out. --quick runs a reduced set.",
     )
-    bench.add_argument("what", choices=("engine", "accuracy"), help="which benchmark")
-    bench.add_argument("--out", default="docs/img", help="accuracy: folder for JSON and PNG")
+    bench.add_argument("what", choices=("engine", "accuracy", "peers"), help="which benchmark")
+    bench.add_argument("--out", default="docs/img", help="accuracy, peers: folder for JSON and PNG")
     bench.add_argument("--quick", action="store_true", help="reduced set (under a minute)")
     bench.add_argument("--json", action="store_true", help="print a JSON list of results")
     bench.set_defaults(func=cmd_bench)

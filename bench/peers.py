@@ -1,0 +1,614 @@
+"""Peers on the same chart: hairsim beside PyElastica and MuJoCo 4's 1D flex rod.
+
+    hairsim bench peers [--quick] [--out DIR]
+
+Needs the optional extras (``uv sync --extra peers`` or ``pip install 'hairsim[peers]'``);
+without them it exits with status 2 and names the missing package.
+
+One real human hair in every code (L = 0.2 m, 32 segments, EI 4e-9 N m^2, EA 13 N,
+5e-6 kg/m, g = 9.81 m/s^2, clamped horizontally at the root); the parameter mapping is
+the pure functions below (``pyelastica_params``, ``mujoco_params``), written down in
+docs/ACCURACY.md ("Peers").
+
+Cases:
+- ``cantilever``: the static sag (Gamma = 98), damping 5 /s (critical for the first
+  mode), run for ``SETTLE_S``; tip error against the elastica (tests/reference/elastica.py).
+- ``released``: released from horizontal, no damping, T = 0.2 s; tip error against a
+  hairsim run converged in space and time (explicit, 128 segments, half its stable step),
+  read at the same material points: a continuum reference, so that every code's error
+  includes its own discretisation at 32 segments, not only its time stepping.
+
+Per row: tip error / L, wall time per simulated second for 1 and for 100 strands (the
+100-strand runs are bounded in wall time; where a run is stopped early the cost is the
+measured wall time over the simulated time reached, an extrapolation the JSON marks), and
+per code the stable step (largest dt of a bounded search that stays finite and bounded on
+the released case). Writes peers.json and peers.png in DIR.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+EXTRAS = {"elastica": "pyelastica", "mujoco": "mujoco"}  # import name -> PyPI name
+INSTALL = "uv sync --extra peers  (or: pip install 'hairsim[peers]')"
+SETTLE_S = 6.0  # [s] simulated time to rest for the cantilever (e^-15 of the first mode)
+RELEASED_S = 0.2  # [s]
+STATIC_DAMPING = 5.0  # [1/s]
+DT_CAP = 1.0 / 60.0  # [s] the stable-step search looks no further than one frame
+STRAND_SPACING = 0.005  # [m] between roots along y
+POISSON_ELASTICA = 0.5  # PyElastica's default (incompressible), G = E / 3
+POISSON_MUJOCO = 0.3  # MuJoCo needs nu < 0.5; it only sets torsion, which a planar sag never loads
+ELASTICA_INERTIA_SCALE = 1e4  # static case only: see _static_pyelastica
+
+
+@dataclass(frozen=True)
+class Hair:
+    """One strand's physics, in hairsim's parameters [SI]."""
+
+    length: float = 0.2  # [m]
+    segments: int = 32
+    bend_stiffness: float = 4e-9  # EI [N m^2]
+    stretch_stiffness: float = 13.0  # EA [N]
+    mass_per_length: float = 5e-6  # mu [kg/m]
+    gravity: float = 9.81  # [m/s^2], along -z
+    damping: float = 0.0  # [1/s], force = -damping * m * v
+
+
+HAIR = Hair()
+
+
+# -- parameter mapping (pure: no peer is imported) ----------------------------------------
+def hair_radius(hair: Hair) -> float:
+    """Radius [m] of the solid circular section with both EI and EA: EI/EA = r^2 / 4."""
+    return 2.0 * math.sqrt(hair.bend_stiffness / hair.stretch_stiffness)
+
+
+def second_moment(radius: float) -> float:
+    """I = pi r^4 / 4 [m^4] of a solid circle."""
+    return math.pi * radius**4 / 4.0
+
+
+def gamma(hair: Hair) -> float:
+    """Gamma = mu g L^3 / EI, the cantilever's one dimensionless number."""
+    return hair.mass_per_length * hair.gravity * hair.length**3 / hair.bend_stiffness
+
+
+def pyelastica_params(hair: Hair) -> dict[str, float]:
+    """CosseratRod.straight_rod and damper arguments for ``hair``."""
+    r = hair_radius(hair)
+    area = math.pi * r * r
+    young = hair.stretch_stiffness / area  # = EI / I by the choice of r
+    return {
+        "n_elements": hair.segments,
+        "base_length": hair.length,
+        "base_radius": r,
+        "density": hair.mass_per_length / area,
+        "youngs_modulus": young,
+        "shear_modulus": young / (2.0 * (1.0 + POISSON_ELASTICA)),
+        "uniform_damping_constant": hair.damping,  # v *= exp(-c dt): force -c m v exactly
+        "gravity": hair.gravity,
+    }
+
+
+def mujoco_params(hair: Hair) -> dict[str, float]:
+    """flexcomp (dim 1) attributes and per-body edits for ``hair``.
+
+    MuJoCo's rod has no stretch law: edges are equality constraints (made stiff, see
+    ``_mujoco_xml``). A ghost edge of one segment behind the root is pinned to the world
+    (``pin id="0 1"``) so that the clamp holds the root tangent and the free rod is L long.
+    flexcomp gives every vertex mass/npoint; the tip is set to half a segment's mass after
+    compiling (lumped masses mu l_vor, as in hairsim and PyElastica).
+    """
+    r = hair_radius(hair)
+    seg = hair.length / hair.segments
+    m_vertex = hair.mass_per_length * seg
+    return {
+        "radius": r,
+        "young": hair.bend_stiffness / second_moment(r),
+        "poisson": POISSON_MUJOCO,
+        "spacing": seg,
+        "count": hair.segments + 2,  # ghost vertex + root + segments
+        "flexcomp_mass": m_vertex * (hair.segments + 2),
+        "vertex_mass": m_vertex,
+        "tip_mass": m_vertex / 2.0,
+        "vertex_damping": hair.damping * m_vertex,  # dof damping [N s/m] = c m
+        "tip_damping": hair.damping * m_vertex / 2.0,
+        "gravity": hair.gravity,
+    }
+
+
+def bend_stiffness_of(young: float, radius: float) -> float:
+    """EI [N m^2] a peer's modulus and radius give."""
+    return young * second_moment(radius)
+
+
+def stretch_stiffness_of(young: float, radius: float) -> float:
+    """EA [N]."""
+    return young * math.pi * radius**2
+
+
+def mass_per_length_of(density: float, radius: float) -> float:
+    """mu [kg/m] from a density [kg/m^3] and radius."""
+    return density * math.pi * radius**2
+
+
+def missing_extras() -> list[str]:
+    """PyPI names of the peer packages that cannot be imported here."""
+    return [pypi for mod, pypi in EXTRAS.items() if importlib.util.find_spec(mod) is None]
+
+
+# -- runners: one interface over the three codes -------------------------------------------
+class Runner(Protocol):
+    dt: float
+    time: float
+
+    def step(self, steps: int) -> None: ...
+    def positions(self) -> np.ndarray: ...  # [m], (strands, vertices, 3), root first
+
+
+def _roots(strands: int) -> list[list[float]]:
+    return [[0.0, STRAND_SPACING * i, 0.0] for i in range(strands)]
+
+
+class RunHairsim:
+    def __init__(self, hair: Hair, integrator: str, dt: float, strands: int) -> None:
+        from sim.scene import parse_scene
+        from sim.simulation import Simulation
+
+        doc = {
+            "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
+                           "length_tolerance": 0.0, "iterations": 4,
+                           "gravity": [0.0, 0.0, -hair.gravity]},
+            "hair": {"length": hair.length, "segments": hair.segments,
+                     "mass_per_length": hair.mass_per_length,
+                     "bend_stiffness": hair.bend_stiffness,
+                     "stretch_stiffness": hair.stretch_stiffness,
+                     "damping": hair.damping, "drag": 0.0},
+            "base": {"kind": "explicit", "roots": _roots(strands),
+                     "directions": [[1.0, 0.0, 0.0]]},
+        }  # fmt: skip
+        self.sim = Simulation(parse_scene(doc, name="peers"))
+        self.sim.warm_up()
+        self.dt, self.strands, self.n = dt, strands, hair.segments + 1
+
+    @property
+    def time(self) -> float:
+        return float(self.sim.state.time)
+
+    def step(self, steps: int) -> None:
+        self.sim.advance(steps)
+
+    def positions(self) -> np.ndarray:
+        x = self.sim.state.vertex_pos.astype(np.float64)
+        return x.reshape(self.strands, self.n, 3)
+
+    def blew_up(self) -> bool:
+        s = self.sim.stats
+        return s.nonfinite_resets + s.runaway_resets > 0
+
+
+class RunElastica:
+    """PyElastica CosseratRod strands, PositionVerlet. ``inertia_scale`` multiplies the
+    rods' rotational inertia (statics do not depend on it)."""
+
+    def __init__(self, hair: Hair, dt: float, strands: int, *, inertia_scale: float = 1.0) -> None:
+        import elastica as ea
+
+        class Collection(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping):
+            pass
+
+        p = pyelastica_params(hair)
+        self.sim, self.rods = Collection(), []
+        logging.disable(logging.WARNING)  # each hair-thin rod warns that its inertia is tiny
+        for root in _roots(strands):
+            rod = ea.CosseratRod.straight_rod(
+                p["n_elements"], np.array(root), np.array([1.0, 0.0, 0.0]),
+                np.array([0.0, 0.0, 1.0]), p["base_length"], p["base_radius"], p["density"],
+                youngs_modulus=p["youngs_modulus"], shear_modulus=p["shear_modulus"],
+            )  # fmt: skip
+            rod.mass_second_moment_of_inertia *= inertia_scale
+            rod.inv_mass_second_moment_of_inertia /= inertia_scale
+            self.sim.append(rod)
+            self.sim.constrain(rod).using(
+                ea.OneEndFixedBC, constrained_position_idx=(0,), constrained_director_idx=(0,)
+            )
+            self.sim.add_forcing_to(rod).using(
+                ea.GravityForces, acc_gravity=np.array([0.0, 0.0, -p["gravity"]])
+            )
+            if p["uniform_damping_constant"] > 0:
+                self.sim.dampen(rod).using(
+                    ea.AnalyticalLinearDamper,
+                    uniform_damping_constant=p["uniform_damping_constant"], time_step=dt,
+                )  # fmt: skip
+            self.rods.append(rod)
+        logging.disable(logging.NOTSET)
+        self.sim.finalize()
+        self.stepper = ea.PositionVerlet()
+        self.dt, self.time = dt, 0.0
+
+    def step(self, steps: int) -> None:
+        t, dt, stepper, sim = self.time, self.dt, self.stepper, self.sim
+        for _ in range(steps):
+            t = stepper.step(sim, t, dt)
+        self.time = float(t)
+
+    def positions(self) -> np.ndarray:
+        return np.stack([rod.position_collection.T for rod in self.rods])
+
+
+def _mujoco_xml(hair: Hair, dt: float, strands: int) -> str:
+    p = mujoco_params(hair)
+    seg = p["spacing"]
+    # edge constraints: time constant 2 dt (the least MuJoCo allows) and impedance 0.9999
+    # (its maximum): the default (0.02 s, 0.9..0.95) lets a hanging hair stretch ~80 %
+    flex = "".join(
+        f"""
+    <flexcomp name="h{i}" type="grid" dim="1" count="{p["count"]} 1 1" spacing="{seg!r} 1 1"
+              pos="{hair.length / 2 - seg / 2!r} {root[1]!r} 0" radius="{p["radius"]!r}"
+              mass="{p["flexcomp_mass"]!r}">
+      <edge equality="true" solref="{2 * dt!r} 1" solimp="0.9999 0.9999 0.001 0.5 2"/>
+      <elasticity young="{p["young"]!r}" poisson="{p["poisson"]}"/>
+      <pin id="0 1"/>
+      <contact contype="0" conaffinity="0"/>
+    </flexcomp>"""
+        for i, root in enumerate(_roots(strands))
+    )
+    return f"""<mujoco>
+  <option timestep="{dt!r}" integrator="discrete" solver="Newton" gravity="0 0 {-p["gravity"]!r}"/>
+  <worldbody>{flex}
+  </worldbody>
+</mujoco>"""
+
+
+class RunMujoco:
+    """MuJoCo 4 1D flexcomp rods (discrete elastic rods, edge equality constraints),
+    the ``discrete`` (implicit) integrator with the Newton solver."""
+
+    def __init__(self, hair: Hair, dt: float, strands: int) -> None:
+        import mujoco
+
+        self.mj = mujoco
+        self.m = mujoco.MjModel.from_xml_string(_mujoco_xml(hair, dt, strands))
+        self.d = mujoco.MjData(self.m)
+        self._set_masses(mujoco_params(hair))
+        self.dt, self.strands, self.n = dt, strands, hair.segments + 1
+
+    def _set_masses(self, p: dict[str, float]) -> None:
+        m = self.m
+        for f in range(m.nflex):
+            bodies = m.flex_vertbodyid[m.flex_vertadr[f] : m.flex_vertadr[f] + m.flex_vertnum[f]]
+            for k, b in enumerate(bodies[2:], start=2):  # 0, 1 are pinned to the world
+                tip = k == len(bodies) - 1
+                m.body_mass[b] = p["tip_mass"] if tip else p["vertex_mass"]
+                for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                    m.dof_damping[m.jnt_dofadr[j]] = (
+                        p["tip_damping"] if tip else p["vertex_damping"]
+                    )
+        self.mj.mj_setConst(m, self.d)
+        self.mj.mj_forward(m, self.d)
+
+    @property
+    def time(self) -> float:
+        return float(self.d.time)
+
+    def step(self, steps: int) -> None:
+        self.mj.mj_step(self.m, self.d, steps)
+
+    def positions(self) -> np.ndarray:
+        x = np.asarray(self.d.flexvert_xpos, dtype=np.float64)
+        return x.reshape(self.strands, self.n + 1, 3)[:, 1:]  # drop the ghost vertex
+
+
+# -- measures -------------------------------------------------------------------------------
+def advance(run: Runner, t_end: float, wall_budget: float) -> tuple[float, float]:
+    """Step to t_end or until wall_budget [s] is spent; (wall [s], simulated [s])."""
+    chunk, t_start, w0 = 1, run.time, time.perf_counter()
+    while run.time < t_end - 0.5 * run.dt:
+        c0 = time.perf_counter()
+        run.step(min(chunk, max(1, round((t_end - run.time) / run.dt))))
+        if time.perf_counter() - w0 > wall_budget:
+            break
+        if time.perf_counter() - c0 < 0.1:  # grow the chunk while a chunk is short
+            chunk *= 2
+    return time.perf_counter() - w0, run.time - t_start
+
+
+def max_stretch(x: np.ndarray, seg: float) -> float:
+    """Largest |l / l0 - 1| over all segments of (strands, vertices, 3) positions."""
+    return float(np.max(np.abs(np.linalg.norm(np.diff(x, axis=1), axis=2) / seg - 1.0)))
+
+
+def healthy(run: Runner, hair: Hair) -> bool:
+    """Finite, within reach of the root, and not stretched past 50 %."""
+    x = run.positions()
+    if not np.all(np.isfinite(x)) or (isinstance(run, RunHairsim) and run.blew_up()):
+        return False
+    reach = np.linalg.norm(x - x[:, :1], axis=2).max()
+    return bool(reach < 1.5 * hair.length and max_stretch(x, hair.length / hair.segments) < 0.5)
+
+
+def make(code: str, hair: Hair, dt: float, strands: int) -> Any:
+    """code: 'hairsim-<integrator>', 'pyelastica' or 'mujoco'."""
+    if code.startswith("hairsim-"):
+        return RunHairsim(hair, code.removeprefix("hairsim-"), dt, strands)
+    if code == "pyelastica":
+        return RunElastica(hair, dt, strands)
+    return RunMujoco(hair, dt, strands)
+
+
+def _survives(code: str, hair: Hair, dt: float) -> bool:
+    """One strand released from horizontal stays healthy over min(0.2 s, 20,000 steps)."""
+    run = make(code, hair, dt, 1)
+    t_end = min(RELEASED_S, 20_000 * dt)
+    chunk = max(1, round(t_end / dt / 20))
+    while run.time < t_end - 0.5 * dt:
+        run.step(chunk)
+        if not healthy(run, hair):
+            return False
+    return True
+
+
+def stable_step(code: str, hair: Hair, *, bisections: int = 4) -> dict[str, Any]:
+    """Largest healthy dt, at most DT_CAP: the cap, else down by factors of 4 from it to a
+    healthy dt, then ``bisections`` geometric bisections. At most 1 + 12 + bisections runs."""
+    if _survives(code, hair, DT_CAP):
+        return {"stable_dt": DT_CAP, "unstable_dt": None, "at_cap": True}
+    hi, lo = DT_CAP, None
+    for _ in range(12):
+        if _survives(code, hair, hi / 4):
+            lo = hi / 4
+            break
+        hi /= 4
+    if lo is None:
+        return {"stable_dt": None, "unstable_dt": hi, "at_cap": False}
+    for _ in range(bisections):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if _survives(code, hair, mid) else (lo, mid)
+    return {"stable_dt": lo, "unstable_dt": hi, "at_cap": False}
+
+
+# -- the study ------------------------------------------------------------------------------
+def _log(msg: str, t0: float) -> None:
+    print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
+def _released_reference(hair: Hair) -> dict[str, Any]:
+    """hairsim explicit at 128 and 64 segments, half the stable step, read at the 33
+    material points of the 32-segment strand; the 128-64 gap over 3 (second order in
+    space) estimates the reference's own error."""
+    from sim.simulation import stable_dt
+
+    out = {}
+    for n in (64, 128):
+        h = replace(hair, segments=n)
+        probe = RunHairsim(h, "explicit", 1e-7, 1)
+        dt = 0.5 * stable_dt(probe.sim.model)
+        run = RunHairsim(h, "explicit", dt, 1)
+        advance(run, RELEASED_S, math.inf)
+        out[n] = (run.positions()[0][:: n // hair.segments], dt)
+    gap = float(np.linalg.norm(out[128][0][-1] - out[64][0][-1]) / hair.length)
+    return {"positions": out[128][0], "dt": out[128][1], "error_estimate": gap / 3.0}
+
+
+def _tip_error(case: str, x: np.ndarray, ref: Any, hair: Hair) -> float:
+    if case == "cantilever":
+        return float(np.linalg.norm(x[-1, [0, 2]] - ref) / hair.length)
+    return float(np.linalg.norm(x[-1] - ref[-1]) / hair.length)
+
+
+def _cost(code: str, hair: Hair, dt: float, strands: int, t_end: float, budget: float) -> dict:
+    run = make(code, hair, dt, strands)
+    wall, simulated = advance(run, t_end, budget)
+    return {"wall_per_sim_s": wall / simulated, "simulated_s": simulated,
+            "extrapolated": simulated < t_end - 0.5 * dt}  # fmt: skip
+
+
+def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -> dict:
+    t_end = SETTLE_S if case == "cantilever" else RELEASED_S
+    run = make(code, hair, dt, 1)
+    wall, simulated = advance(run, t_end, budgets["error"])
+    done = simulated >= t_end - 0.5 * dt
+    x = run.positions()
+    return {
+        "code": code, "case": case, "dt": dt,
+        "tip_error": _tip_error(case, x[0], ref, hair) if done else None,
+        "max_stretch": max_stretch(x, hair.length / hair.segments),
+        "strands_1": {"wall_per_sim_s": wall / simulated, "simulated_s": simulated,
+                      "extrapolated": not done},
+        "strands_100": _cost(code, hair, dt, 100, t_end, budgets["cost"]),
+    }  # fmt: skip
+
+
+def _static_pyelastica(hair: Hair, cost_row: dict, tip: np.ndarray, settle: float) -> dict:
+    """PyElastica's hair-thickness step (~4e-8 s) cannot reach rest in a bounded run, so its
+    equilibrium comes from a run with the rods' rotational inertia x1e4 (statics do not
+    depend on inertia; the step then rises to the translational limit, ~3e-6 s), and its
+    cost is that of the real rods at their own step (``cost_row``, the released case)."""
+    run = RunElastica(hair, 2.5e-6, 1, inertia_scale=ELASTICA_INERTIA_SCALE)
+    advance(run, settle, math.inf)
+    x = run.positions()
+    return {
+        "code": "pyelastica", "case": "cantilever", "dt": cost_row["dt"],
+        "tip_error": _tip_error("cantilever", x[0], tip, hair),
+        "max_stretch": max_stretch(x, hair.length / hair.segments),
+        "strands_1": cost_row["strands_1"], "strands_100": cost_row["strands_100"],
+        "note": f"equilibrium from a run with rotational inertia x{ELASTICA_INERTIA_SCALE:g}, "
+                f"dt 2.5e-6 s, {settle:g} s; cost of the real rods at dt {cost_row['dt']:.3g} s",
+    }  # fmt: skip
+
+
+def _configs(quick: bool, stable: dict) -> list[tuple[str, float]]:
+    frames = (DT_CAP, DT_CAP / 4) if quick else (DT_CAP, DT_CAP / 4, DT_CAP / 16)
+    out = [(f"hairsim-{i}", dt) for i in ("implicit", "pbd") for dt in frames]
+    out.append(("hairsim-explicit", 0.9 * stable["hairsim-explicit"]["stable_dt"]))
+    out += [("mujoco", dt) for dt in frames if dt <= stable["mujoco"]["stable_dt"]]
+    return out
+
+
+def _logged_row(
+    code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict, t0: float
+) -> dict:
+    _log(f"{case}: {code} dt={dt:.3g}", t0)
+    row = _row(code, case, hair, dt, ref, budgets)
+    err = row["tip_error"]
+    _log(f"  tip error {'-' if err is None else f'{err:.2e}'}, wall/sim s: "
+         f"1 strand {row['strands_1']['wall_per_sim_s']:.3g}, "
+         f"100 strands {row['strands_100']['wall_per_sim_s']:.3g}", t0)  # fmt: skip
+    return row
+
+
+def study(quick: bool) -> dict[str, Any]:
+    from tests.reference.elastica import cantilever_tip
+
+    t0 = time.perf_counter()
+    hair = HAIR
+    budgets = {"error": 60.0 if quick else 400.0, "cost": 2.0 if quick else 4.0}
+    _log("warming PyElastica's kernels", t0)
+    RunElastica(hair, 1e-8, 1).step(2)
+    stable = {}
+    for code in ("hairsim-explicit", "hairsim-implicit", "hairsim-pbd", "pyelastica", "mujoco"):
+        _log(f"stable step: {code}", t0)
+        stable[code] = stable_step(code, hair, bisections=3 if quick else 4)
+        _log(f"  {stable[code]}", t0)
+    _log("released: reference (hairsim explicit, 128 and 64 segments)", t0)
+    ref = _released_reference(hair)
+    _log(f"  reference error estimate {ref['error_estimate']:.2e}", t0)
+    static = replace(hair, damping=STATIC_DAMPING)
+    tip = np.array(cantilever_tip(gamma(static))) * hair.length
+    pe_dt = 0.8 * stable["pyelastica"]["stable_dt"]
+    released = [(code, dt) for code, dt in _configs(quick, stable)] + [("pyelastica", pe_dt)]
+    rows = [_logged_row(code, "released", hair, dt, ref["positions"], budgets, t0)
+            for code, dt in released]  # fmt: skip
+    rows += [_logged_row(code, "cantilever", static, dt, tip, budgets, t0)
+             for code, dt in _configs(quick, stable)]  # fmt: skip
+    _log("cantilever: pyelastica (inertia-scaled equilibrium)", t0)
+    rows.append(
+        _static_pyelastica(static, rows[len(released) - 1], tip, 4.0 if quick else SETTLE_S)
+    )
+    return {
+        "hair": hair.__dict__, "gamma": gamma(hair), "static_damping": STATIC_DAMPING,
+        "settle_s": SETTLE_S, "released_s": RELEASED_S, "stable": stable,
+        "reference": {"released": {"code": "hairsim-explicit", "segments": 128,
+                                   "dt": ref["dt"], "error_estimate": ref["error_estimate"]},
+                      "cantilever": "elastica (tests/reference/elastica.py)"},
+        "rows": rows, "ratios": ratios(rows), "wall_s": time.perf_counter() - t0,
+        "date": time.strftime("%Y-%m-%d", time.gmtime()),
+        "versions": _versions(),
+    }  # fmt: skip
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import version
+
+    return {name: version(name) for name in ("pyelastica", "mujoco", "numba", "numpy")}
+
+
+def ratios(rows: list[dict]) -> list[dict]:
+    """Per peer row: the cheapest hairsim row (100 strands) at equal or lower tip error in
+    the same case, and peer cost / hairsim cost."""
+    out = []
+    for peer in rows:
+        if peer["code"].startswith("hairsim") or peer["tip_error"] is None:
+            continue
+        ours = [r for r in rows if r["code"].startswith("hairsim") and r["case"] == peer["case"]
+                and r["tip_error"] is not None and r["tip_error"] <= peer["tip_error"]]  # fmt: skip
+        best = min(ours, key=lambda r: r["strands_100"]["wall_per_sim_s"], default=None)
+        cost = peer["strands_100"]["wall_per_sim_s"]
+        out.append({
+            "case": peer["case"], "peer": peer["code"], "peer_dt": peer["dt"],
+            "peer_error": peer["tip_error"], "peer_cost": cost,
+            "hairsim": None if best is None else best["code"],
+            "hairsim_dt": None if best is None else best["dt"],
+            "hairsim_error": None if best is None else best["tip_error"],
+            "hairsim_cost": None if best is None else best["strands_100"]["wall_per_sim_s"],
+            "speedup": None if best is None else cost / best["strands_100"]["wall_per_sim_s"],
+        })  # fmt: skip
+    return out
+
+
+STYLE = {
+    "hairsim-implicit": ("tab:blue", "o"), "hairsim-pbd": ("tab:green", "o"),
+    "hairsim-explicit": ("tab:red", "o"), "mujoco": ("tab:purple", "s"),
+    "pyelastica": ("tab:brown", "D"),
+}  # fmt: skip
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    titles = {"released": f"released hair, T = {RELEASED_S:g} s (vs 128-segment reference)",
+              "cantilever": f"cantilever at rest, Gamma = {results['gamma']:.0f} (vs elastica)"}  # fmt: skip
+    for ax, case in zip(axes, ("released", "cantilever"), strict=True):
+        for code, (color, marker) in STYLE.items():
+            rows = sorted((r for r in results["rows"] if r["code"] == code and r["case"] == case
+                           and r["tip_error"] is not None), key=lambda r: r["dt"])  # fmt: skip
+            if not rows:
+                continue
+            ax.loglog([r["strands_100"]["wall_per_sim_s"] for r in rows],
+                      [max(r["tip_error"], 1e-9) for r in rows], marker=marker, color=color,
+                      label=code, linestyle="-" if len(rows) > 1 else "none")  # fmt: skip
+            for r in rows:
+                ax.annotate(f"{r['dt']:.2g}", (r["strands_100"]["wall_per_sim_s"],
+                            max(r["tip_error"], 1e-9)), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points")  # fmt: skip
+        ax.set_xlabel("wall time per simulated second, 100 strands [s]")
+        ax.set_ylabel("tip error / L")
+        ax.set_title(titles[case], fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("hairsim and its peers, one real hair (labels: dt [s])", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _print(results: dict) -> None:
+    print(f"\n{'case':>10} {'code':>17} {'dt [s]':>9} {'tip err/L':>10} {'stretch':>8} "
+          f"{'wall/sim 1':>10} {'wall/sim 100':>12}")  # fmt: skip
+    for r in results["rows"]:
+        err = "-" if r["tip_error"] is None else f"{r['tip_error']:.2e}"
+        print(f"{r['case']:>10} {r['code']:>17} {r['dt']:>9.3g} {err:>10} "
+              f"{r['max_stretch']:>8.1e} {r['strands_1']['wall_per_sim_s']:>10.3g} "
+              f"{r['strands_100']['wall_per_sim_s']:>12.3g}")  # fmt: skip
+    print("\nstable step [s]:", {k: v["stable_dt"] for k, v in results["stable"].items()})
+    print("\npeer / hairsim wall time at equal or lower tip error (100 strands):")
+    for q in results["ratios"]:
+        who = (
+            "no hairsim row that accurate"
+            if q["speedup"] is None
+            else (f"{q['hairsim']} dt {q['hairsim_dt']:.3g}: {q['speedup']:.3g}x")
+        )
+        print(f"  {q['case']:>10} {q['peer']:>10} dt {q['peer_dt']:.3g}: {who}")
+
+
+def main(*, quick: bool = False, out_dir: str = "docs/img", as_json: bool = False) -> int:
+    missing = missing_extras()
+    if missing:
+        print(f"hairsim bench peers needs the optional packages {', '.join(missing)}, "
+              f"which are not installed; install them with: {INSTALL}", file=sys.stderr)  # fmt: skip
+        return 2
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # tests.reference
+    results = study(quick)
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "peers.json").write_text(json.dumps(results, indent=1))
+    plot(results, d / "peers.png")
+    if as_json:
+        print(json.dumps(results))
+    else:
+        _print(results)
+        print(f"\nwrote {d / 'peers.json'} and {d / 'peers.png'}")
+    return 0
