@@ -391,7 +391,7 @@ def _released_reference(hair: Hair) -> dict[str, Any]:
     out = {}
     for n in (64, 128):
         h = replace(hair, segments=n)
-        probe = RunHairsim(h, "explicit", 1e-7, 1)
+        probe = RunHairsim(h, "explicit", 2e-7, 1)
         dt = 0.5 * stable_dt(probe.sim.model)
         run = RunHairsim(h, "explicit", dt, 1)
         advance(run, RELEASED_S, math.inf)

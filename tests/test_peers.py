@@ -1,0 +1,118 @@
+"""bench/peers.py without its extras: the parameter mapping to PyElastica and MuJoCo
+(pure functions, checked with one real hair's numbers) and the CLI's refusal to run the
+study when the peers are not installed."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+
+from bench import peers
+from bench.peers import HAIR, Hair
+
+WISP = Hair(length=0.3, segments=16, bend_stiffness=4e-7, stretch_stiffness=50.0,
+            mass_per_length=5e-4, gravity=9.81, damping=0.5)  # fmt: skip
+REL = 1e-12  # the mapping is closed-form: round trips agree to rounding
+
+
+def test_human_hair_maps_to_a_real_hair_section() -> None:
+    # EI / EA = r^2 / 4 -> r = 2 sqrt(4e-9 / 13) = 35.08 um (Robbins: r ~ 35 um)
+    assert peers.hair_radius(HAIR) == pytest.approx(3.5082e-5, rel=1e-4)
+    p = peers.pyelastica_params(HAIR)
+    assert p["youngs_modulus"] == pytest.approx(3.363e9, rel=1e-3)  # keratin: a few GPa
+    assert p["density"] == pytest.approx(1293.2, rel=1e-3)  # hair: ~1300 kg/m^3
+    assert p["shear_modulus"] == pytest.approx(p["youngs_modulus"] / 3, rel=REL)
+    assert peers.gamma(HAIR) == pytest.approx(98.1, rel=1e-12)
+
+
+@pytest.mark.parametrize("hair", [HAIR, WISP], ids=["human", "wisp"])
+def test_pyelastica_round_trip(hair: Hair) -> None:
+    p = peers.pyelastica_params(hair)
+    r = p["base_radius"]
+    ei = peers.bend_stiffness_of(p["youngs_modulus"], r)
+    mu = peers.mass_per_length_of(p["density"], r)
+    assert ei == pytest.approx(hair.bend_stiffness, rel=REL)
+    assert peers.stretch_stiffness_of(p["youngs_modulus"], r) == pytest.approx(
+        hair.stretch_stiffness, rel=REL
+    )
+    assert mu == pytest.approx(hair.mass_per_length, rel=REL)
+    assert (p["n_elements"], p["base_length"]) == (hair.segments, hair.length)
+    assert p["uniform_damping_constant"] == hair.damping
+    mapped = replace(hair, bend_stiffness=ei, mass_per_length=mu, gravity=p["gravity"])
+    assert peers.gamma(mapped) == pytest.approx(peers.gamma(hair), rel=REL)
+
+
+@pytest.mark.parametrize("hair", [HAIR, WISP], ids=["human", "wisp"])
+def test_mujoco_round_trip(hair: Hair) -> None:
+    p = peers.mujoco_params(hair)
+    seg = hair.length / hair.segments
+    ei = peers.bend_stiffness_of(p["young"], p["radius"])
+    assert ei == pytest.approx(hair.bend_stiffness, rel=REL)
+    assert p["spacing"] == pytest.approx(seg, rel=REL)
+    # flexcomp shares its mass equally over its points: ghost + root + segments of them
+    assert p["flexcomp_mass"] / p["count"] == pytest.approx(p["vertex_mass"], rel=REL)
+    # lumped masses mu l_vor: free interior vertices, the half tip, the (clamped) half root
+    free = (hair.segments - 1) * p["vertex_mass"] + p["tip_mass"]
+    mu = (free + p["vertex_mass"] / 2) / hair.length
+    assert mu == pytest.approx(hair.mass_per_length, rel=REL)
+    assert p["vertex_damping"] == pytest.approx(hair.damping * p["vertex_mass"], rel=REL)
+    assert p["tip_damping"] == pytest.approx(hair.damping * p["tip_mass"], rel=REL)
+    assert 0 <= p["poisson"] < 0.5  # MuJoCo's range
+    mapped = replace(hair, bend_stiffness=ei, mass_per_length=mu, gravity=p["gravity"])
+    assert peers.gamma(mapped) == pytest.approx(peers.gamma(hair), rel=REL)
+
+
+def test_mujoco_model_text_has_the_stiff_clamped_rod() -> None:
+    xml = peers._mujoco_xml(HAIR, 1e-3, 2)
+    assert xml.count("<flexcomp ") == 2 and xml.count('<pin id="0 1"/>') == 2
+    assert 'solref="0.002 1"' in xml and 'solimp="0.9999 0.9999' in xml
+    assert 'integrator="discrete"' in xml and 'gravity="0 0 -9.81"' in xml
+    # the ghost edge: the grid of segments + 2 points starts one segment behind the root
+    seg = HAIR.length / HAIR.segments
+    centre = HAIR.length / 2 - seg / 2
+    assert f'pos="{centre!r} 0.0 0"' in xml and f'count="{HAIR.segments + 2} 1 1"' in xml
+    assert math.isclose(centre - (HAIR.segments + 1) * seg / 2, -seg)
+
+
+def _row(code: str, error: float, cost: float) -> dict:
+    return {"code": code, "case": "released", "dt": 1e-3, "tip_error": error,
+            "strands_100": {"wall_per_sim_s": cost}}  # fmt: skip
+
+
+def test_ratios_pick_the_cheapest_hairsim_row_at_equal_or_lower_error() -> None:
+    rows = [_row("hairsim-pbd", 0.5, 0.1), _row("hairsim-pbd", 0.01, 1.0),
+            _row("hairsim-explicit", 0.001, 50.0), _row("mujoco", 0.02, 20.0),
+            _row("pyelastica", 0.0001, 900.0)]  # fmt: skip
+    by_peer = {q["peer"]: q for q in peers.ratios(rows)}
+    assert by_peer["mujoco"]["speedup"] == pytest.approx(20.0)  # pbd at 0.01 <= 0.02
+    assert by_peer["mujoco"]["hairsim_cost"] == 1.0
+    assert by_peer["pyelastica"]["speedup"] is None  # no hairsim row that accurate
+
+
+def _run_without(modules: list[str], tmp_path) -> subprocess.CompletedProcess:
+    # The plain project environment lacks the extras; where they are installed (a peers
+    # environment), hide them the way a missing package looks to importlib.
+    hide = "".join(f"sys.modules[{m!r}] = None; " for m in modules)
+    code = (f"import sys; {hide}from server.cli import main; "
+            f"sys.exit(main(['bench', 'peers', '--quick', '--out', {str(tmp_path)!r}]))")  # fmt: skip
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
+def test_bench_peers_without_extras_names_them_and_the_install_command(tmp_path) -> None:
+    res = _run_without(["elastica", "mujoco"], tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert "pyelastica" in res.stderr and "mujoco" in res.stderr
+    assert "uv sync --extra peers" in res.stderr and "hairsim[peers]" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_importing_the_bench_loads_no_peer() -> None:
+    code = "import sys, bench.peers; print('elastica' in sys.modules, 'mujoco' in sys.modules)"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["False", "False"]
