@@ -272,14 +272,17 @@ def _mujoco_xml(hair: Hair, dt: float, strands: int) -> str:
 
 class RunMujoco:
     """MuJoCo 4 1D flexcomp rods (discrete elastic rods, edge equality constraints),
-    the ``discrete`` (implicit) integrator with the Newton solver."""
+    the ``discrete`` (implicit) integrator with the Newton solver. ``one_model``: all
+    strands in one model (what a scene with contacts needs); otherwise one model of one rod
+    stepped once per strand (cheaper for independent strands: MuJoCo's cost per step grows
+    faster than the strand count in one model)."""
 
-    def __init__(self, hair: Hair, dt: float, strands: int) -> None:
+    def __init__(self, hair: Hair, dt: float, strands: int, *, one_model: bool = True) -> None:
         import mujoco
 
         self.mj = mujoco
-        self.m = mujoco.MjModel.from_xml_string(_mujoco_xml(hair, dt, strands))
-        self.d = mujoco.MjData(self.m)
+        self.m = mujoco.MjModel.from_xml_string(_mujoco_xml(hair, dt, strands if one_model else 1))
+        self.datas = [mujoco.MjData(self.m) for _ in range(1 if one_model else strands)]
         self._set_masses(mujoco_params(hair))
         self.dt, self.strands, self.n = dt, strands, hair.segments + 1
 
@@ -294,18 +297,20 @@ class RunMujoco:
                     m.dof_damping[m.jnt_dofadr[j]] = (
                         p["tip_damping"] if tip else p["vertex_damping"]
                     )
-        self.mj.mj_setConst(m, self.d)
-        self.mj.mj_forward(m, self.d)
+        for d in self.datas:
+            self.mj.mj_setConst(m, d)
+            self.mj.mj_forward(m, d)
 
     @property
     def time(self) -> float:
-        return float(self.d.time)
+        return float(self.datas[0].time)
 
     def step(self, steps: int) -> None:
-        self.mj.mj_step(self.m, self.d, steps)
+        for d in self.datas:
+            self.mj.mj_step(self.m, d, steps)
 
     def positions(self) -> np.ndarray:
-        x = np.asarray(self.d.flexvert_xpos, dtype=np.float64)
+        x = np.concatenate([np.asarray(d.flexvert_xpos, dtype=np.float64) for d in self.datas])
         return x.reshape(self.strands, self.n + 1, 3)[:, 1:]  # drop the ghost vertex
 
 
@@ -406,8 +411,10 @@ def _tip_error(case: str, x: np.ndarray, ref: Any, hair: Hair) -> float:
     return float(np.linalg.norm(x[-1] - ref[-1]) / hair.length)
 
 
-def _cost(code: str, hair: Hair, dt: float, strands: int, t_end: float, budget: float) -> dict:
-    run = make(code, hair, dt, strands)
+def _cost(
+    code: str, hair: Hair, dt: float, strands: int, t_end: float, budget: float, **kw: bool
+) -> dict:
+    run = RunMujoco(hair, dt, strands, **kw) if kw else make(code, hair, dt, strands)
     wall, simulated = advance(run, t_end, budget)
     return {"wall_per_sim_s": wall / simulated, "simulated_s": simulated,
             "extrapolated": simulated < t_end - 0.5 * dt}  # fmt: skip
@@ -419,7 +426,7 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
     wall, simulated = advance(run, t_end, budgets["error"])
     done = simulated >= t_end - 0.5 * dt
     x = run.positions()
-    return {
+    row = {
         "code": code, "case": case, "dt": dt,
         "tip_error": _tip_error(case, x[0], ref, hair) if done else None,
         "max_stretch": max_stretch(x, hair.length / hair.segments),
@@ -427,6 +434,12 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
                       "extrapolated": not done},
         "strands_100": _cost(code, hair, dt, 100, t_end, budgets["cost"]),
     }  # fmt: skip
+    if code == "mujoco":  # the cheaper way counts; both are kept
+        row["strands_100_one_model"] = row["strands_100"]
+        row["strands_100"] = _cost(code, hair, dt, 100, t_end, budgets["cost"], one_model=False)
+        if row["strands_100_one_model"]["wall_per_sim_s"] < row["strands_100"]["wall_per_sim_s"]:
+            row["strands_100"] = row["strands_100_one_model"]
+    return row
 
 
 def _static_pyelastica(hair: Hair, cost_row: dict, tip: np.ndarray, settle: float) -> dict:
@@ -468,11 +481,14 @@ def _logged_row(
 
 
 def study(quick: bool) -> dict[str, Any]:
+    import numba
+
     from tests.reference.elastica import cantilever_tip
 
+    numba.set_num_threads(1)  # every code on one thread: the peers step one thread each
     t0 = time.perf_counter()
     hair = HAIR
-    budgets = {"error": 60.0 if quick else 400.0, "cost": 2.0 if quick else 4.0}
+    budgets = {"error": 60.0 if quick else 600.0, "cost": 2.0 if quick else 4.0}
     _log("warming PyElastica's kernels", t0)
     RunElastica(hair, 1e-8, 1).step(2)
     stable = {}
@@ -502,7 +518,7 @@ def study(quick: bool) -> dict[str, Any]:
                                    "dt": ref["dt"], "error_estimate": ref["error_estimate"]},
                       "cantilever": "elastica (tests/reference/elastica.py)"},
         "rows": rows, "ratios": ratios(rows), "wall_s": time.perf_counter() - t0,
-        "date": time.strftime("%Y-%m-%d", time.gmtime()),
+        "date": time.strftime("%Y-%m-%d", time.gmtime()), "threads": 1,
         "versions": _versions(),
     }  # fmt: skip
 
