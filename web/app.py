@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from server.sinks import FanOut
 from sim.frame import Frame, decode_frame
 from web.controls import (
     REBUILD_KEYS,
@@ -673,26 +674,6 @@ def start_view(
 
 
 # -- attach over Zenoh -------------------------------------------------------------------
-class _SinkList:
-    """add/remove, like the loop's fan-out; `offer` passes a frame to each sink."""
-
-    def __init__(self) -> None:
-        self._sinks: list[Any] = []
-        self._lock = threading.Lock()
-
-    def add(self, sink: Any) -> None:
-        with self._lock:
-            self._sinks = [*self._sinks, sink]
-
-    def remove(self, sink: Any) -> None:
-        with self._lock:
-            self._sinks = [s for s in self._sinks if s is not sink]
-
-    def offer(self, frame: Frame, payload: bytes) -> None:
-        for s in self._sinks:
-            s.offer(frame, payload)
-
-
 class BusSource:
     """A server (or replay) seen over Zenoh, with the methods `View` uses.
 
@@ -716,7 +697,7 @@ class BusSource:
         self.keys = Keys(name)
         self.name = name
         self.timeout = float(timeout)
-        self.sinks = _SinkList()
+        self.sinks = FanOut()  # the loop's fan-out: a failing sink cannot stop the others
         self._stats: dict[str, Any] = {}
         self._closed = threading.Event()
         self.frames_received = 0

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 
 import viser
 
+from server.sinks import FanOut
 from sim.frame import Frame
 from web.controls import SYNC_HOLD_S, CommandSender
 
@@ -287,24 +288,6 @@ def _nice_step(duration: float) -> float:
     return raw
 
 
-class _Fanout:
-    def __init__(self) -> None:
-        self._sinks: list[Any] = []
-        self._lock = threading.Lock()
-
-    def add(self, sink: Any) -> None:
-        with self._lock:
-            self._sinks = [*self._sinks, sink]
-
-    def remove(self, sink: Any) -> None:
-        with self._lock:
-            self._sinks = [s for s in self._sinks if s is not sink]
-
-    def offer(self, frame: Frame, payload: bytes) -> None:
-        for s in self._sinks:
-            s.offer(frame, payload)
-
-
 class ReplaySource:
     """A recording played in-process by a `server.replay.Replayer`, as a view source.
 
@@ -321,7 +304,7 @@ class ReplaySource:
         from server.replay import Replayer
 
         self.recording = recording
-        self.sinks = _Fanout()
+        self.sinks = FanOut()  # the loop's fan-out: a failing sink cannot stop the others
         self.can_record = False
         self.frames = 0
         self.replayer = Replayer(recording, speed=speed, loop=loop, on_frame=self._on_frame)
