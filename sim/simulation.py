@@ -30,15 +30,14 @@ from sim.builder import build, build_model, rest_state
 from sim.control import Control, quat_slerp, quat_to_matrix
 from sim.frame import Frame
 from sim.kernels.constraints import (
-    compute_air_velocity,
     constrain_lengths,
     correct_velocities,
     find_nonfinite_strands,
     find_runaway_strands,
-    gust_modes,
     measure_strands,
     place_roots,
 )
+from sim.kernels.wind import compute_air_velocity, gust_modes
 from sim.model import Model
 from sim.scene import MotionSpec, SceneSpec
 from sim.solvers import Solver, StepInputs, make_solver

@@ -1,4 +1,4 @@
-"""Post-step stages: roots, length projection, velocity correction, guard, measures, wind."""
+"""Post-step stages: roots, length projection, velocity correction, guard, measures."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = [
-    "compute_air_velocity",
     "constrain_lengths",
     "correct_velocities",
     "find_nonfinite_strands",
@@ -195,53 +194,3 @@ def measure_strands(
                     st = max(st, abs(l / rest_length[j] - 1.0))
         out_stretch[p] = st
         out_speed[p] = sp
-
-
-GUST_MODES = 6
-
-
-def gust_modes(seed: int, gust_length: float, gust_period: float) -> np.ndarray:
-    """(GUST_MODES, 8) float64 rows: wave vector (3) [1/m], direction (3), omega [rad/s],
-    phase: a fixed random set of travelling waves for the turbulent gust field."""
-    rng = np.random.default_rng(seed)
-    rows = np.empty((GUST_MODES, 8))
-    for m in range(GUST_MODES):
-        k = rng.normal(size=3)
-        k *= (2 * np.pi / gust_length) * rng.uniform(0.5, 1.5) / np.linalg.norm(k)
-        d = rng.normal(size=3)
-        d /= np.linalg.norm(d)
-        rows[m, 0:3] = k
-        rows[m, 3:6] = d
-        rows[m, 6] = (2 * np.pi / gust_period) * rng.uniform(0.5, 1.5)
-        rows[m, 7] = rng.uniform(0, 2 * np.pi)
-    return rows
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def compute_air_velocity(
-    partition_vertex_offsets, pos, wind, amplitude, modes, t, air_vel
-):  # outputs: air_vel (V, 3)
-    """Air velocity: uniform wind plus amplitude * sum of travelling waves / sqrt(modes)."""
-    nm = modes.shape[0]
-    scale = amplitude / math.sqrt(nm) if nm > 0 else 0.0
-    for p in prange(len(partition_vertex_offsets) - 1):
-        for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
-            ux = wind[0]
-            uy = wind[1]
-            uz = wind[2]
-            if scale != 0.0:
-                for m in range(nm):
-                    ph = (
-                        modes[m, 0] * pos[i, 0]
-                        + modes[m, 1] * pos[i, 1]
-                        + modes[m, 2] * pos[i, 2]
-                        - modes[m, 6] * t
-                        + modes[m, 7]
-                    )
-                    s = scale * math.sin(ph)
-                    ux += s * modes[m, 3]
-                    uy += s * modes[m, 4]
-                    uz += s * modes[m, 5]
-            air_vel[i, 0] = ux
-            air_vel[i, 1] = uy
-            air_vel[i, 2] = uz

@@ -1,0 +1,77 @@
+"""The air: a uniform wind plus a turbulent gust field of travelling waves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["GUST_MODES", "compute_air_velocity", "gust_modes", "sin_poly"]
+
+GUST_MODES = 6  # a constant: the kernel's loop over modes unrolls and the vertex loop vectorises
+TWO_PI = 2.0 * math.pi
+
+
+def gust_modes(seed: int, gust_length: float, gust_period: float) -> np.ndarray:
+    """(GUST_MODES, 8) float64 rows: wave vector (3) [1/m], direction (3), omega [rad/s],
+    phase: a fixed random set of travelling waves for the turbulent gust field."""
+    rng = np.random.default_rng(seed)
+    rows = np.empty((GUST_MODES, 8))
+    for m in range(GUST_MODES):
+        k = rng.normal(size=3)
+        k *= (2 * np.pi / gust_length) * rng.uniform(0.5, 1.5) / np.linalg.norm(k)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        rows[m, 0:3] = k
+        rows[m, 3:6] = d
+        rows[m, 6] = (2 * np.pi / gust_period) * rng.uniform(0.5, 1.5)
+        rows[m, 7] = rng.uniform(0, 2 * np.pi)
+    return rows
+
+
+@njit(cache=True, nogil=True)
+def sin_poly(x):
+    """sin(x) within 1e-9 for |x| < 1e6, without a libm call (so a loop over it
+    vectorises): reduce to [-pi, pi], fold to [-pi/2, pi/2], odd Taylor polynomial to
+    x^13 (remainder (pi/2)^15 / 15! = 7e-10)."""
+    r = x - math.floor(x * (1.0 / TWO_PI) + 0.5) * TWO_PI
+    r = min(r, math.pi - r)  # sin(pi - r) = sin(r)
+    r = max(r, -math.pi - r)
+    r2 = r * r
+    p = 1.0 / 6227020800.0
+    p = p * r2 - 1.0 / 39916800.0
+    p = p * r2 + 1.0 / 362880.0
+    p = p * r2 - 1.0 / 5040.0
+    p = p * r2 + 1.0 / 120.0
+    p = p * r2 - 1.0 / 6.0
+    return r + r * r2 * p
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def compute_air_velocity(
+    partition_vertex_offsets, pos, wind, amplitude, modes, t, air_vel
+):  # outputs: air_vel (V, 3)
+    """Air velocity at each vertex: the uniform wind plus amplitude * the sum of the
+    GUST_MODES travelling waves (rows of `gust_modes`) / sqrt(GUST_MODES)."""
+    scale = amplitude / math.sqrt(GUST_MODES)
+    for p in prange(len(partition_vertex_offsets) - 1):
+        for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
+            ux = wind[0]
+            uy = wind[1]
+            uz = wind[2]
+            for m in range(GUST_MODES):
+                ph = (
+                    modes[m, 0] * pos[i, 0]
+                    + modes[m, 1] * pos[i, 1]
+                    + modes[m, 2] * pos[i, 2]
+                    - modes[m, 6] * t
+                    + modes[m, 7]
+                )
+                s = scale * sin_poly(ph)
+                ux += s * modes[m, 3]
+                uy += s * modes[m, 4]
+                uz += s * modes[m, 5]
+            air_vel[i, 0] = ux
+            air_vel[i, 1] = uy
+            air_vel[i, 2] = uz
