@@ -1,18 +1,26 @@
 """Recording benchmark: what MCAP recording costs the loop, file sizes and errors, replay pace.
 
-    uv run python -m bench.bench_record [--scene head] [--seconds 2] [--json]
+    uv run python -m bench.bench_record [--scene head] [--seconds 2] [--rounds 3] [--json]
 
 1. Size and error: SCENE is simulated for --seconds and every frame goes to three
    recorders at once (float32, float16, uint16; lossless). Bytes per minute is the file
    size scaled from the simulated seconds recorded to 60 s (the head scene runs slower
    than real time here, so a short recording is scaled, not a minute recorded); the
    position error is the largest and the mean |p_file - p_float32| over all frames.
-2. Cost: the loop's work per frame (step_frame, encode float32, offer to the sinks)
-   without a recorder and with one (float32, then uint16, drop policy as in serve), in
-   alternating runs of --cost-frames frames; the cost is the extra wall time per frame
-   in % of the loop time without a recorder. The writer thread's CPU time is reported
-   too (it runs on the other core when there is one).
-3. Replay pace: the float32 file is played at 1x with a callback that decodes every
+2. Compression: the recorded frames of each dtype, cut into chunks as the recorder cuts
+   them, compressed at zstd levels 3 (the `mcap` package Writer's), 1 and -1: ratio and
+   speed (thread CPU), and the CPU of encoding a float32 frame into each dtype.
+3. Cost: the loop's work per frame (step_frame, encode float32, offer to the sinks)
+   without a recorder and with one (float32, float16, uint16; drop policy as in serve,
+   given the float32 wire bytes, so float16 and uint16 are encoded on the writer
+   thread), in alternating runs of --cost-frames frames, --rounds times; each run with
+   a recorder is timed from when its file is started (attachment and metadata, once a
+   recording) until it is finished. Per dtype: the writer thread's CPU per frame (median
+   of the runs, and their range) in % of the loop's CPU per frame without a recorder
+   (the process's CPU time: numba's workers and the loop), and the medians of the
+   loop's wall and CPU time per frame with and without the recorder; `noise_percent` is
+   the spread (max - min) of the runs without a recorder in % of their median.
+4. Replay pace: the float32 file is played at 1x with a callback that decodes every
    frame (what the browser view does); drift = the largest |wall elapsed - simulated
    elapsed| between the first frame and each later one, plus the frames skipped.
 """
@@ -115,11 +123,18 @@ def size_and_error(scene: str, seconds: float, workdir: Path) -> dict[str, Any]:
     return out
 
 
-def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float, float]:
+def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float, float, float]:
     """Per frame of step + encode + offer: wall time [s], process CPU time [s] (all
-    threads: numba's workers, the loop, the writer), and the slowest offer [s]."""
+    threads: numba's workers, the loop, the writer), the slowest offer [s] and the
+    writer thread's CPU time [s]. Timing starts once the recorder has started its file
+    (attachment, metadata: a once-per-recording cost) and ends when it has finished it."""
     from sim.frame import encode_frame
 
+    writer_start = 0.0
+    if sink is not None:
+        while sink.bytes_written == 0 and sink.running:
+            time.sleep(0.001)
+        writer_start = sink.writer_cpu_s
     slowest = 0.0
     c0, t0 = time.process_time(), time.perf_counter()
     for _ in range(frames):
@@ -132,33 +147,77 @@ def _loop_frames(sim: Any, frames: int, sink: Any | None) -> tuple[float, float,
     if sink is not None:
         sink.close()  # the writer's work for these frames counts too
     wall = (time.perf_counter() - t0) / frames
-    return wall, (time.process_time() - c0) / frames, slowest
+    writer = (sink.writer_cpu_s - writer_start) / frames if sink is not None else 0.0
+    return wall, (time.process_time() - c0) / frames, slowest, writer
+
+
+def compression(size_dir: Path, levels: tuple[int, ...] = (3, 1, -1)) -> dict[str, Any]:
+    """Ratio and speed of zstd levels on the recorded frames, chunked as the recorder does,
+    and the CPU time of encoding a float32 frame into each dtype."""
+    import zstandard
+
+    from server.record import CHUNK_SIZE_MAX
+    from server.replay import read_recording
+    from sim.frame import decode_frame, encode_frame
+
+    out: dict[str, Any] = {}
+    for dtype in DTYPES:
+        rec = read_recording(size_dir / f"{dtype}.mcap")
+        payloads = [rec.frame_bytes(i) for i in rec.play_order]
+        rec.close()
+        chunks, chunk = [], bytearray()
+        for payload in payloads:
+            chunk += bytes(31) + payload  # a message record's header, then the frame
+            if len(chunk) > CHUNK_SIZE_MAX:
+                chunks.append(bytes(chunk))
+                chunk = bytearray()
+        chunks.append(bytes(chunk))
+        raw = sum(map(len, chunks))
+        row: dict[str, Any] = {"frame_bytes": len(payloads[-1])}
+        for level in levels:
+            compressor = zstandard.ZstdCompressor(level=level)
+            c0 = time.thread_time()
+            size = sum(len(compressor.compress(c)) for c in chunks)
+            cpu = time.thread_time() - c0
+            row[f"zstd_{level}"] = {
+                "ratio": raw / size,
+                "mb_per_s": raw / cpu / 1e6,
+                "ms_per_frame": cpu / len(payloads) * 1e3,
+            }
+        frames = [decode_frame(p) for p in payloads[-20:]]
+        c0 = time.thread_time()
+        for frame in frames:
+            encode_frame(frame, dtype=dtype)
+        row["encode_ms_per_frame"] = (time.thread_time() - c0) / len(frames) * 1e3
+        out[dtype] = row
+    return out
 
 
 def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
-    """Alternating runs without and with a recorder: extra wall and CPU time per frame.
+    """Alternating runs without and with a recorder: the writer's CPU per frame, and the
+    extra wall and CPU time per frame.
 
-    Wall time is what the issue's target is about, but on a shared 2-core machine it is
-    as noisy as the machine's load (reported with it); the CPU time of the whole process
-    is steadier: its increase is what the recording takes from the cores."""
+    On this 2-core machine numba's workers use both cores, so the writer's CPU is what
+    recording takes from the loop; the wall times are as noisy as the machine's load
+    (reported with it, and the spread of the runs without a recorder)."""
     sim = _simulation(scene)
     _loop_frames(sim, 5, None)
-    wall: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
-    cpu: dict[str, list[float]] = {"none": [], "float32": [], "uint16": []}
-    writer_cpu: dict[str, float] = {"float32": 0.0, "uint16": 0.0}
-    dropped: dict[str, int] = {"float32": 0, "uint16": 0}
+    wall: dict[str, list[float]] = {"none": [], **{d: [] for d in DTYPES}}
+    cpu: dict[str, list[float]] = {"none": [], **{d: [] for d in DTYPES}}
+    writer_cpu: dict[str, list[float]] = {d: [] for d in DTYPES}
+    dropped = dict.fromkeys(DTYPES, 0)
     slowest_offer = 0.0
     load = [os.getloadavg()[0]]
     for r in range(rounds):
-        for dtype in ("float32", "uint16"):
-            w, c, _ = _loop_frames(sim, frames, None)
+        for dtype in DTYPES:
+            w, c, _, _ = _loop_frames(sim, frames, None)
             wall["none"].append(w)
             cpu["none"].append(c)
             sink = _sink(sim, workdir / f"cost-{dtype}-{r}.mcap", dtype, when_full="drop")
-            w, c, slow = _loop_frames(sim, frames, sink)
+            w, c, slow, writer = _loop_frames(sim, frames, sink)
             wall[dtype].append(w)
             cpu[dtype].append(c)
-            writer_cpu[dtype] += sink.writer_cpu_s
+            writer_cpu[dtype].append(writer)
             dropped[dtype] += sink.frames_dropped
             slowest_offer = max(slowest_offer, slow)
             load.append(os.getloadavg()[0])
@@ -171,18 +230,22 @@ def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
         "load_average_1min": [round(x, 2) for x in load],
         "loop_ms_per_frame": base_wall * 1e3,
         "loop_cpu_ms_per_frame": base_cpu * 1e3,
+        "noise_percent": (max(wall["none"]) - min(wall["none"])) / base_wall * 100.0,
+        "cpu_noise_percent": (max(cpu["none"]) - min(cpu["none"])) / base_cpu * 100.0,
         "slowest_offer_ms": slowest_offer * 1e3,
     }
-    for dtype in ("float32", "uint16"):
+    for dtype in DTYPES:
         med_wall = statistics.median(wall[dtype])
         med_cpu = statistics.median(cpu[dtype])
+        writer = statistics.median(writer_cpu[dtype])
         out[dtype] = {
             "loop_ms_per_frame": med_wall * 1e3,
             "wall_cost_percent": (med_wall - base_wall) / base_wall * 100.0,
             "cpu_ms_per_frame": med_cpu * 1e3,
             "cpu_cost_percent": (med_cpu - base_cpu) / base_cpu * 100.0,
-            "writer_cpu_ms_per_frame": writer_cpu[dtype] / (rounds * frames) * 1e3,
-            "writer_cpu_percent": writer_cpu[dtype] / (rounds * frames) / base_cpu * 100.0,
+            "writer_cpu_ms_per_frame": writer * 1e3,
+            "writer_cpu_percent": writer / base_cpu * 100.0,
+            "writer_cpu_ms_range": [min(writer_cpu[dtype]) * 1e3, max(writer_cpu[dtype]) * 1e3],
             "frames_dropped": dropped[dtype],
         }
     return out
@@ -221,8 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record", description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="head", help="scene to record (default head)")
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds for sizes")
-    p.add_argument("--cost-frames", type=int, default=40, help="frames per cost run")
-    p.add_argument("--rounds", type=int, default=2, help="alternating cost rounds")
+    p.add_argument("--cost-frames", type=int, default=30, help="frames per cost run")
+    p.add_argument("--rounds", type=int, default=5, help="alternating cost rounds")
     p.add_argument("--pace-scene", default="human_hair", help="a long recording for pace")
     p.add_argument("--pace-seconds", type=float, default=20.0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -231,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
         work = Path(tmp)
         results["size"] = size_and_error(args.scene, args.seconds, work)
+        results["compression"] = compression(work)
         results["cost"] = cost(args.scene, args.cost_frames, args.rounds, work)
         results["pace"] = [replay_pace(work / "float32.mcap")]
         pace_dir = work / "pace"
@@ -250,19 +314,29 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['compression_ratio']:.2f}  max err {row['max_error_m']:.2e} m  mean err "
             f"{row['mean_error_m']:.2e} m"
         )
+    print("compression: zstd on the recorded frames, in chunks as the recorder cuts them")
+    for dtype, row in results["compression"].items():
+        levels = ", ".join(
+            f"level {k[5:]} ratio {v['ratio']:.3f} {v['ms_per_frame']:.2f} ms/frame"
+            for k, v in row.items()
+            if k.startswith("zstd_")
+        )
+        print(f"  {dtype:8s} {levels}; encode {row['encode_ms_per_frame']:.2f} ms/frame")
     c = results["cost"]
     print(
         f"cost: {c['scene']} loop {c['loop_ms_per_frame']:.1f} ms/frame "
-        f"({c['loop_cpu_ms_per_frame']:.1f} ms CPU) without a recorder; load "
+        f"({c['loop_cpu_ms_per_frame']:.1f} ms CPU) without a recorder, spread "
+        f"{c['noise_percent']:.0f} % (CPU {c['cpu_noise_percent']:.0f} %); load "
         f"{c['load_average_1min']}"
     )
-    for dtype in ("float32", "uint16"):
+    for dtype in DTYPES:
         row = c[dtype]
         print(
-            f"  {dtype:8s} wall {row['loop_ms_per_frame']:.1f} ms/frame "
-            f"({row['wall_cost_percent']:+.1f} %), CPU {row['cpu_cost_percent']:+.1f} %, writer "
-            f"thread {row['writer_cpu_percent']:.1f} % of the loop's CPU, "
-            f"{row['frames_dropped']} dropped"
+            f"  {dtype:8s} writer thread {row['writer_cpu_ms_per_frame']:.2f} ms/frame "
+            f"({row['writer_cpu_ms_range'][0]:.2f}-{row['writer_cpu_ms_range'][1]:.2f}) = "
+            f"{row['writer_cpu_percent']:.1f} % of the loop's CPU; wall "
+            f"{row['loop_ms_per_frame']:.1f} ms/frame ({row['wall_cost_percent']:+.1f} %), "
+            f"CPU {row['cpu_cost_percent']:+.1f} %, {row['frames_dropped']} dropped"
         )
     for row in results["pace"]:
         print(

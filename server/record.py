@@ -43,9 +43,11 @@ import logging
 import math
 import os
 import re
+import struct
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,8 +69,10 @@ __all__ = [
     "TOPIC_FOXGLOVE",
     "TOPIC_FRAME",
     "TOPIC_STATS",
+    "ZSTD_LEVEL",
     "RecordControl",
     "SinkMcap",
+    "WriterMcap",
     "build_info",
     "decode_metadata",
     "encode_metadata",
@@ -96,7 +100,16 @@ METADATA_END = "hairsim.end"
 RECORDING_FORMAT = 1
 """Version of this file layout (topics, metadata keys); stored in the info object."""
 
-_MESSAGE_OVERHEAD = 31  # bytes of an MCAP message record besides its data
+ZSTD_LEVEL = 1
+"""zstd level of the chunks. On head frames level 1 compresses 2.4x faster than level 3
+(the `mcap` package Writer's fixed level) for files 0.4-1.7 % larger; negative levels
+store the positions uncompressed (ratio 1.00). Measured: docs/RECORDING.md."""
+_OP_MESSAGE, _OP_CHUNK = 0x05, 0x06  # MCAP opcodes
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_MESSAGE_OVERHEAD = _MESSAGE_HEADER.size  # 31 bytes of a message record besides its data
+_CHUNK_HEADER = struct.Struct("<BQQQQII4sQ")  # ..., size, crc, "zstd", compressed length
+_FOOTER_HEAD = struct.Struct("<BQQQ")  # opcode, length, summary start, offsets start
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
 CHUNK_SIZE_MAX = 4 * 2**20
 """[bytes] Largest chunk (uncompressed). The MCAP writer copies a closing chunk with the
 GIL held (~1 ms per MB here, more on fresh pages), which would stall the loop thread for
@@ -394,10 +407,262 @@ class _Output:
         self._raw.close()
 
 
+class WriterMcap:
+    """A chunked MCAP writer (https://mcap.dev/spec) with zstd chunks at `ZSTD_LEVEL`.
+
+    The `mcap` package's Writer fixes zstd level 3 and copies each message three times
+    on its way to the file; this one copies a message once, into a chunk buffer reused
+    from chunk to chunk, and writes the compressed chunk straight to the output (zstd and
+    the CRC run without the GIL). The file has what that Writer writes (schemas and
+    channels in the first chunk, chunk CRCs, message and chunk indexes, the summary), so
+    any MCAP reader opens it; records other than messages and chunks are made with the
+    `mcap` package's record classes.
+
+    Args:
+        output: a binary stream with write() and tell().
+        chunk_size: [bytes] uncompressed size past which a chunk is closed.
+    """
+
+    def __init__(self, output: Any, *, chunk_size: int) -> None:
+        import zstandard
+
+        self._output = output
+        self._chunk_size = int(chunk_size)
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._chunk = bytearray(self._chunk_size)  # grows once to the largest chunk
+        self._used = 0  # [bytes] of `_chunk` holding the open chunk's records
+        self._chunk_times: tuple[int, int] | None = None  # [ns] its first, last log time
+        self._message_index: dict[int, list[tuple[int, int]]] = {}  # channel: (time, offset)
+        self._times: tuple[int, int] | None = None  # [ns] the file's first, last log time
+        self._message_counts: collections.Counter[int] = collections.Counter()
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._attachment_indexes: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+
+    def start(self, *, library: str) -> None:
+        """The magic and the header record."""
+        from mcap.records import Header
+
+        self._output.write(_MCAP_MAGIC)
+        self._write(Header(profile="", library=library))
+
+    def add_attachment(
+        self, *, create_time: int, log_time: int, name: str, media_type: str, data: bytes
+    ) -> None:
+        """An attachment record (times [ns]), after the chunk in progress."""
+        from mcap.records import Attachment, AttachmentIndex
+
+        self.flush()
+        offset = self._output.tell()
+        self._write(
+            Attachment(
+                create_time=create_time,
+                log_time=log_time,
+                name=name,
+                media_type=media_type,
+                data=data,
+            )
+        )
+        index = AttachmentIndex(
+            offset=offset,
+            length=self._output.tell() - offset,
+            create_time=create_time,
+            log_time=log_time,
+            data_size=len(data),
+            name=name,
+            media_type=media_type,
+        )
+        self._attachment_indexes.append(index)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record, after the chunk in progress."""
+        from mcap.records import Metadata, MetadataIndex
+
+        self.flush()
+        offset = self._output.tell()
+        self._write(Metadata(name=name, metadata=data))
+        length = self._output.tell() - offset
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A schema record in the chunk in progress; returns its id (1, 2, ...)."""
+        from mcap.records import Schema
+
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._add_to_chunk(schema)
+        return schema.id
+
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        """A channel record in the chunk in progress; returns its id (1, 2, ...)."""
+        from mcap.records import Channel
+
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=metadata or {},
+        )
+        self._channels.append(channel)
+        self._add_to_chunk(channel)
+        return channel.id
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        """A message record in the chunk (log and publish time [ns]); the chunk is closed
+        once it holds more than `chunk_size` bytes."""
+        at = self._reserve(_MESSAGE_OVERHEAD + len(data))
+        _MESSAGE_HEADER.pack_into(
+            self._chunk, at, _OP_MESSAGE, self._used - at - 9, channel_id, sequence,
+            log_time, publish_time,
+        )  # fmt: skip
+        self._chunk[at + _MESSAGE_OVERHEAD : self._used] = data
+        self._message_index.setdefault(channel_id, []).append((log_time, at))
+        self._message_counts[channel_id] += 1
+        self._chunk_times = _span(self._chunk_times, log_time)
+        self._times = _span(self._times, log_time)
+        if self._used > self._chunk_size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress if it has a message: compress it, write it and its
+        message indexes."""
+        if self._chunk_times is None:
+            return
+        from mcap.records import ChunkIndex, MessageIndex
+
+        with memoryview(self._chunk)[: self._used] as records:
+            crc = zlib.crc32(records)
+            compressed = self._zstd.compress(records)
+        start, end = self._chunk_times
+        offset = self._output.tell()
+        header = _CHUNK_HEADER.pack(
+            _OP_CHUNK, _CHUNK_HEADER.size - 9 + len(compressed), start, end, self._used, crc,
+            len(b"zstd"), b"zstd", len(compressed),
+        )  # fmt: skip
+        self._output.write(header)
+        self._output.write(compressed)
+        index_start = self._output.tell()
+        index_offsets = {}
+        for channel_id, entries in self._message_index.items():
+            index_offsets[channel_id] = self._output.tell()
+            self._write(MessageIndex(channel_id=channel_id, records=entries))
+        chunk_index = ChunkIndex(
+            message_start_time=start,
+            message_end_time=end,
+            chunk_start_offset=offset,
+            chunk_length=index_start - offset,
+            message_index_offsets=index_offsets,
+            message_index_length=self._output.tell() - index_start,
+            compression="zstd",
+            compressed_size=len(compressed),
+            uncompressed_size=self._used,
+        )
+        self._chunk_indexes.append(chunk_index)
+        self._used = 0
+        self._chunk_times = None
+        self._message_index = {}
+
+    def finish(self) -> None:
+        """Close the chunk; write the data end, the summary, the footer and the magic.
+        The stream stays open."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self.flush()
+        self._write(DataEnd(data_section_crc=0))
+        first, last = self._times or (0, 0)
+        statistics = Statistics(
+            attachment_count=len(self._attachment_indexes),
+            channel_count=len(self._channels),
+            channel_message_counts=dict(self._message_counts),
+            chunk_count=len(self._chunk_indexes),
+            message_count=sum(self._message_counts.values()),
+            message_end_time=last,
+            message_start_time=first,
+            metadata_count=len(self._metadata_indexes),
+            schema_count=len(self._schemas),
+        )
+        groups = {
+            Opcode.SCHEMA: self._schemas,
+            Opcode.CHANNEL: self._channels,
+            Opcode.STATISTICS: [statistics],
+            Opcode.CHUNK_INDEX: self._chunk_indexes,
+            Opcode.ATTACHMENT_INDEX: self._attachment_indexes,
+            Opcode.METADATA_INDEX: self._metadata_indexes,
+        }
+        summary_start = self._output.tell()
+        summary = RecordBuilder()
+        offsets = []
+        for opcode, records in groups.items():
+            group_start = summary.count
+            for record in records:
+                record.write(summary)
+            length = summary.count - group_start
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + group_start,
+                    group_length=length,
+                )
+            )
+        offsets_start = summary_start + summary.count
+        for summary_offset in offsets:
+            summary_offset.write(summary)
+        data = summary.end()
+        # the footer's CRC covers the summary and the footer up to the CRC itself
+        footer_head = _FOOTER_HEAD.pack(Opcode.FOOTER, 20, summary_start, offsets_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(data))
+        self._output.write(data)
+        self._write(
+            Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc)
+        )
+        self._output.write(_MCAP_MAGIC)
+
+    def _reserve(self, size: int) -> int:
+        """Room for `size` bytes at the end of the open chunk; returns their offset."""
+        at, self._used = self._used, self._used + size
+        if self._used > len(self._chunk):
+            self._chunk.extend(bytes(self._used - len(self._chunk)))
+        return at
+
+    def _add_to_chunk(self, record: Any) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        builder = RecordBuilder()
+        record.write(builder)
+        data = builder.end()
+        at = self._reserve(len(data))
+        self._chunk[at : self._used] = data
+
+    def _write(self, record: Any) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        builder = RecordBuilder()
+        record.write(builder)
+        self._output.write(builder.end())
+
+
+def _span(span: tuple[int, int] | None, t: int) -> tuple[int, int]:
+    """(first, last) widened to include t."""
+    return (t, t) if span is None else (min(span[0], t), max(span[1], t))
+
+
 @contextlib.contextmanager
-def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> Iterator[Any]:
-    """An `mcap.writer.Writer` that is always finished: `start()` on entry, `finish()` on
-    exit, also when the body raised (a second error from finish after a failed write is
+def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> Iterator[WriterMcap]:
+    """A `WriterMcap` that is always finished: `start()` on entry, `finish()` on exit,
+    also when the body raised (a second error from finish after a failed write is
     logged, not raised over the first).
 
     Args:
@@ -405,10 +670,8 @@ def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> It
         chunk_size: [bytes] uncompressed size at which a chunk is closed.
         library: the writer string in the MCAP header.
     """
-    from mcap.writer import CompressionType, Writer
-
-    writer = Writer(output, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-    writer.start(profile="", library=library)
+    writer = WriterMcap(output, chunk_size=chunk_size)
+    writer.start(library=library)
     try:
         yield writer
     except BaseException:
@@ -695,7 +958,8 @@ class SinkMcap:
         try:
             with mcap_writer(output, chunk_size=self.chunk_size, library="hairsim") as writer:
                 channels = self._start_file(writer)
-                self.bytes_written = output.position
+                self.writer_cpu_s = time.thread_time() - cpu0
+                self.bytes_written = output.position  # > 0: the file is started
                 chunk_open = False
                 seq: collections.Counter[str] = collections.Counter()
                 while True:

@@ -29,8 +29,10 @@ from server.record import (
     TOPIC_FOXGLOVE,
     TOPIC_FRAME,
     TOPIC_STATS,
+    ZSTD_LEVEL,
     RecordControl,
     SinkMcap,
+    WriterMcap,
     build_info,
     decode_metadata,
     start_recording,
@@ -155,6 +157,83 @@ def test_round_trip_quantised_within_bound(tmp_path: Path, dtype: str) -> None:
             assert np.all(err <= bound)
     if dtype == "uint16":
         assert worst_ratio > 0.2  # the bound is tight, not vacuous
+
+
+def _write_frames(writer: Any, payloads: list[bytes]) -> None:
+    """The same calls into a `WriterMcap` or the `mcap` package's Writer."""
+    writer.add_attachment(
+        create_time=1, log_time=0, name=ATTACHMENT_SCENE, media_type="application/toml",
+        data=b"[simulation]\n",
+    )  # fmt: skip
+    writer.add_metadata(METADATA_INFO, {"scene_name": '"human_hair"'})
+    schema = writer.register_schema(FRAME_SCHEMA_NAME, "hairsim-wire", b"layout")
+    channel = writer.register_channel(TOPIC_FRAME, FRAME_MESSAGE_ENCODING, schema, {"k": "v"})
+    for i, payload in enumerate(payloads):
+        t = round(decode_frame(payload).time * 1e9)
+        writer.add_message(channel, t, payload, t, sequence=i)
+    writer.add_message(channel, t, b"".join(payloads), t, sequence=len(payloads))
+    writer.finish()
+
+
+def _records(path: Path) -> list[Any]:
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        return list(StreamReader(f, emit_chunks=True, validate_crcs=True).records)
+
+
+def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(tmp_path: Path) -> None:
+    """WriterMcap's file holds the records the `mcap` package's Writer writes for the same
+    calls; only the chunks' zstd level differs: each chunk decompresses bit for bit to the
+    same records (CRC checked) and is the zstd frame that ZSTD_LEVEL makes of them."""
+    import zstandard
+    from mcap.records import Chunk, ChunkIndex, Footer, SummaryOffset
+    from mcap.writer import CompressionType, Writer
+
+    made, sink = record(tmp_path / "frames.mcap", 150)
+    payloads = [encode_frame(frame) for frame in made]
+    # one second of frames: the chunk closes at the second's last frame
+    per_message = len(payloads[0]) + 31
+    assert 59 * per_message < sink.chunk_size < 60 * per_message
+
+    ours, theirs = tmp_path / "ours.mcap", tmp_path / "theirs.mcap"
+    with open(ours, "wb") as f:
+        writer = WriterMcap(f, chunk_size=sink.chunk_size)
+        writer.start(library="hairsim")
+        _write_frames(writer, payloads)
+    with open(theirs, "wb") as f:
+        reference = Writer(f, chunk_size=sink.chunk_size, compression=CompressionType.ZSTD)
+        reference.start(profile="", library="hairsim")
+        _write_frames(reference, payloads)
+
+    a, b = _records(ours), _records(theirs)
+    assert [type(r) for r in a] == [type(r) for r in b]
+    chunks = 0
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, Chunk):
+            records = zstandard.ZstdDecompressor().decompress(x.data)
+            assert records == zstandard.ZstdDecompressor().decompress(y.data)
+            assert x.data == zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(records)
+            assert (x.uncompressed_size, x.uncompressed_crc) == (
+                y.uncompressed_size, y.uncompressed_crc,
+            )  # fmt: skip
+            assert (x.message_start_time, x.message_end_time, x.compression) == (
+                y.message_start_time, y.message_end_time, "zstd",
+            )  # fmt: skip
+            assert x.message_end_time - x.message_start_time < 1_000_000_000
+            chunks += 1
+        elif isinstance(x, ChunkIndex):
+            for key in ("message_start_time", "message_end_time", "uncompressed_size"):
+                assert getattr(x, key) == getattr(y, key)
+            assert x.message_index_offsets.keys() == y.message_index_offsets.keys()
+        elif not isinstance(x, SummaryOffset | Footer):  # byte offsets differ
+            assert x == y
+    assert chunks == 3  # 60 frames, 60 frames, then 31 frames and the message bigger than a chunk
+
+    # the indexed reader gets every message back bit for bit
+    with open(ours, "rb") as f:
+        got = [m.data for _, _, m in make_reader(f).iter_messages()]
+    assert got == [*payloads, b"".join(payloads)]
 
 
 def test_paused_frames_are_not_repeated(tmp_path: Path) -> None:
