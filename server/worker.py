@@ -686,6 +686,8 @@ class SimulationDistributed:
         self.ranges: list[tuple[int, int]] = []  # the worker ranges found by `discover`
         self.absent: dict[int, int] = {}  # first -> end of the ranges reported missing
         self.retried_ticks = 0
+        self.parts_refused = 0  # parts of this session that did not fit (`_part_problem`)
+        self.last_part_refusal = ""
         self.resumes_sent = 0
         self.seq = 0
         self._absent_since: dict[int, float] = {}
@@ -883,10 +885,35 @@ class SimulationDistributed:
     def _take_part(self, part: Part, seq: int, parts: dict[int, Part]) -> None:
         if part.session != self.session_id or (part.first, part.end) not in self.ranges:
             return  # another coordinator's, or not a range of this session
+        problem = self._part_problem(part)
+        if problem:  # refused: that range counts as not arrived (its vertices are held)
+            self.parts_refused += 1
+            self.last_part_refusal = f"part of partitions {part.first}-{part.end - 1}: {problem}"
+            self._log_refusal(self.last_part_refusal)
+            return
         if part.seq == seq:
             parts[part.first] = part
         if part.first in self.absent and part.seq >= seq - 1:
             self._set_present(part.first, part.seq)  # caught up: wait for it from now on
+
+    def _part_problem(self, part: Part) -> str:
+        """Why a part does not fit this set-up ("" when it does): the vertices of its
+        partitions, the model's dtype, finite positions (a worker's guard keeps them so)."""
+        model = self.local.model
+        offsets, a, n = model.partition_vertex_offsets, part.vertex_start, part.positions.shape[0]
+        if part.model_vertex_count != model.vertex_count or (a, a + n) != (
+            offsets[part.first],
+            offsets[part.end],
+        ):
+            return (
+                f"holds vertices [{a}, {a + n}) of {part.model_vertex_count}; this set-up "
+                f"has [{offsets[part.first]}, {offsets[part.end]}) of {model.vertex_count}"
+            )
+        if part.positions.dtype != model.dtype:
+            return f"positions in {part.positions.dtype}, the model's are {model.dtype}"
+        if not np.isfinite(part.positions).all():
+            return "non-finite positions"
+        return ""
 
     def _take_checkpoint(self, header: dict[str, Any], arrays: list[np.ndarray]) -> None:
         if header.get("session") != self.session_id or len(arrays) != 2:
@@ -1003,24 +1030,14 @@ class SimulationDistributed:
     # -- frames ---------------------------------------------------------------------------
     def _assemble(self, parts: dict[int, Part]) -> Frame:
         model = self.local.model
-        V, offsets = model.vertex_count, model.partition_vertex_offsets
+        V = model.vertex_count
         held = self._positions
         if held is None or held.shape[0] != V:  # the start, or a rebuild while missing
             held = self.local.state.vertex_pos  # the rest pose
         positions = held.copy()
         ordered = [parts[k] for k in sorted(parts)]
-        for part in ordered:
+        for part in ordered:  # each fits the set-up (`_part_problem`)
             a, n = part.vertex_start, part.positions.shape[0]
-            if (
-                part.model_vertex_count != V
-                or a != offsets[part.first]
-                or a + n != offsets[part.end]
-            ):
-                raise BusError(
-                    f"tick {part.seq}: part of partitions {part.first}-{part.end - 1} holds "
-                    f"vertices [{a}, {a + n}) of {part.model_vertex_count}; this set-up has "
-                    f"[{offsets[part.first]}, {offsets[part.end]}) of {V}"
-                )
             positions[a : a + n] = part.positions
         self._positions = positions
         if ordered:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from server.bus import BusError, RingSubscriber, open_session
@@ -165,6 +166,43 @@ def test_part_message_round_trip(scene: Path) -> None:
     for bad in (data[:20], b"XXXX" + data[4:], data[:-8]):
         with pytest.raises(ValueError, match="part"):
             decode_part(bad)
+
+
+def test_coordinator_refuses_parts_that_do_not_fit(scene: Path) -> None:
+    """A part with this session's id and range, but another layout, dtype or NaN, is
+    refused with the reason (logged) and that range counts as not arrived."""
+    spec = load_scene(scene)
+    session = open_session()
+    coordinator = SimulationDistributed(spec, session, name="rogue")
+    try:
+        coordinator.ranges = [(0, 3), (3, 8)]
+        worker = SimulationPartial(spec, 0, 3)
+        frame = worker.step_frame()
+        sid = coordinator.session_id
+
+        def take(data: bytes) -> dict[int, Any]:
+            parts: dict[int, Any] = {}
+            coordinator._take("part", data, 1, parts)
+            return parts
+
+        good = encode_part(worker, frame, seq=1, session=sid)
+        assert list(take(good)) == [0]
+        nan = Frame(**{**frame.__dict__, "positions": frame.positions.copy()})
+        nan.positions[5, 1] = np.nan
+        f32 = Frame(**{**frame.__dict__, "positions": frame.positions.astype(np.float32)})
+        other = SimulationPartial(spec.with_hair(segments=5), 0, 3)
+        for data, reason in (
+            (encode_part(worker, nan, seq=1, session=sid), "non-finite positions"),
+            (encode_part(worker, f32, seq=1, session=sid), "float32, the model's are float64"),
+            (encode_part(other, other.step_frame(), seq=1, session=sid), "holds vertices"),
+        ):
+            before = coordinator.parts_refused
+            assert take(data) == {}, reason
+            assert coordinator.parts_refused == before + 1
+            assert reason in coordinator.last_part_refusal, coordinator.last_part_refusal
+    finally:
+        coordinator.close()
+        session.close()
 
 
 @pytest.mark.parametrize("tick", [2, 6, 12, 15, 19, 22, 24, 26])
