@@ -49,6 +49,10 @@ STRAND_SPACING = 0.005  # [m] between roots along y
 POISSON_ELASTICA = 0.5  # PyElastica's default (incompressible), G = E / 3
 POISSON_MUJOCO = 0.3  # MuJoCo needs nu < 0.5; it only sets torsion, which a planar sag never loads
 ELASTICA_INERTIA_SCALE = 1e4  # static case only: see _static_pyelastica
+# The peers clamp a rod by fixing its first edge. A ghost edge this fraction of a segment
+# long, pinned behind the root, gives the root vertex a bending cell of (1 + 1/20) l / 2,
+# close to hairsim's half cell (docs/ACCURACY.md: a full cell costs 2.4 % at 32 segments).
+GHOST_FRACTION = 0.05
 
 
 @dataclass(frozen=True)
@@ -84,13 +88,16 @@ def gamma(hair: Hair) -> float:
 
 
 def pyelastica_params(hair: Hair) -> dict[str, float]:
-    """CosseratRod.straight_rod and damper arguments for ``hair``."""
+    """CosseratRod.straight_rod and damper arguments for ``hair``: a ghost element and
+    the strand's segments; the ghost's two nodes and its director are held."""
     r = hair_radius(hair)
     area = math.pi * r * r
     young = hair.stretch_stiffness / area  # = EI / I by the choice of r
+    ghost = GHOST_FRACTION * hair.length / hair.segments
     return {
-        "n_elements": hair.segments,
-        "base_length": hair.length,
+        "n_elements": hair.segments + 1,
+        "ghost_length": ghost,
+        "base_length": hair.length + ghost,
         "base_radius": r,
         "density": hair.mass_per_length / area,
         "youngs_modulus": young,
@@ -104,7 +111,7 @@ def mujoco_params(hair: Hair) -> dict[str, float]:
     """flexcomp (dim 1) attributes and per-body edits for ``hair``.
 
     MuJoCo's rod has no stretch law: edges are equality constraints (made stiff, see
-    ``_mujoco_xml``). A ghost edge of one segment behind the root is pinned to the world
+    ``_mujoco_xml``). A short ghost edge behind the root is pinned to the world
     (``pin id="0 1"``) so that the clamp holds the root tangent and the free rod is L long.
     flexcomp gives every vertex mass/npoint; the tip is set to half a segment's mass after
     compiling (lumped masses mu l_vor, as in hairsim and PyElastica).
@@ -117,6 +124,7 @@ def mujoco_params(hair: Hair) -> dict[str, float]:
         "young": hair.bend_stiffness / second_moment(r),
         "poisson": POISSON_MUJOCO,
         "spacing": seg,
+        "ghost_length": GHOST_FRACTION * seg,
         "count": hair.segments + 2,  # ghost vertex + root + segments
         "flexcomp_mass": m_vertex * (hair.segments + 2),
         "vertex_mass": m_vertex,
@@ -211,16 +219,21 @@ class RunElastica:
         self.sim, self.rods = Collection(), []
         logging.disable(logging.WARNING)  # each hair-thin rod warns that its inertia is tiny
         for root in _roots(strands):
+            x = np.zeros((3, p["n_elements"] + 1))
+            x[0] = np.concatenate(
+                ([-p["ghost_length"]], np.linspace(0.0, hair.length, hair.segments + 1))
+            )
+            x[1] = root[1]
             rod = ea.CosseratRod.straight_rod(
-                p["n_elements"], np.array(root), np.array([1.0, 0.0, 0.0]),
+                p["n_elements"], x[:, 0].copy(), np.array([1.0, 0.0, 0.0]),
                 np.array([0.0, 0.0, 1.0]), p["base_length"], p["base_radius"], p["density"],
-                youngs_modulus=p["youngs_modulus"], shear_modulus=p["shear_modulus"],
+                youngs_modulus=p["youngs_modulus"], shear_modulus=p["shear_modulus"], position=x,
             )  # fmt: skip
             rod.mass_second_moment_of_inertia *= inertia_scale
             rod.inv_mass_second_moment_of_inertia /= inertia_scale
             self.sim.append(rod)
             self.sim.constrain(rod).using(
-                ea.OneEndFixedBC, constrained_position_idx=(0,), constrained_director_idx=(0,)
+                ea.FixedConstraint, constrained_position_idx=(0, 1), constrained_director_idx=(0,)
             )
             self.sim.add_forcing_to(rod).using(
                 ea.GravityForces, acc_gravity=np.array([0.0, 0.0, -p["gravity"]])
@@ -243,19 +256,25 @@ class RunElastica:
         self.time = float(t)
 
     def positions(self) -> np.ndarray:
-        return np.stack([rod.position_collection.T for rod in self.rods])
+        return np.stack([rod.position_collection.T[1:] for rod in self.rods])  # no ghost
+
+
+def _points(ghost_x: float, seg: float, segments: int, y: float) -> str:
+    xs = [ghost_x, *(i * seg for i in range(segments + 1))]
+    return " ".join(f"{x!r} {y!r} 0" for x in xs)
 
 
 def _mujoco_xml(hair: Hair, dt: float, strands: int) -> str:
     p = mujoco_params(hair)
     seg = p["spacing"]
+    edges = " ".join(f"{i} {i + 1}" for i in range(p["count"] - 1))
     # edge constraints: time constant 2 dt (the least MuJoCo allows) and impedance 0.9999
     # (its maximum): the default (0.02 s, 0.9..0.95) lets a hanging hair stretch ~80 %
     flex = "".join(
         f"""
-    <flexcomp name="h{i}" type="grid" dim="1" count="{p["count"]} 1 1" spacing="{seg!r} 1 1"
-              pos="{hair.length / 2 - seg / 2!r} {root[1]!r} 0" radius="{p["radius"]!r}"
-              mass="{p["flexcomp_mass"]!r}">
+    <flexcomp name="h{i}" type="direct" dim="1" radius="{p["radius"]!r}"
+              mass="{p["flexcomp_mass"]!r}" element="{edges}"
+              point="{_points(-p["ghost_length"], seg, hair.segments, root[1])}">
       <edge equality="true" solref="{2 * dt!r} 1" solimp="0.9999 0.9999 0.001 0.5 2"/>
       <elasticity young="{p["young"]!r}" poisson="{p["poisson"]}"/>
       <pin id="0 1"/>

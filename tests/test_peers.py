@@ -40,7 +40,11 @@ def test_pyelastica_round_trip(hair: Hair) -> None:
         hair.stretch_stiffness, rel=REL
     )
     assert mu == pytest.approx(hair.mass_per_length, rel=REL)
-    assert (p["n_elements"], p["base_length"]) == (hair.segments, hair.length)
+    # a ghost element behind the root (held) and the strand's segments
+    ghost = p["ghost_length"]
+    assert ghost == pytest.approx(peers.GHOST_FRACTION * hair.length / hair.segments, rel=REL)
+    assert p["n_elements"] == hair.segments + 1
+    assert p["base_length"] == pytest.approx(hair.length + ghost, rel=REL)
     assert p["uniform_damping_constant"] == hair.damping
     mapped = replace(hair, bend_stiffness=ei, mass_per_length=mu, gravity=p["gravity"])
     assert peers.gamma(mapped) == pytest.approx(peers.gamma(hair), rel=REL)
@@ -71,11 +75,15 @@ def test_mujoco_model_text_has_the_stiff_clamped_rod() -> None:
     assert xml.count("<flexcomp ") == 2 and xml.count('<pin id="0 1"/>') == 2
     assert 'solref="0.002 1"' in xml and 'solimp="0.9999 0.9999' in xml
     assert 'integrator="discrete"' in xml and 'gravity="0 0 -9.81"' in xml
-    # the ghost edge: the grid of segments + 2 points starts one segment behind the root
+    # the points: a short ghost behind the root, the root at the origin, the tip at L
+    point = xml.split('point="')[1].split('"')[0]
+    xyz = [float(v) for v in point.split()]
+    xs, ys = xyz[0::3], xyz[1::3]
     seg = HAIR.length / HAIR.segments
-    centre = HAIR.length / 2 - seg / 2
-    assert f'pos="{centre!r} 0.0 0"' in xml and f'count="{HAIR.segments + 2} 1 1"' in xml
-    assert math.isclose(centre - (HAIR.segments + 1) * seg / 2, -seg)
+    assert len(xs) == HAIR.segments + 2 and set(ys) == {0.0}
+    assert xs[0] == pytest.approx(-peers.GHOST_FRACTION * seg, rel=REL)
+    assert xs[1] == 0.0 and math.isclose(xs[-1], HAIR.length)
+    assert xml.split('element="')[1].split('"')[0].split()[-2:] == ["32", "33"]
 
 
 def _row(code: str, error: float, cost: float) -> dict:
