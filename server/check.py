@@ -158,7 +158,8 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "check",
         help="headless smoke run of a scene with a pass/fail report (for CI)",
-        description="Run SCENE headless for --seconds and check that it stays finite, that "
+        description="Run SCENE headless for --seconds and check that it stays finite and "
+        "bounded (no strand reset by the guard for a non-finite value or a blow-up), that "
         "the largest stretch and penetration stay within limits; warn where the scene models "
         "more than it needs (substeps far below the stability limit, segments finer than "
         "the viewing scale, float64 where float32 meets the tolerance). Prints the JSON "
