@@ -38,11 +38,14 @@ import argparse
 import base64
 import collections
 import contextlib
+import ctypes
+import errno
 import json
 import logging
 import math
 import os
 import re
+import stat
 import struct
 import sys
 import threading
@@ -373,17 +376,94 @@ def build_info(
 # -- the writer -----------------------------------------------------------------------
 
 
+_WRITE_BEHIND_BYTES = 4 * 2**20
+"""[bytes] Written data past which the OS is asked to write it to disk, and the range asked
+before is waited for and dropped from the page cache. A recording streams GBs a minute
+that nothing reads back soon; filling fresh page-cache pages instead cost the writer
+thread ~3 ms per MB here (a 10 s head recording: 4.1 ms CPU a frame, 2.6 with this)."""
+_SYNC_WAIT_BEFORE, _SYNC_WRITE, _SYNC_WAIT_AFTER = 1, 2, 4  # sync_file_range(2) flags
+_SYNC_UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.ESPIPE)
+
+
+def _sync_file_range() -> Callable[[int, int, int, int], int] | None:
+    """Linux's sync_file_range(2) through ctypes (the os module lacks it), or None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        function = ctypes.CDLL(None, use_errno=True).sync_file_range
+    except (OSError, AttributeError):
+        return None
+    function.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+    function.restype = ctypes.c_int
+    return function
+
+
+class _WriteBehind:
+    """Keeps the page cache of a file written as a stream small: every
+    `_WRITE_BEHIND_BYTES` the new data's writeback is started, and the range started the
+    time before is waited for (written by then, at any disk speed that keeps up with the
+    recording) and dropped from the cache, whose pages the next writes reuse."""
+
+    def __init__(self, fd: int, sync_file_range: Callable[[int, int, int, int], int]) -> None:
+        self._fd = fd
+        self._sync_file_range = sync_file_range
+        self._base = os.lseek(fd, 0, os.SEEK_CUR)  # file offset of output position 0
+        self._started = 0  # [bytes] output position up to which writeback was started
+        self._dropped = 0  # [bytes] output position up to which the pages were dropped
+
+    @classmethod
+    def of(cls, raw: Any) -> _WriteBehind | None:
+        """For a regular file on Linux, else None."""
+        sync_file_range = _sync_file_range()
+        try:
+            fd = raw.fileno()
+            regular = stat.S_ISREG(os.fstat(fd).st_mode)
+        except (AttributeError, OSError, ValueError):  # no file descriptor
+            return None
+        return cls(fd, sync_file_range) if sync_file_range is not None and regular else None
+
+    def advance(self, position: int) -> bool:
+        """Data was written up to output `position` [bytes]; False if the file system
+        does not support writeback ranges (then stop calling). Raises OSError for an
+        I/O error."""
+        start, dropped = self._started, self._dropped
+        if position - start < _WRITE_BEHIND_BYTES:
+            return True
+        if not self._sync(start, position - start, _SYNC_WRITE):
+            return False
+        if dropped < start:
+            flags = _SYNC_WAIT_BEFORE | _SYNC_WRITE | _SYNC_WAIT_AFTER
+            if not self._sync(dropped, start - dropped, flags):
+                return False
+            os.posix_fadvise(
+                self._fd, self._base + dropped, start - dropped, os.POSIX_FADV_DONTNEED
+            )
+            self._dropped = start
+        self._started = position
+        return True
+
+    def _sync(self, start: int, length: int, flags: int) -> bool:
+        if self._sync_file_range(self._fd, self._base + start, length, flags) == 0:
+            return True
+        code = ctypes.get_errno()
+        if code in _SYNC_UNSUPPORTED:
+            return False
+        raise OSError(code, f"sync_file_range: {os.strerror(code)}")
+
+
 class _Output:
     """Unbuffered binary output with a position: each write reaches the OS at once.
 
     The MCAP writer writes only when it closes a chunk (or adds an attachment or
     metadata), so writing through at once costs a few system calls a second and
-    leaves every finished chunk on disk if the process is killed.
+    leaves every finished chunk on disk if the process is killed. A regular file is
+    written behind (`_WriteBehind`).
     """
 
     def __init__(self, raw: IO[bytes]) -> None:
         self._raw = raw
         self.position = 0  # [bytes] written so far
+        self._behind = _WriteBehind.of(raw)
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         view = memoryview(data).cast("B")
@@ -395,6 +475,8 @@ class _Output:
                 time.sleep(0.001)
             view = view[n:]
             self.position += n
+        if self._behind is not None and not self._behind.advance(self.position):
+            self._behind = None
         return len(data)
 
     def tell(self) -> int:

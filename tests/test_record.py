@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -340,6 +341,28 @@ def test_sigkill_mid_recording_recovers_every_complete_chunk(tmp_path: Path) -> 
     head.frames = head.frames[:120]
     head.controls = []
     assert verify_recording(head)["ok"]
+
+
+def test_a_long_recording_is_written_behind_and_reads_back_bit_for_bit(tmp_path: Path) -> None:
+    """Past every 4 MiB the recorder has the OS write the file and drops what was written
+    from the page cache; the file is as without it. (Frames of 64 scaled copies of the
+    scene's vertices, which zstd cannot shrink much: 406 kB each, 24 MB in all.)"""
+    made, _ = record(tmp_path / "small.mcap", 59)
+    scales = np.linspace(1.0, 1.05, 64)
+    frames = [replace(f, positions=np.concatenate([f.positions * k for k in scales])) for f in made]
+    path = tmp_path / "big.mcap"
+    info = {"vertex_count": frames[0].vertex_count, "strand_offsets": [0], "colors": []}
+    with SinkMcap(path, info=info, scene_text="", frame_dt=1 / 60, when_full="block") as sink:
+        for frame in frames:
+            sink.offer(frame, encode_frame(frame))
+    size = path.stat().st_size
+    assert sink.error is None and size > 5 * 2**22
+    behind = sink._output._behind  # the regular file's write-behind
+    assert behind is not None and behind._dropped > size - 3 * 2**22
+    rec = read_recording(path)
+    assert [e.index for e in rec.frames] == [f.index for f in frames]
+    for i, frame in enumerate(frames):
+        assert rec.frame(i).positions.tobytes() == frame.positions.astype(np.float32).tobytes()
 
 
 class FullDisk:
