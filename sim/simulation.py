@@ -11,6 +11,8 @@ Stage order of a frame (written down once):
          d. guard: a strand with a non-finite value is reset to its rest pose and counted
        Without a collider the solver does c (one length projection) and d for each strand
        in its own pass, right after stepping that strand: the same stages in the same order.
+       A BSP collider does c and d (with the velocity correction) for each strand in one
+       pass of its own (sim.kernels.bsp.collide_constrain_bsp): again the same stages.
     4. Frame(index, time, positions)
 """
 
@@ -384,7 +386,23 @@ class Simulation:
                 bad=self._bad if finish else None,
             )  # fmt: skip
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
-            if collider is not None:
+            resolve = getattr(collider, "resolve", None)
+            if resolve is not None:  # the collider runs c and d in one pass per strand
+                tc = time.perf_counter()
+                bad = resolve(
+                    strand_offsets=m.strand_offsets,
+                    partition_strand_offsets=m.partition_strand_offsets,
+                    vertex_inv_mass=m.vertex_inv_mass, segment_rest_length=m.segment_rest_length,
+                    base_rot=R, base_pos=np.asarray(bp, dtype=np.float64),
+                    iterations=sim.collision_iterations,
+                    length_tolerance=sim.length_tolerance if project else 0.0, inv_h=1.0 / h,
+                    vertex_pos=st.vertex_pos, vertex_vel=st.vertex_vel, pos_before=self.pos_before,
+                    out_depth=self._depth, out_count=self._count, out_bad=self._bad,
+                )  # fmt: skip
+                self.stats.collisions += int(self._count.sum())
+                self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
+                self.stats.collide_seconds += time.perf_counter() - tc
+            elif collider is not None:
                 tc = time.perf_counter()
                 self.pos_before[:] = st.vertex_pos
                 for _ in range(sim.collision_iterations):

@@ -14,11 +14,18 @@ Stated tolerances (measured values in brackets, seed fixed):
   signed distance after the push within 0.4 spacing of the margin [-0.35 .. 0.24],
   98 % within 0.15 spacing.
 - Twins: classification identical; push-out positions 1e-9 m.
+- Early-out grid: never skips a point the tree or its twin puts inside (0 of 37,000
+  points near, on and far from the surface, and at cell corners); it skips > 95 % of
+  the outside points in a box 3 cm larger than the body [98.1 %]; collision with it
+  equals collision without it bit for bit.
+- collide_constrain_bsp equals collide -> constrain passes, velocity correction and
+  the non-finite flag run one after the other, bit for bit (float32 and float64).
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +39,14 @@ from sim.kernels.bsp import (
     BSP_SOLID,
     bsp_classify_point,
     bsp_classify_points,
+    bsp_may_be_inside,
     bsp_push_directions,
     bsp_ray_exit,
     build_bsp_tree,
     collide_bsp,
+    collide_constrain_bsp,
 )
+from sim.kernels.constraints import constrain_lengths, correct_velocities, find_nonfinite_strands
 from sim.kernels.sdf import (
     build_or_load_sdf_grid,
     build_sdf_grid,
@@ -106,6 +116,10 @@ def _tree_args(tree):
     return tree.node_plane, tree.node_front, tree.node_back
 
 
+def _cell_args(tree):
+    return tree.cell_origin, tree.cell_inv_size, tree.cell_flag
+
+
 def _classify(tree, points):
     out = np.empty(len(points), dtype=bool)
     bsp_classify_points(*_tree_args(tree), np.ascontiguousarray(points, dtype=np.float64), out)
@@ -131,6 +145,7 @@ def _collide_bsp(
         rot,
         pos,
         *_tree_args(tree),
+        *_cell_args(tree),
         directions,
         MARGIN,
         depth,
@@ -399,3 +414,118 @@ def test_collide_sdf_base_pose_float32_partitions(grid, near_points):
     far = np.array([[5.0, 5.0, 5.0]])
     x_far, _, c_far = _collide_sdf(grid, far, margin, partitions=1)
     assert c_far.sum() == 0 and np.array_equal(x_far, far)
+
+
+# ---------------------------------------------------------------- early-out grid
+
+
+def _grid_says(tree, points):
+    return np.array([bsp_may_be_inside(*_cell_args(tree), *p) for p in points])
+
+
+def test_bsp_cell_grid_never_skips_an_inside_point(bunny, tree, tri_bunny, near_points):
+    rng = np.random.default_rng(21)
+    lo, hi = bunny.bounds
+    box = rng.uniform(lo - 0.03, hi + 0.03, size=(20_000, 3))
+    surface, face = trimesh.sample.sample_surface(tri_bunny, 4000, seed=22)
+    offset = rng.choice([-1.0, 1.0], size=(4000, 1)) * 10.0 ** rng.uniform(-9, -3, (4000, 1))
+    skin = surface + tri_bunny.face_normals[face] * offset  # 1 nm .. 1 mm off the surface
+    size = 1.0 / tree.cell_inv_size
+    shape = np.array(tree.cell_flag.shape)
+    ijk = rng.integers(0, shape + 1, size=(10_000, 3))
+    corners = tree.cell_origin + ijk * size + rng.normal(0.0, 1e-12, size=(10_000, 3))
+    points = np.concatenate([box, near_points, skin, corners])
+    inside, _ = bsp_classify_ref(tree, points)
+    np.testing.assert_array_equal(_classify(tree, points), inside)
+    maybe = _grid_says(tree, points)
+    assert inside.sum() > 8000
+    assert not np.any(inside & ~maybe)  # never skips a point the tree puts inside
+    # the grid covers the bounds and a cell more; most of the box around the body is skipped
+    assert np.all(tree.cell_origin <= lo - size * 0.999)
+    assert np.all(tree.cell_origin + shape * size >= hi + size * 0.999)
+    assert max(shape) == 98
+    box_inside = inside[: len(box)]
+    skipped = ~maybe[: len(box)] & ~box_inside
+    assert skipped.sum() / (~box_inside).sum() > 0.95
+    # non-finite and far points are outside
+    assert not _grid_says(
+        tree, np.array([[np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [9.0, 9.0, 9.0]])
+    ).any()
+
+
+def test_collide_bsp_with_grid_equals_without(tree, near_points):
+    rng = np.random.default_rng(23)
+    points = np.concatenate([near_points, rng.uniform(-0.2, 0.2, size=(2000, 3))])
+    x, depth, count = _collide_bsp(tree, points)
+    full = replace(tree, cell_flag=np.ones_like(tree.cell_flag))  # every point walks the tree
+    x_full, depth_full, count_full = _collide_bsp(full, points)
+    np.testing.assert_array_equal(x, x_full)
+    np.testing.assert_array_equal(depth, depth_full)
+    np.testing.assert_array_equal(count, count_full)
+
+
+# ---------------------------------------------------------------- collide_constrain_bsp
+
+
+def _strands_through(tri_bunny, strand_count, vertex_count, seed):
+    """Strands from surface points, partly bent into the body: (positions, offsets, rest)."""
+    rng = np.random.default_rng(seed)
+    root, face = trimesh.sample.sample_surface(tri_bunny, strand_count, seed=seed)
+    normal = tri_bunny.face_normals[face]
+    seg = 0.006
+    pos = np.empty((strand_count * vertex_count, 3))
+    for s in range(strand_count):
+        d = normal[s] + rng.normal(0.0, 0.8, size=3)
+        for i in range(vertex_count):
+            bend = -normal[s] * 0.004 * i * (i > vertex_count // 2)  # tips sink in
+            pos[s * vertex_count + i] = root[s] + i * seg * d / np.linalg.norm(d) + bend
+    pos += rng.normal(0.0, 5e-4, size=pos.shape)
+    offsets = np.arange(0, strand_count * vertex_count + 1, vertex_count, dtype=np.int64)
+    rest = np.full(len(pos), seg)
+    rest[offsets[1:] - 1] = 0.0
+    return pos, offsets, rest
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
+    pos0, offsets, rest = _strands_through(tri_bunny, 120, 14, seed=31)
+    pos0 = pos0.astype(dtype)
+    pos0[5 * 14 + 3, 1] = np.nan  # a non-finite strand is flagged, not pushed
+    inv_mass = np.ones(len(pos0), dtype=dtype)
+    inv_mass[offsets[:-1]] = 0.0  # roots stay
+    vel0 = np.random.default_rng(32).normal(0.0, 0.1, size=pos0.shape).astype(dtype)
+    rot, base = _random_pose(33)
+    world0 = (pos0.astype(np.float64) @ rot.T + base).astype(dtype)
+    dirs = bsp_push_directions(14)
+    inv_h, tol, iterations = 120.0, 0.01, 3
+    strand_parts = np.array([0, 7, 40, 41, 90, 120], dtype=np.int64)
+    vertex_parts = offsets[strand_parts]
+    # the stages one after the other, as Simulation.advance runs them for other colliders
+    x, v = world0.copy(), vel0.copy()
+    depth, count = np.zeros(5), np.zeros(5, dtype=np.int64)
+    pushes, deepest = 0, 0.0
+    for _ in range(iterations):
+        collide_bsp(
+            x, inv_mass, vertex_parts, rot, base, *_tree_args(tree), *_cell_args(tree), dirs,
+            MARGIN, depth, count,
+        )  # fmt: skip
+        pushes, deepest = pushes + count.sum(), max(deepest, depth.max())
+        constrain_lengths(offsets, strand_parts, rest, tol, x)
+    correct_velocities(vertex_parts, world0, x, inv_h, v)
+    bad = np.zeros(120, dtype=np.uint8)
+    bad_count = find_nonfinite_strands(offsets, strand_parts, x, v, bad)
+    assert pushes > 200 and bad_count == 1  # the case is not trivial
+    # ... and in one pass per strand, for one and for several partitions
+    for parts in (strand_parts, np.array([0, 120], dtype=np.int64)):
+        y, w = world0.copy(), vel0.copy()
+        before = np.zeros_like(y)
+        depth2, count2 = np.zeros(len(parts) - 1), np.zeros(len(parts) - 1, dtype=np.int64)
+        bad2 = np.zeros(120, dtype=np.uint8)
+        bad_count2 = collide_constrain_bsp(
+            offsets, parts, inv_mass, rest, rot, base, *_tree_args(tree), *_cell_args(tree),
+            dirs, MARGIN, iterations, tol, inv_h, y, w, before, depth2, count2, bad2,
+        )  # fmt: skip
+        np.testing.assert_array_equal(y, x)
+        np.testing.assert_array_equal(w, v)
+        np.testing.assert_array_equal(bad2, bad)
+        assert bad_count2 == bad_count and count2.sum() == pushes and depth2.max() == deepest

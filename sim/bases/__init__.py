@@ -66,7 +66,27 @@ class _BspCollider:
         t = self.tree
         collide_bsp(
             vertex_pos, vertex_inv_mass, pvo, base_rot, base_pos, t.node_plane, t.node_front,
-            t.node_back, self.directions, self.margin, out_depth, out_count,
+            t.node_back, t.cell_origin, t.cell_inv_size, t.cell_flag, self.directions,
+            self.margin, out_depth, out_count,
+        )  # fmt: skip
+
+    def resolve(
+        self, *, strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
+        base_rot, base_pos, iterations, length_tolerance, inv_h, vertex_pos, vertex_vel,
+        pos_before, out_depth, out_count, out_bad,
+    ) -> int:  # fmt: skip
+        """Collision, length projection, velocity correction and the non-finite flag in
+        one pass per strand (sim.kernels.bsp.collide_constrain_bsp); returns the number
+        of strands flagged."""
+        from sim.kernels.bsp import collide_constrain_bsp
+
+        t = self.tree
+        return collide_constrain_bsp(
+            strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
+            base_rot, base_pos, t.node_plane, t.node_front, t.node_back, t.cell_origin,
+            t.cell_inv_size, t.cell_flag, self.directions, self.margin, iterations,
+            length_tolerance, inv_h, vertex_pos, vertex_vel, pos_before, out_depth, out_count,
+            out_bad,
         )  # fmt: skip
 
 

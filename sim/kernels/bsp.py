@@ -11,6 +11,13 @@ node i has the plane ``node_plane[i] = (nx, ny, nz, d)`` (unit normal, n.x = d);
 front half-space n.x - d > 0 is outside for outward normals. ``node_front[i]`` and
 ``node_back[i]`` are child indices (>= 0) or leaves: :data:`BSP_EMPTY` (-1, outside)
 or :data:`BSP_SOLID` (-2, inside). Node 0 is the root.
+
+Most hair vertices are far from the body, so the tree also carries a coarse grid of
+cells over the body's bounds (:attr:`BspTree.cell_flag`): a cell is 0 only when every
+point of it is outside the solid (no triangle comes within a thousandth of a cell of it,
+and its centre is outside), and the collision kernels skip the tree walk for points in
+such a cell or outside the grid. The early-out is conservative: it never skips a point
+the tree puts inside, so it changes no result.
 """
 
 from __future__ import annotations
@@ -21,10 +28,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
+from sim.kernels.constraints import project_strand_lengths, strand_is_finite
+
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
 
 __all__ = [
+    "BSP_CELL_COUNT",
     "BSP_EMPTY",
     "BSP_EPS",
     "BSP_MAX_DEPTH",
@@ -32,11 +42,13 @@ __all__ = [
     "BspTree",
     "bsp_classify_point",
     "bsp_classify_points",
+    "bsp_may_be_inside",
     "bsp_push_directions",
     "bsp_ray_exit",
     "build_bsp",
     "build_bsp_tree",
     "collide_bsp",
+    "collide_constrain_bsp",
     "default_directions",
 ]
 
@@ -49,11 +61,16 @@ BSP_EPS = 1e-9
 face plane classify the same way every time (as outside)."""
 BSP_MAX_DEPTH = 256
 """Largest tree depth; the kernels' traversal stacks have this many entries."""
+BSP_CELL_COUNT = 96
+"""Cells of the early-out grid along the longest side of the mesh's bounding box."""
 
 # Far bound [m] of rays cast by collide_bsp: "no exit found" if none before it.
 _FAR = 1e30
 # Extra ray casts from the landing point when it is still inside (thin gaps).
 _RECAST_COUNT = 4
+# [m] a plane at least this much farther than a ray's length from its origin cannot be
+# crossed by it, whatever the rounding (which is ~1e-16 m here) and BSP_EPS
+_BALL_SLACK = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,12 +82,20 @@ class BspTree:
         node_front: shape (node_count,), int64: front child, or a leaf code < 0.
         node_back: shape (node_count,), int64: back child, or a leaf code < 0.
         depth: number of planes on the longest root-to-leaf path.
+        cell_origin: [m], shape (3,), float64: the low corner of cell (0, 0, 0).
+        cell_inv_size: [1/m] one over the cells' edge length.
+        cell_flag: shape (nx, ny, nz), uint8: 0 where every point of the cell is outside
+            the solid, 1 where a point may be inside (:func:`bsp_may_be_inside`). The grid
+            covers the mesh's bounding box and one cell more on each side.
     """
 
     node_plane: np.ndarray
     node_front: np.ndarray
     node_back: np.ndarray
     depth: int
+    cell_origin: np.ndarray
+    cell_inv_size: float
+    cell_flag: np.ndarray
 
     @property
     def node_count(self) -> int:
@@ -177,6 +202,7 @@ def build_bsp_tree(
     candidate_count: int = 12,
     split_weight: float = 3.0,
     seed: int = 0,
+    cell_count: int = BSP_CELL_COUNT,
 ) -> BspTree:
     """Build a solid-leaf BSP tree of a closed, outward-oriented triangle mesh.
 
@@ -200,6 +226,7 @@ def build_bsp_tree(
         candidate_count: faces scored per face-plane node.
         split_weight: cost of a split relative to one unit of imbalance.
         seed: seed of the candidate sampling (the tree is deterministic for a seed).
+        cell_count: cells of the early-out grid along the longest side of the bounds.
 
     Returns:
         :class:`BspTree`.
@@ -278,12 +305,81 @@ def build_bsp_tree(
         stack.append((back_p, back_id, node, False, depth))
         stack.append((front_p, front_id, node, True, depth))
 
-    return BspTree(
-        node_plane=np.array(planes, dtype=np.float64).reshape(-1, 4),
-        node_front=np.array(fronts, dtype=np.int64),
-        node_back=np.array(backs, dtype=np.int64),
-        depth=max_depth,
+    node_plane = np.array(planes, dtype=np.float64).reshape(-1, 4)
+    node_front = np.array(fronts, dtype=np.int64)
+    node_back = np.array(backs, dtype=np.int64)
+    cell_origin, cell_size, cell_flag = _build_cell_grid(
+        node_plane, node_front, node_back, tri, cell_count
     )
+    return BspTree(
+        node_plane=node_plane,
+        node_front=node_front,
+        node_back=node_back,
+        depth=max_depth,
+        cell_origin=cell_origin,
+        cell_inv_size=1.0 / cell_size,
+        cell_flag=cell_flag,
+    )
+
+
+@njit(cache=True, nogil=True)
+def _mark_surface_cells(tri, origin, size, pad, flag):  # outputs: flag (nx, ny, nz)
+    """Set the cells that a triangle may touch: those in its bounding box (plus a cell)
+    whose box, grown by ``pad``, meets the triangle's plane. A superset of the cells the
+    triangle meets (a box and a triangle meet only if their bounding boxes and the box
+    and the plane do)."""
+    shape = flag.shape
+    for t in range(tri.shape[0]):
+        ax, ay, az = tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2]
+        ux, uy, uz = tri[t, 1, 0] - ax, tri[t, 1, 1] - ay, tri[t, 1, 2] - az
+        vx, vy, vz = tri[t, 2, 0] - ax, tri[t, 2, 1] - ay, tri[t, 2, 2] - az
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        reach = (0.5 * size + pad) * (abs(nx) + abs(ny) + abs(nz))
+        lo = np.empty(3, dtype=np.int64)
+        hi = np.empty(3, dtype=np.int64)
+        for k in range(3):
+            cmin = min(tri[t, 0, k], tri[t, 1, k], tri[t, 2, k]) - pad
+            cmax = max(tri[t, 0, k], tri[t, 1, k], tri[t, 2, k]) + pad
+            lo[k] = max(0, int(np.floor((cmin - origin[k]) / size)) - 1)
+            hi[k] = min(shape[k] - 1, int(np.floor((cmax - origin[k]) / size)) + 1)
+        for i in range(lo[0], hi[0] + 1):
+            cx = origin[0] + (i + 0.5) * size - ax
+            for j in range(lo[1], hi[1] + 1):
+                cy = origin[1] + (j + 0.5) * size - ay
+                for k in range(lo[2], hi[2] + 1):
+                    cz = origin[2] + (k + 0.5) * size - az
+                    if abs(nx * cx + ny * cy + nz * cz) <= reach:
+                        flag[i, j, k] = 1
+
+
+def _build_cell_grid(
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
+    tri: np.ndarray,
+    cell_count: int,
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The early-out grid of :class:`BspTree` (origin [m], cell size [m], flags).
+
+    A cell that no triangle comes within ``1e-3`` cells of lies wholly on one side of
+    the closed surface, so the tree classifies all of it as it classifies the centre:
+    such a cell is flagged only if its centre is inside. Cells a triangle may touch are
+    flagged. The pad is far above the rounding of a point's cell index, so a point
+    assigned to a neighbouring cell by rounding is still inside that cell's padded box.
+    """
+    lo = tri.reshape(-1, 3).min(axis=0)
+    hi = tri.reshape(-1, 3).max(axis=0)
+    size = float((hi - lo).max()) / cell_count
+    origin = lo - size
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / size).astype(np.int64) + 2)
+    flag = np.zeros(shape, dtype=np.uint8)
+    _mark_surface_cells(np.ascontiguousarray(tri), origin, size, 1e-3 * size, flag)
+    free = np.flatnonzero(flag.reshape(-1) == 0)
+    centre = origin + (np.array(np.unravel_index(free, shape)).T + 0.5) * size
+    inside = np.empty(len(free), dtype=bool)
+    bsp_classify_points(node_plane, node_front, node_back, centre, inside)
+    flag.reshape(-1)[free[inside]] = 1
+    return origin, size, flag
 
 
 @njit(cache=True, nogil=True)
@@ -297,7 +393,12 @@ def bsp_classify_point(
 ) -> bool:
     """Is the point (x, y, z) [m] inside the solid? Points within BSP_EPS of a plane go
     to its front (outside) side."""
-    node = 0
+    return _leaf_from(node_plane, node_front, node_back, 0, x, y, z) == BSP_SOLID
+
+
+@njit(cache=True, nogil=True)
+def _leaf_from(node_plane, node_front, node_back, node, x, y, z):
+    """The leaf code of the point (x, y, z), walking down from ``node``."""
     while node >= 0:
         s = (
             node_plane[node, 0] * x
@@ -306,7 +407,31 @@ def bsp_classify_point(
             - node_plane[node, 3]
         )
         node = node_front[node] if s >= -BSP_EPS else node_back[node]
-    return node == BSP_SOLID
+    return node
+
+
+@njit(cache=True, nogil=True)
+def _ball_node(node_plane, node_front, node_back, x, y, z, radius):
+    """The first node whose plane comes within ``radius`` (+ _BALL_SLACK) of the point
+    (x, y, z), or the leaf code if the whole ball lies in one leaf. Every walk of a
+    point or ray segment inside that ball goes from the root to this node (each plane
+    above it has the whole ball on one side, beyond BSP_EPS), so it may start here."""
+    node = 0
+    reach = radius + _BALL_SLACK
+    while node >= 0:
+        s = (
+            node_plane[node, 0] * x
+            + node_plane[node, 1] * y
+            + node_plane[node, 2] * z
+            - node_plane[node, 3]
+        )
+        if s > reach:
+            node = node_front[node]
+        elif s < -reach:
+            node = node_back[node]
+        else:
+            return node
+    return node
 
 
 @njit(cache=True, nogil=True)
@@ -355,15 +480,17 @@ def _ray_exit(
     dy,
     dz,
     max_t,
+    start,
     stack_node,
     stack_t0,
     stack_t1,
 ):
-    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses;
+    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses,
+    from node ``start`` (0, or a node every walk of the ray passes: :func:`_ball_node`);
     returns the entry t of the first EMPTY leaf, or max_t if there is none. The three
     stacks (BSP_MAX_DEPTH,) are scratch space."""
     top = 0
-    node = 0
+    node = start
     t0 = 0.0
     t1 = max_t
     while True:
@@ -426,6 +553,7 @@ def bsp_ray_exit(
         float(direction[1]),
         float(direction[2]),
         max_t,
+        0,
         stack_node,
         stack_t0,
         stack_t1,
@@ -445,12 +573,14 @@ def _push_distance(
     dz,
     margin,
     max_t,
+    start_node,
     stack_node,
     stack_t0,
     stack_t1,
 ):
     """Distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
-    exit and outside; >= max_t if that is not found before max_t."""
+    exit and outside; >= max_t if that is not found before max_t. Walks start at
+    ``start_node`` (see :func:`_ray_exit`)."""
     start = 0.0
     for _ in range(_RECAST_COUNT):
         t = start + _ray_exit(
@@ -464,6 +594,7 @@ def _push_distance(
             dy,
             dz,
             max_t - start,
+            start_node,
             stack_node,
             stack_t0,
             stack_t1,
@@ -471,12 +602,123 @@ def _push_distance(
         if t + margin >= max_t:
             return max_t
         land = t + margin
-        if not bsp_classify_point(
-            node_plane, node_front, node_back, x + land * dx, y + land * dy, z + land * dz
-        ):
+        leaf = _leaf_from(
+            node_plane, node_front, node_back, start_node,
+            x + land * dx, y + land * dy, z + land * dz,
+        )  # fmt: skip
+        if leaf != BSP_SOLID:
             return land
         start = land  # landed in another solid part (a gap thinner than margin): go on
     return max_t
+
+
+@njit(cache=True, nogil=True)
+def bsp_may_be_inside(
+    cell_origin: np.ndarray,
+    cell_inv_size: float,
+    cell_flag: np.ndarray,
+    x: float,
+    y: float,
+    z: float,
+) -> bool:
+    """False only if the point (x, y, z) [m] is surely outside the solid: it lies
+    outside the early-out grid or in a cell flagged 0 (see :class:`BspTree`). A
+    non-finite point is outside too (the guard resets its strand)."""
+    fx = (x - cell_origin[0]) * cell_inv_size
+    fy = (y - cell_origin[1]) * cell_inv_size
+    fz = (z - cell_origin[2]) * cell_inv_size
+    nx, ny, nz = cell_flag.shape
+    # & rather than `and`: no branch per comparison (NaN fails every one)
+    if not ((fx >= 0.0) & (fx < nx) & (fy >= 0.0) & (fy < ny) & (fz >= 0.0) & (fz < nz)):
+        return False
+    return cell_flag[int(fx), int(fy), int(fz)] != 0
+
+
+@njit(cache=True, nogil=True)
+def _collide_bsp_range(
+    vertex_pos,
+    vertex_inv_mass,
+    a,
+    b,
+    base_rot,
+    base_pos,
+    node_plane,
+    node_front,
+    node_back,
+    cell_origin,
+    cell_inv_size,
+    cell_flag,
+    directions,
+    margin,
+    stack_node,
+    stack_t0,
+    stack_t1,
+    only_marked,
+    marked,
+):  # outputs: vertex_pos (rows a..b-1), marked
+    """collide_bsp for the vertices a..b-1: returns (vertices pushed, largest push [m]).
+    With ``only_marked`` just the vertices v with marked[v - a] != 0, clearing those
+    marks; a non-empty ``marked`` gets a mark for each vertex pushed."""
+    depth = 0.0
+    count = 0
+    for v in range(a, b):
+        if only_marked:
+            if marked[v - a] == 0:
+                continue
+            marked[v - a] = 0
+        if vertex_inv_mass[v] <= 0.0:
+            continue
+        wx = float(vertex_pos[v, 0]) - base_pos[0]
+        wy = float(vertex_pos[v, 1]) - base_pos[1]
+        wz = float(vertex_pos[v, 2]) - base_pos[2]
+        lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+        ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+        lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+        if not bsp_may_be_inside(cell_origin, cell_inv_size, cell_flag, lx, ly, lz):
+            continue
+        leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, lx, ly, lz)
+        if leaf_parent < 0:
+            continue
+        bx = node_plane[leaf_parent, 0]
+        by = node_plane[leaf_parent, 1]
+        bz = node_plane[leaf_parent, 2]
+        best = _push_distance(
+            node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR, 0,
+            stack_node, stack_t0, stack_t1,
+        )  # fmt: skip
+        # the other rays only count up to best: their walks share the path to the ball's
+        # node; if the ball lies in one (solid) leaf, none of them exits before best
+        start = (
+            _ball_node(node_plane, node_front, node_back, lx, ly, lz, best) if best < _FAR else 0
+        )
+        for k in range(directions.shape[0] if start >= 0 else 0):
+            dx = directions[k, 0]
+            dy = directions[k, 1]
+            dz = directions[k, 2]
+            t = _push_distance(
+                node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
+                start, stack_node, stack_t0, stack_t1,
+            )  # fmt: skip
+            if t < best:
+                best = t
+                bx, by, bz = dx, dy, dz
+        if best >= _FAR:
+            continue
+        lx += best * bx
+        ly += best * by
+        lz += best * bz
+        # Back to world coordinates: x = base_rot @ local + base_pos.
+        x = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
+        y = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
+        z = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
+        vertex_pos[v, 0] = x  # outputs
+        vertex_pos[v, 1] = y  # outputs
+        vertex_pos[v, 2] = z  # outputs
+        if marked.shape[0] > 0:
+            marked[v - a] = 1  # outputs
+        depth = max(depth, best)
+        count += 1
+    return count, depth
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -489,6 +731,9 @@ def collide_bsp(
     node_plane: np.ndarray,
     node_front: np.ndarray,
     node_back: np.ndarray,
+    cell_origin: np.ndarray,
+    cell_inv_size: float,
+    cell_flag: np.ndarray,
     directions: np.ndarray,
     margin: float,
     out_depth: np.ndarray,
@@ -497,13 +742,13 @@ def collide_bsp(
     """Push vertices that are inside the BSP solid out to ``margin`` beyond its surface.
 
     Each free vertex (inv_mass > 0) is taken into the base frame,
-    local = base_rot.T @ (x - base_pos). If it is in a solid leaf, rays are cast along
-    the normal of the face plane that bounds that leaf (often close to the shortest
-    way out; its exit also bounds the other rays) and along each of the K
-    ``directions``; the vertex moves along the ray with the shortest exit, to
-    exit + margin (if that lands in another solid part, the ray goes on to its next
-    exit). The result is taken back to world coordinates. A vertex for which no ray
-    finds an exit is left alone.
+    local = base_rot.T @ (x - base_pos). If the early-out grid says it may be inside
+    and the tree puts it in a solid leaf, rays are cast along the normal of the face
+    plane that bounds that leaf (often close to the shortest way out; its exit also
+    bounds the other rays) and along each of the K ``directions``; the vertex moves
+    along the ray with the shortest exit, to exit + margin (if that lands in another
+    solid part, the ray goes on to its next exit). The result is taken back to world
+    coordinates. A vertex for which no ray finds an exit is left alone.
 
     Args:
         vertex_pos: [m], shape (V, 3), float32 or float64; updated in place.
@@ -511,7 +756,8 @@ def collide_bsp(
         partition_vertex_offsets: shape (P + 1,), int64 vertex ranges per partition.
         base_rot: shape (3, 3), float64, world-from-local rotation of the base.
         base_pos: [m], shape (3,), float64, base origin in world coordinates.
-        node_plane, node_front, node_back: the :class:`BspTree` arrays.
+        node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_flag: the
+            :class:`BspTree` arrays.
         directions: shape (K, 3), float64 unit vectors in the base frame
             (:func:`bsp_push_directions`).
         margin: [m] distance beyond the surface to land at (> BSP_EPS to be outside).
@@ -523,54 +769,125 @@ def collide_bsp(
         stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
-        depth = 0.0
-        count = 0
-        for v in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
-            if vertex_inv_mass[v] <= 0.0:
-                continue
-            wx = float(vertex_pos[v, 0]) - base_pos[0]
-            wy = float(vertex_pos[v, 1]) - base_pos[1]
-            wz = float(vertex_pos[v, 2]) - base_pos[2]
-            lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
-            ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
-            lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-            leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, lx, ly, lz)
-            if leaf_parent < 0:
-                continue
-            bx = node_plane[leaf_parent, 0]
-            by = node_plane[leaf_parent, 1]
-            bz = node_plane[leaf_parent, 2]
-            best = _push_distance(
-                node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR,
-                stack_node, stack_t0, stack_t1,
-            )  # fmt: skip
-            for k in range(directions.shape[0]):
-                dx = directions[k, 0]
-                dy = directions[k, 1]
-                dz = directions[k, 2]
-                t = _push_distance(
-                    node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
-                    stack_node, stack_t0, stack_t1,
-                )  # fmt: skip
-                if t < best:
-                    best = t
-                    bx, by, bz = dx, dy, dz
-            if best >= _FAR:
-                continue
-            lx += best * bx
-            ly += best * by
-            lz += best * bz
-            # Back to world coordinates: x = base_rot @ local + base_pos.
-            x = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
-            y = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
-            z = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
-            vertex_pos[v, 0] = x  # outputs
-            vertex_pos[v, 1] = y  # outputs
-            vertex_pos[v, 2] = z  # outputs
-            depth = max(depth, best)
-            count += 1
+        no_marks = np.empty(0, dtype=np.uint8)
+        count, depth = _collide_bsp_range(
+            vertex_pos, vertex_inv_mass, partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1], base_rot, base_pos, node_plane, node_front,
+            node_back, cell_origin, cell_inv_size, cell_flag, directions, margin, stack_node,
+            stack_t0, stack_t1, False, no_marks,
+        )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def collide_constrain_bsp(
+    strand_offsets: np.ndarray,
+    partition_strand_offsets: np.ndarray,
+    vertex_inv_mass: np.ndarray,
+    segment_rest_length: np.ndarray,
+    base_rot: np.ndarray,
+    base_pos: np.ndarray,
+    node_plane: np.ndarray,
+    node_front: np.ndarray,
+    node_back: np.ndarray,
+    cell_origin: np.ndarray,
+    cell_inv_size: float,
+    cell_flag: np.ndarray,
+    directions: np.ndarray,
+    margin: float,
+    iterations: int,
+    length_tolerance: float,
+    inv_h: float,
+    vertex_pos: np.ndarray,
+    vertex_vel: np.ndarray,
+    pos_before: np.ndarray,
+    out_depth: np.ndarray,
+    out_count: np.ndarray,
+    out_bad: np.ndarray,
+) -> int:
+    """The post-step stages with a BSP collider, one strand at a time in one pass:
+    ``iterations`` x (:func:`collide_bsp` -> ``constraints.project_strand_lengths``
+    when ``length_tolerance`` > 0), then v += (x - x_before) * inv_h and the non-finite
+    flag (``constraints.find_nonfinite_strands``).
+
+    Each stage touches only its own strand, so this gives the results of running each
+    stage over all strands in turn, bit for bit. Work that cannot change anything is
+    skipped: after the first collision pass only the vertices that moved since the
+    previous one (pushed by it or moved by the projection) are tested again (a vertex
+    that pass left alone is outside or has no exit, and stays so until it moves), and a
+    strand stops iterating once two
+    stages in a row change nothing (the next stage would see the input of the one two
+    back, which it repeats).
+
+    Args:
+        strand_offsets: shape (S + 1,), int64.
+        partition_strand_offsets: shape (P + 1,), int64 strand ranges per partition.
+        vertex_inv_mass: [1/kg], shape (V,).
+        segment_rest_length: [m], shape (V,) (the last vertex of a strand has none).
+        base_rot, base_pos, node_plane ... margin: as for :func:`collide_bsp`.
+        iterations: collide -> constrain passes (>= 1).
+        length_tolerance: relative length tolerance (0: no length projection).
+        inv_h: [1/s] one over the step.
+        vertex_pos: [m], shape (V, 3); updated in place.
+        vertex_vel: [m/s], shape (V, 3); updated in place.
+        pos_before: [m], shape (V, 3), scratch: positions before the stages.
+        out_depth: [m], shape (P,): largest push per partition (all iterations).
+        out_count: shape (P,), int64: pushes per partition, summed over iterations.
+        out_bad: shape (S,), uint8: 1 for a strand with a non-finite value.
+
+    Returns:
+        the number of strands flagged in ``out_bad``.
+    """
+    bad_count = 0
+    for p in prange(partition_strand_offsets.shape[0] - 1):
+        first = partition_strand_offsets[p]
+        last = partition_strand_offsets[p + 1]
+        stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
+        stack_t0 = np.empty(BSP_MAX_DEPTH)
+        stack_t1 = np.empty(BSP_MAX_DEPTH)
+        longest = 0
+        for s in range(first, last):
+            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
+        moved = np.zeros(longest, dtype=np.uint8)  # vertices moved since their last test
+        depth = 0.0
+        count = 0
+        for s in range(first, last):
+            a = strand_offsets[s]
+            b = strand_offsets[s + 1]
+            for i in range(a, b):
+                for k in range(3):
+                    pos_before[i, k] = vertex_pos[i, k]
+            idle = False  # the previous stage changed nothing
+            for it in range(iterations):
+                pushed, d = _collide_bsp_range(
+                    vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, node_plane,
+                    node_front, node_back, cell_origin, cell_inv_size, cell_flag, directions,
+                    margin, stack_node, stack_t0, stack_t1, it > 0, moved,
+                )  # fmt: skip
+                count += pushed
+                depth = max(depth, d)
+                if pushed == 0 and idle:
+                    break
+                idle = pushed == 0
+                shifted = 0
+                if length_tolerance > 0.0:
+                    shifted = project_strand_lengths(
+                        segment_rest_length, length_tolerance, a, b, vertex_pos, moved
+                    )
+                if shifted == 0 and idle:
+                    break
+                idle = shifted == 0
+            moved[: b - a] = 0  # marks left by the last projection
+            for i in range(a, b):
+                for k in range(3):
+                    vertex_vel[i, k] += (vertex_pos[i, k] - pos_before[i, k]) * inv_h
+            flag = 0 if strand_is_finite(vertex_pos, vertex_vel, a, b) else 1
+            out_bad[s] = flag  # outputs
+            bad_count += flag
+        out_depth[p] = depth  # outputs
+        out_count[p] = count  # outputs
+    return bad_count
 
 
 def bsp_push_directions(count: int = 14) -> np.ndarray:

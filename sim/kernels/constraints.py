@@ -67,11 +67,16 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
 
 
 @njit(cache=True, nogil=True)
-def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (strand a..b-1)
+def project_strand_lengths(
+    rest_length, tolerance, a, b, pos, moved
+):  # outputs: pos (strand a..b-1), moved
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
     moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
     al. 2012): one sweep satisfies every segment, so collision response never changes hair
-    length (the solvers' own pass does the same per lane: lanes.finish_lanes)."""
+    length (the solvers' own pass does the same per lane: lanes.finish_lanes). Sets
+    moved[j - a] = 1 for each vertex j it moves (uint8 scratch of at least b - a entries;
+    other entries are left as they are) and returns how many it moved."""
+    count = 0
     for j in range(a, b - 1):
         px, py, pz = 0.0, 0.0, -1.0
         if j > a:
@@ -87,6 +92,9 @@ def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (
         pos[j + 1, 0] = pos[j, 0] + ex * f
         pos[j + 1, 1] = pos[j, 1] + ey * f
         pos[j + 1, 2] = pos[j, 2] + ez * f
+        moved[j + 1 - a] = 1
+        count += 1
+    return count
 
 
 @njit(cache=True, nogil=True)
@@ -107,9 +115,15 @@ def constrain_lengths(
     """project_strand_lengths over every strand (positions only: the caller corrects the
     velocities once the collision passes are done)."""
     for p in prange(len(partition_strand_offsets) - 1):
-        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
+        first = partition_strand_offsets[p]
+        last = partition_strand_offsets[p + 1]
+        longest = 0
+        for s in range(first, last):
+            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
+        moved = np.empty(longest, dtype=np.uint8)
+        for s in range(first, last):
             project_strand_lengths(
-                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos
+                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, moved
             )
 
 
