@@ -72,7 +72,7 @@ __all__ = [
     "TOPIC_FOXGLOVE",
     "TOPIC_FRAME",
     "TOPIC_STATS",
-    "ZSTD_LEVEL",
+    "ZSTD_LEVELS",
     "RecordControl",
     "SinkMcap",
     "WriterMcap",
@@ -103,10 +103,13 @@ METADATA_END = "hairsim.end"
 RECORDING_FORMAT = 1
 """Version of this file layout (topics, metadata keys); stored in the info object."""
 
-ZSTD_LEVEL = 1
-"""zstd level of the chunks. On head frames level 1 compresses 2.4x faster than level 3
-(the `mcap` package Writer's fixed level) for files 0.4-1.7 % larger; negative levels
-store the positions uncompressed (ratio 1.00). Measured: docs/RECORDING.md."""
+ZSTD_LEVELS: dict[WireDtype, int] = {"float32": -1, "float16": 1, "uint16": -1}
+"""zstd level of a recording's chunks, by its frames' dtype. Measured on head frames
+(docs/RECORDING.md, *Cost and pace*): zstd shrinks float16 positions by 15 % at level 1
+(~1 GB/s here), float32 ones by 9 % for 1.2 ms more CPU a frame than level -1 (which
+stores them, at ~4 GB/s: what recording float32 under 10 % of the loop's time takes),
+uint16 ones by 0.7 %. Level 3, the `mcap` package Writer's, is 2-4x slower than 1 for
+1-3 % more."""
 _OP_MESSAGE, _OP_CHUNK = 0x05, 0x06  # MCAP opcodes
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MESSAGE_OVERHEAD = _MESSAGE_HEADER.size  # 31 bytes of a message record besides its data
@@ -490,7 +493,7 @@ class _Output:
 
 
 class WriterMcap:
-    """A chunked MCAP writer (https://mcap.dev/spec) with zstd chunks at `ZSTD_LEVEL`.
+    """A chunked MCAP writer (https://mcap.dev/spec) with zstd chunks at a given level.
 
     The `mcap` package's Writer fixes zstd level 3 and copies each message three times
     on its way to the file; this one copies a message once, into a chunk buffer reused
@@ -503,14 +506,15 @@ class WriterMcap:
     Args:
         output: a binary stream with write() and tell().
         chunk_size: [bytes] uncompressed size past which a chunk is closed.
+        zstd_level: the chunks' zstd level (`ZSTD_LEVELS`; negative: faster, larger).
     """
 
-    def __init__(self, output: Any, *, chunk_size: int) -> None:
+    def __init__(self, output: Any, *, chunk_size: int, zstd_level: int) -> None:
         import zstandard
 
         self._output = output
         self._chunk_size = int(chunk_size)
-        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._chunk = bytearray(self._chunk_size)  # grows once to the largest chunk
         self._used = 0  # [bytes] of `_chunk` holding the open chunk's records
         self._chunk_times: tuple[int, int] | None = None  # [ns] its first, last log time
@@ -742,7 +746,9 @@ def _span(span: tuple[int, int] | None, t: int) -> tuple[int, int]:
 
 
 @contextlib.contextmanager
-def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> Iterator[WriterMcap]:
+def mcap_writer(
+    output: Any, *, chunk_size: int, zstd_level: int, library: str = "hairsim"
+) -> Iterator[WriterMcap]:
     """A `WriterMcap` that is always finished: `start()` on entry, `finish()` on exit,
     also when the body raised (a second error from finish after a failed write is
     logged, not raised over the first).
@@ -750,9 +756,10 @@ def mcap_writer(output: Any, *, chunk_size: int, library: str = "hairsim") -> It
     Args:
         output: a binary stream with write() and tell().
         chunk_size: [bytes] uncompressed size at which a chunk is closed.
+        zstd_level: the chunks' zstd level.
         library: the writer string in the MCAP header.
     """
-    writer = WriterMcap(output, chunk_size=chunk_size)
+    writer = WriterMcap(output, chunk_size=chunk_size, zstd_level=zstd_level)
     writer.start(library=library)
     try:
         yield writer
@@ -1038,7 +1045,8 @@ class SinkMcap:
         output = self._output
         assert output is not None
         try:
-            with mcap_writer(output, chunk_size=self.chunk_size, library="hairsim") as writer:
+            level = ZSTD_LEVELS[self.dtype]
+            with mcap_writer(output, chunk_size=self.chunk_size, zstd_level=level) as writer:
                 channels = self._start_file(writer)
                 self.writer_cpu_s = time.thread_time() - cpu0
                 self.bytes_written = output.position  # > 0: the file is started

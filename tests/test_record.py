@@ -30,7 +30,7 @@ from server.record import (
     TOPIC_FOXGLOVE,
     TOPIC_FRAME,
     TOPIC_STATS,
-    ZSTD_LEVEL,
+    ZSTD_LEVELS,
     RecordControl,
     SinkMcap,
     WriterMcap,
@@ -183,15 +183,23 @@ def _records(path: Path) -> list[Any]:
         return list(StreamReader(f, emit_chunks=True, validate_crcs=True).records)
 
 
-def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(tmp_path: Path) -> None:
+@pytest.mark.parametrize("level", sorted(set(ZSTD_LEVELS.values())))
+def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(
+    tmp_path: Path, level: int
+) -> None:
     """WriterMcap's file holds the records the `mcap` package's Writer writes for the same
     calls; only the chunks' zstd level differs: each chunk decompresses bit for bit to the
-    same records (CRC checked) and is the zstd frame that ZSTD_LEVEL makes of them."""
+    same records (CRC checked) and is the zstd frame that `level` makes of them. A
+    recording's chunks are at its dtype's level."""
     import zstandard
     from mcap.records import Chunk, ChunkIndex, Footer, SummaryOffset
     from mcap.writer import CompressionType, Writer
 
     made, sink = record(tmp_path / "frames.mcap", 150)
+    for chunk in (r for r in _records(tmp_path / "frames.mcap") if isinstance(r, Chunk)):
+        records = zstandard.ZstdDecompressor().decompress(chunk.data)
+        compressor = zstandard.ZstdCompressor(level=ZSTD_LEVELS[sink.dtype])
+        assert chunk.data == compressor.compress(records)
     payloads = [encode_frame(frame) for frame in made]
     # one second of frames: the chunk closes at the second's last frame
     per_message = len(payloads[0]) + 31
@@ -199,7 +207,7 @@ def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(tmp_path: P
 
     ours, theirs = tmp_path / "ours.mcap", tmp_path / "theirs.mcap"
     with open(ours, "wb") as f:
-        writer = WriterMcap(f, chunk_size=sink.chunk_size)
+        writer = WriterMcap(f, chunk_size=sink.chunk_size, zstd_level=level)
         writer.start(library="hairsim")
         _write_frames(writer, payloads)
     with open(theirs, "wb") as f:
@@ -214,7 +222,7 @@ def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(tmp_path: P
         if isinstance(x, Chunk):
             records = zstandard.ZstdDecompressor().decompress(x.data)
             assert records == zstandard.ZstdDecompressor().decompress(y.data)
-            assert x.data == zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(records)
+            assert x.data == zstandard.ZstdCompressor(level=level).compress(records)
             assert (x.uncompressed_size, x.uncompressed_crc) == (
                 y.uncompressed_size, y.uncompressed_crc,
             )  # fmt: skip
