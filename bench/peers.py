@@ -362,9 +362,12 @@ def healthy(run: Runner, hair: Hair) -> bool:
 
 
 def make(code: str, hair: Hair, dt: float, strands: int) -> Any:
-    """code: 'hairsim-<integrator>', 'pyelastica' or 'mujoco'."""
+    """code: 'hairsim-<integrator>' (with '@<segments>': that many segments instead),
+    'pyelastica' or 'mujoco'."""
     if code.startswith("hairsim-"):
-        return RunHairsim(hair, code.removeprefix("hairsim-"), dt, strands)
+        integrator, _, segments = code.removeprefix("hairsim-").partition("@")
+        hair = replace(hair, segments=int(segments)) if segments else hair
+        return RunHairsim(hair, integrator, dt, strands)
     if code == "pyelastica":
         return RunElastica(hair, dt, strands)
     return RunMujoco(hair, dt, strands)
@@ -445,10 +448,11 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
     wall, simulated = advance(run, t_end, budgets["error"])
     done = simulated >= t_end - 0.5 * dt
     x = run.positions()
+    seg = hair.length / (x.shape[1] - 1)  # a '@<segments>' row has its own
     row = {
         "code": code, "case": case, "dt": dt,
         "tip_error": _tip_error(case, x[0], ref, hair) if done else None,
-        "max_stretch": max_stretch(x, hair.length / hair.segments),
+        "max_stretch": max_stretch(x, seg),
         "strands_1": {"wall_per_sim_s": wall / simulated, "simulated_s": simulated,
                       "extrapolated": not done},
         "strands_100": _cost(code, hair, dt, 100, t_end, budgets["cost"]),
@@ -480,7 +484,7 @@ def _static_pyelastica(hair: Hair, cost_row: dict, tip: np.ndarray, settle: floa
 
 
 def _configs(quick: bool, stable: dict) -> list[tuple[str, float]]:
-    frames = (DT_CAP, DT_CAP / 4) if quick else (DT_CAP, DT_CAP / 4, DT_CAP / 16)
+    frames = (DT_CAP, DT_CAP / 4) if quick else (DT_CAP, DT_CAP / 4, DT_CAP / 16, DT_CAP / 64)
     out = [(f"hairsim-{i}", dt) for i in ("implicit", "pbd") for dt in frames]
     out.append(("hairsim-explicit", 0.9 * stable["hairsim-explicit"]["stable_dt"]))
     out += [("mujoco", dt) for dt in frames if dt <= stable["mujoco"]["stable_dt"]]
@@ -524,8 +528,11 @@ def study(quick: bool) -> dict[str, Any]:
     released = [(code, dt) for code, dt in _configs(quick, stable)] + [("pyelastica", pe_dt)]
     rows = [_logged_row(code, "released", hair, dt, ref["positions"], budgets, t0)
             for code, dt in released]  # fmt: skip
+    # hairsim's 32-segment rows stop at 1.49e-3 on the cantilever: a 64-segment row shows
+    # what equal or lower error costs it when a peer lands below that
+    finer = [("hairsim-implicit@64", DT_CAP)]
     rows += [_logged_row(code, "cantilever", static, dt, tip, budgets, t0)
-             for code, dt in _configs(quick, stable)]  # fmt: skip
+             for code, dt in _configs(quick, stable) + finer]  # fmt: skip
     _log("cantilever: pyelastica (inertia-scaled equilibrium)", t0)
     rows.append(
         _static_pyelastica(static, rows[len(released) - 1], tip, 4.0 if quick else SETTLE_S)
@@ -574,7 +581,7 @@ def ratios(rows: list[dict]) -> list[dict]:
 STYLE = {
     "hairsim-implicit": ("tab:blue", "o"), "hairsim-pbd": ("tab:green", "o"),
     "hairsim-explicit": ("tab:red", "o"), "mujoco": ("tab:purple", "s"),
-    "pyelastica": ("tab:brown", "D"),
+    "pyelastica": ("tab:brown", "D"), "hairsim-implicit@64": ("tab:cyan", "^"),
 }  # fmt: skip
 
 
