@@ -18,8 +18,10 @@
    recording) until it is finished. Per dtype: the writer thread's CPU per frame (median
    of the runs, and their range) in % of the loop's CPU per frame without a recorder
    (the process's CPU time: numba's workers and the loop), and the medians of the
-   loop's wall and CPU time per frame with and without the recorder; `noise_percent` is
-   the spread (max - min) of the runs without a recorder in % of their median.
+   loop's wall and CPU time per frame with and without the recorder, and the median of
+   the wall time ratios of each run with a recorder to the run without just before it
+   (`paired_wall_cost_percent`, less sensitive to the load drifting); `noise_percent`
+   is the spread (max - min) of the runs without a recorder in % of their median.
 4. Replay pace: the float32 file is played at 1x with a callback that decodes every
    frame (what the browser view does); drift = the largest |wall elapsed - simulated
    elapsed| between the first frame and each later one, plus the frames skipped.
@@ -205,6 +207,7 @@ def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
     wall: dict[str, list[float]] = {"none": [], **{d: [] for d in DTYPES}}
     cpu: dict[str, list[float]] = {"none": [], **{d: [] for d in DTYPES}}
     writer_cpu: dict[str, list[float]] = {d: [] for d in DTYPES}
+    paired: dict[str, list[float]] = {d: [] for d in DTYPES}  # wall with / wall just before
     dropped = dict.fromkeys(DTYPES, 0)
     slowest_offer = 0.0
     load = [os.getloadavg()[0]]
@@ -215,6 +218,7 @@ def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
             cpu["none"].append(c)
             sink = _sink(sim, workdir / f"cost-{dtype}-{r}.mcap", dtype, when_full="drop")
             w, c, slow, writer = _loop_frames(sim, frames, sink)
+            paired[dtype].append(w / wall["none"][-1])
             wall[dtype].append(w)
             cpu[dtype].append(c)
             writer_cpu[dtype].append(writer)
@@ -241,6 +245,7 @@ def cost(scene: str, frames: int, rounds: int, workdir: Path) -> dict[str, Any]:
         out[dtype] = {
             "loop_ms_per_frame": med_wall * 1e3,
             "wall_cost_percent": (med_wall - base_wall) / base_wall * 100.0,
+            "paired_wall_cost_percent": (statistics.median(paired[dtype]) - 1.0) * 100.0,
             "cpu_ms_per_frame": med_cpu * 1e3,
             "cpu_cost_percent": (med_cpu - base_cpu) / base_cpu * 100.0,
             "writer_cpu_ms_per_frame": writer * 1e3,
@@ -335,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
             f"  {dtype:8s} writer thread {row['writer_cpu_ms_per_frame']:.2f} ms/frame "
             f"({row['writer_cpu_ms_range'][0]:.2f}-{row['writer_cpu_ms_range'][1]:.2f}) = "
             f"{row['writer_cpu_percent']:.1f} % of the loop's CPU; wall "
-            f"{row['loop_ms_per_frame']:.1f} ms/frame ({row['wall_cost_percent']:+.1f} %), "
+            f"{row['loop_ms_per_frame']:.1f} ms/frame ({row['wall_cost_percent']:+.1f} %; paired "
+            f"{row['paired_wall_cost_percent']:+.1f} %), "
             f"CPU {row['cpu_cost_percent']:+.1f} %, {row['frames_dropped']} dropped"
         )
     for row in results["pace"]:
