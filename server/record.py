@@ -113,7 +113,7 @@ uint16 ones by 0.7 %. Level 3, the `mcap` package Writer's, is 2-4x slower than 
 _OP_MESSAGE, _OP_CHUNK = 0x05, 0x06  # MCAP opcodes
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MESSAGE_OVERHEAD = _MESSAGE_HEADER.size  # 31 bytes of a message record besides its data
-_CHUNK_HEADER = struct.Struct("<BQQQQII4sQ")  # ..., size, crc, "zstd", compressed length
+_CHUNK_HEADER = struct.Struct("<BQQQQII4sQ")  # ..., size, crc 0, "zstd", compressed length
 _FOOTER_HEAD = struct.Struct("<BQQQ")  # opcode, length, summary start, offsets start
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 CHUNK_SIZE_MAX = 4 * 2**20
@@ -497,11 +497,14 @@ class WriterMcap:
 
     The `mcap` package's Writer fixes zstd level 3 and copies each message three times
     on its way to the file; this one copies a message once, into a chunk buffer reused
-    from chunk to chunk, and writes the compressed chunk straight to the output (zstd and
-    the CRC run without the GIL). The file has what that Writer writes (schemas and
-    channels in the first chunk, chunk CRCs, message and chunk indexes, the summary), so
-    any MCAP reader opens it; records other than messages and chunks are made with the
-    `mcap` package's record classes.
+    from chunk to chunk, and writes the compressed chunk straight to the output (zstd
+    runs without the GIL). The file has what that Writer writes (schemas and channels in
+    the first chunk, message and chunk indexes, the summary), so any MCAP reader opens
+    it; records other than messages and chunks are made with the `mcap` package's record
+    classes. One difference: a chunk's integrity check is zstd's content checksum
+    (XXH64 of the chunk's records, checked by every zstd decoder) instead of MCAP's
+    CRC-32, whose field is 0 ("not computed", as the MCAP spec allows): zlib's CRC-32
+    took a quarter of the writer's CPU (2.2 ms a head frame with it, 1.75 without).
 
     Args:
         output: a binary stream with write() and tell().
@@ -514,7 +517,7 @@ class WriterMcap:
 
         self._output = output
         self._chunk_size = int(chunk_size)
-        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level, write_checksum=True)
         self._chunk = bytearray(self._chunk_size)  # grows once to the largest chunk
         self._used = 0  # [bytes] of `_chunk` holding the open chunk's records
         self._chunk_times: tuple[int, int] | None = None  # [ns] its first, last log time
@@ -628,12 +631,11 @@ class WriterMcap:
         from mcap.records import ChunkIndex, MessageIndex
 
         with memoryview(self._chunk)[: self._used] as records:
-            crc = zlib.crc32(records)
             compressed = self._zstd.compress(records)
         start, end = self._chunk_times
         offset = self._output.tell()
         header = _CHUNK_HEADER.pack(
-            _OP_CHUNK, _CHUNK_HEADER.size - 9 + len(compressed), start, end, self._used, crc,
+            _OP_CHUNK, _CHUNK_HEADER.size - 9 + len(compressed), start, end, self._used, 0,
             len(b"zstd"), b"zstd", len(compressed),
         )  # fmt: skip
         self._output.write(header)

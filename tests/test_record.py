@@ -188,9 +188,10 @@ def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(
     tmp_path: Path, level: int
 ) -> None:
     """WriterMcap's file holds the records the `mcap` package's Writer writes for the same
-    calls; only the chunks' zstd level differs: each chunk decompresses bit for bit to the
-    same records (CRC checked) and is the zstd frame that `level` makes of them. A
-    recording's chunks are at its dtype's level."""
+    calls but for the chunks' compression: each chunk decompresses bit for bit to the
+    same records and is the zstd frame that `level` makes of them, with zstd's checksum
+    of them in place of MCAP's CRC-32 (0: not computed); a corrupt chunk fails its
+    checksum. A recording's chunks are at its dtype's level."""
     import zstandard
     from mcap.records import Chunk, ChunkIndex, Footer, SummaryOffset
     from mcap.writer import CompressionType, Writer
@@ -198,7 +199,7 @@ def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(
     made, sink = record(tmp_path / "frames.mcap", 150)
     for chunk in (r for r in _records(tmp_path / "frames.mcap") if isinstance(r, Chunk)):
         records = zstandard.ZstdDecompressor().decompress(chunk.data)
-        compressor = zstandard.ZstdCompressor(level=ZSTD_LEVELS[sink.dtype])
+        compressor = zstandard.ZstdCompressor(level=ZSTD_LEVELS[sink.dtype], write_checksum=True)
         assert chunk.data == compressor.compress(records)
     payloads = [encode_frame(frame) for frame in made]
     # one second of frames: the chunk closes at the second's last frame
@@ -222,10 +223,13 @@ def test_writer_writes_the_mcap_writers_records_in_zstd_level_chunks(
         if isinstance(x, Chunk):
             records = zstandard.ZstdDecompressor().decompress(x.data)
             assert records == zstandard.ZstdDecompressor().decompress(y.data)
-            assert x.data == zstandard.ZstdCompressor(level=level).compress(records)
-            assert (x.uncompressed_size, x.uncompressed_crc) == (
-                y.uncompressed_size, y.uncompressed_crc,
-            )  # fmt: skip
+            compressor = zstandard.ZstdCompressor(level=level, write_checksum=True)
+            assert x.data == compressor.compress(records)
+            assert (x.uncompressed_size, x.uncompressed_crc) == (y.uncompressed_size, 0)
+            corrupt = bytearray(x.data)
+            corrupt[len(corrupt) // 2] ^= 0xFF
+            with pytest.raises(zstandard.ZstdError):
+                zstandard.ZstdDecompressor().decompress(bytes(corrupt))
             assert (x.message_start_time, x.message_end_time, x.compression) == (
                 y.message_start_time, y.message_end_time, "zstd",
             )  # fmt: skip
