@@ -18,6 +18,10 @@ Cases:
   read at the same material points: a continuum reference, so that every code's error
   includes its own discretisation at 32 segments, not only its time stepping.
 
+Both peers clamp with a short ghost edge held behind the root (GHOST_FRACTION), MuJoCo's
+edge constraints are made as stiff as it allows, and its 100 strands are timed in one
+model and as 100 one-rod models (the cheaper counts). Every code runs on one thread.
+
 Per row: tip error / L, wall time per simulated second for 1 and for 100 strands (the
 100-strand runs are bounded in wall time; where a run is stopped early the cost is the
 measured wall time over the simulated time reached, an extrapolation the JSON marks), and
