@@ -45,6 +45,7 @@ import numpy as np
 
 EXTRAS = {"elastica": "pyelastica", "mujoco": "mujoco"}  # import name -> PyPI name
 INSTALL = "uv sync --extra peers  (or: pip install 'hairsim[peers]')"
+REFERENCE_BUDGET_S = 600.0  # [s] of wall time for each reference run
 SETTLE_S = 6.0  # [s] simulated time to rest for the cantilever (e^-15 of the first mode)
 RELEASED_S = 0.2  # [s]
 STATIC_DAMPING = 5.0  # [1/s]
@@ -425,7 +426,9 @@ def _released_reference(hair: Hair) -> dict[str, Any]:
         probe = RunHairsim(h, "explicit", 2e-7, 1)
         dt = 0.5 * stable_dt(probe.sim.model)
         run = RunHairsim(h, "explicit", dt, 1)
-        advance(run, RELEASED_S, math.inf)
+        _, simulated = advance(run, RELEASED_S, REFERENCE_BUDGET_S)
+        if simulated < RELEASED_S - dt:
+            raise RuntimeError(f"reference at {n} segments not done in {REFERENCE_BUDGET_S} s")
         out[n] = (run.positions()[0][:: n // hair.segments], dt)
     gap = float(np.linalg.norm(out[128][0][-1] - out[64][0][-1]) / hair.length)
     return {"positions": out[128][0], "dt": out[128][1], "error_estimate": gap / 3.0}
@@ -469,17 +472,20 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
     return row
 
 
-def _static_pyelastica(hair: Hair, cost_row: dict, tip: np.ndarray, settle: float) -> dict:
+def _static_pyelastica(
+    hair: Hair, cost_row: dict, tip: np.ndarray, settle: float, budget: float
+) -> dict:
     """PyElastica's hair-thickness step (~4e-8 s) cannot reach rest in a bounded run, so its
     equilibrium comes from a run with the rods' rotational inertia x1e4 (statics do not
     depend on inertia; the step then rises to the translational limit, ~3e-6 s), and its
     cost is that of the real rods at their own step (``cost_row``, the released case)."""
     run = RunElastica(hair, 2.5e-6, 1, inertia_scale=ELASTICA_INERTIA_SCALE)
-    advance(run, settle, math.inf)
+    _, simulated = advance(run, settle, budget)
     x = run.positions()
     return {
         "code": "pyelastica", "case": "cantilever", "dt": cost_row["dt"],
-        "tip_error": _tip_error("cantilever", x[0], tip, hair),
+        "tip_error": _tip_error("cantilever", x[0], tip, hair) if simulated >= settle - 1e-5
+                     else None,
         "max_stretch": max_stretch(x, hair.length / hair.segments),
         "strands_1": cost_row["strands_1"], "strands_100": cost_row["strands_100"],
         "note": f"equilibrium from a run with rotational inertia x{ELASTICA_INERTIA_SCALE:g}, "
@@ -515,7 +521,7 @@ def study(quick: bool) -> dict[str, Any]:
     numba.set_num_threads(1)  # every code on one thread: the peers step one thread each
     t0 = time.perf_counter()
     hair = HAIR
-    budgets = {"error": 60.0 if quick else 600.0, "cost": 2.0 if quick else 4.0}
+    budgets = {"error": 120.0 if quick else 600.0, "cost": 2.0 if quick else 4.0}
     _log("warming PyElastica's kernels", t0)
     RunElastica(hair, 1e-8, 1).step(2)
     stable = {}
@@ -539,7 +545,9 @@ def study(quick: bool) -> dict[str, Any]:
              for code, dt in _configs(quick, stable) + finer]  # fmt: skip
     _log("cantilever: pyelastica (inertia-scaled equilibrium)", t0)
     rows.append(
-        _static_pyelastica(static, rows[len(released) - 1], tip, 4.0 if quick else SETTLE_S)
+        _static_pyelastica(
+            static, rows[len(released) - 1], tip, 4.0 if quick else SETTLE_S, budgets["error"]
+        )
     )
     return {
         "hair": hair.__dict__, "gamma": gamma(hair), "static_damping": STATIC_DAMPING,
