@@ -192,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
         "and the cantilever's spatial convergence; writes accuracy.json and "
         "work_precision.png to --out. peers: the released hair and the cantilever in hairsim, "
         "PyElastica and MuJoCo's 1D flex rod with the same physics (needs the extras: uv sync "
-        "--extra peers); writes peers.json and peers.png to --out. --quick runs a reduced set.",
+        "--extra peers; about 8 minutes, --quick about 5); writes peers.json and peers.png to "
+        "--out. --quick runs a reduced set.",
     )
     bench.add_argument("what", choices=("engine", "accuracy", "peers"), help="which benchmark")
     bench.add_argument("--out", default="docs/img", help="accuracy, peers: folder for JSON and PNG")
