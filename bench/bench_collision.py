@@ -93,7 +93,7 @@ def main() -> None:
     tree = build_bsp_tree(mesh.vertices, mesh.faces)
     bsp_build = time.perf_counter() - t0
     tree_args = (tree.node_plane, tree.node_front, tree.node_back)
-    cell_args = (tree.cell_origin, tree.cell_inv_size, tree.cell_flag)
+    cell_args = (tree.cell_origin, tree.cell_inv_size, tree.cell_node)
     phi0 = -trimesh.proximity.signed_distance(tm, points)  # [m], negative inside
 
     def classify(x: np.ndarray) -> np.ndarray:

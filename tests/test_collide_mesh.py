@@ -14,10 +14,11 @@ Stated tolerances (measured values in brackets, seed fixed):
   signed distance after the push within 0.4 spacing of the margin [-0.35 .. 0.24],
   98 % within 0.15 spacing.
 - Twins: classification identical; push-out positions 1e-9 m.
-- Early-out grid: never skips a point the tree or its twin puts inside (0 of 37,000
-  points near, on and far from the surface, and at cell corners); it skips > 95 % of
-  the outside points in a box 3 cm larger than the body [98.1 %]; collision with it
-  equals collision without it bit for bit.
+- Early-out grid: never skips a point the tree or its twin puts inside, and a walk
+  from a cell's node ends in the leaf (and parent) the walk from the root ends in (all
+  of 37,000 points near, on and far from the surface, and at cell corners); it skips
+  > 95 % of the outside points in a box 3 cm larger than the body [98.1 %]; collision
+  with it equals collision without it bit for bit.
 - collide_constrain_bsp equals collide -> constrain passes, velocity correction and
   the non-finite flag run one after the other, bit for bit (float32 and float64).
 """
@@ -35,11 +36,12 @@ import trimesh
 from sim.bases.mesh import load_mesh
 from sim.kernels.bsp import (
     BSP_EMPTY,
+    BSP_EPS,
     BSP_MAX_DEPTH,
     BSP_SOLID,
+    bsp_cell_node,
     bsp_classify_point,
     bsp_classify_points,
-    bsp_may_be_inside,
     bsp_push_directions,
     bsp_ray_exit,
     build_bsp_tree,
@@ -117,7 +119,7 @@ def _tree_args(tree):
 
 
 def _cell_args(tree):
-    return tree.cell_origin, tree.cell_inv_size, tree.cell_flag
+    return tree.cell_origin, tree.cell_inv_size, tree.cell_node
 
 
 def _classify(tree, points):
@@ -419,11 +421,11 @@ def test_collide_sdf_base_pose_float32_partitions(grid, near_points):
 # ---------------------------------------------------------------- early-out grid
 
 
-def _grid_says(tree, points):
-    return np.array([bsp_may_be_inside(*_cell_args(tree), *p) for p in points])
+def _cell_nodes(tree, points):
+    return np.array([bsp_cell_node(*_cell_args(tree), *p) for p in points])
 
 
-def test_bsp_cell_grid_never_skips_an_inside_point(bunny, tree, tri_bunny, near_points):
+def test_bsp_cell_grid_is_exact(bunny, tree, tri_bunny, near_points):
     rng = np.random.default_rng(21)
     lo, hi = bunny.bounds
     box = rng.uniform(lo - 0.03, hi + 0.03, size=(20_000, 3))
@@ -431,33 +433,51 @@ def test_bsp_cell_grid_never_skips_an_inside_point(bunny, tree, tri_bunny, near_
     offset = rng.choice([-1.0, 1.0], size=(4000, 1)) * 10.0 ** rng.uniform(-9, -3, (4000, 1))
     skin = surface + tri_bunny.face_normals[face] * offset  # 1 nm .. 1 mm off the surface
     size = 1.0 / tree.cell_inv_size
-    shape = np.array(tree.cell_flag.shape)
+    shape = np.array(tree.cell_node.shape)
     ijk = rng.integers(0, shape + 1, size=(10_000, 3))
     corners = tree.cell_origin + ijk * size + rng.normal(0.0, 1e-12, size=(10_000, 3))
     points = np.concatenate([box, near_points, skin, corners])
-    inside, _ = bsp_classify_ref(tree, points)
+    inside, parent = bsp_classify_ref(tree, points)
     np.testing.assert_array_equal(_classify(tree, points), inside)
-    maybe = _grid_says(tree, points)
+    start = _cell_nodes(tree, points)
     assert inside.sum() > 8000
-    assert not np.any(inside & ~maybe)  # never skips a point the tree puts inside
+    assert not np.any(inside & (start < 0))  # never skips a point the tree puts inside
+    # a walk from the cell's node ends where the walk from the root ends
+    walked = start >= 0
+    for p, node, want, want_parent in zip(
+        points[walked], start[walked], inside[walked], parent[walked], strict=True
+    ):
+        last = node
+        while node >= 0:
+            last = node
+            s = tree.node_plane[node, :3] @ p - tree.node_plane[node, 3]
+            node = tree.node_front[node] if s >= -BSP_EPS else tree.node_back[node]
+        assert (node == BSP_SOLID) == want and last == want_parent
     # the grid covers the bounds and a cell more; most of the box around the body is skipped
     assert np.all(tree.cell_origin <= lo - size * 0.999)
     assert np.all(tree.cell_origin + shape * size >= hi + size * 0.999)
-    assert max(shape) == 98
+    assert max(shape) == 98 and tree.cell_node.max() < tree.node_count
     box_inside = inside[: len(box)]
-    skipped = ~maybe[: len(box)] & ~box_inside
+    skipped = (start[: len(box)] < 0) & ~box_inside
     assert skipped.sum() / (~box_inside).sum() > 0.95
+    # walks of the points the grid does not skip start 10 nodes down or more on average
+    depth = np.zeros(tree.node_count, dtype=np.int64)
+    for node in range(tree.node_count):  # parents come before children
+        for child in (tree.node_front[node], tree.node_back[node]):
+            if child >= 0:
+                depth[child] = depth[node] + 1
+    assert depth[start[walked]].mean() > 10
     # non-finite and far points are outside
-    assert not _grid_says(
-        tree, np.array([[np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [9.0, 9.0, 9.0]])
-    ).any()
+    odd = np.array([[np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [9.0, 9.0, 9.0]])
+    assert np.all(_cell_nodes(tree, odd) == -1)
 
 
 def test_collide_bsp_with_grid_equals_without(tree, near_points):
     rng = np.random.default_rng(23)
     points = np.concatenate([near_points, rng.uniform(-0.2, 0.2, size=(2000, 3))])
     x, depth, count = _collide_bsp(tree, points)
-    full = replace(tree, cell_flag=np.ones_like(tree.cell_flag))  # every point walks the tree
+    # every point walks the tree from the root
+    full = replace(tree, cell_node=np.zeros_like(tree.cell_node))
     x_full, depth_full, count_full = _collide_bsp(full, points)
     np.testing.assert_array_equal(x, x_full)
     np.testing.assert_array_equal(depth, depth_full)
@@ -491,6 +511,8 @@ def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
     pos0, offsets, rest = _strands_through(tri_bunny, 120, 14, seed=31)
     pos0 = pos0.astype(dtype)
     pos0[5 * 14 + 3, 1] = np.nan  # a non-finite strand is flagged, not pushed
+    pos0[9 * 14 + 4] = pos0[9 * 14 + 3]  # a zero-length segment takes its parent's direction
+    pos0[11 * 14 + 2 : 11 * 14 + 5] = pos0[11 * 14 + 2]  # ... whose parent has none either
     inv_mass = np.ones(len(pos0), dtype=dtype)
     inv_mass[offsets[:-1]] = 0.0  # roots stay
     vel0 = np.random.default_rng(32).normal(0.0, 0.1, size=pos0.shape).astype(dtype)

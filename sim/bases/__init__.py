@@ -66,7 +66,7 @@ class _BspCollider:
         t = self.tree
         collide_bsp(
             vertex_pos, vertex_inv_mass, pvo, base_rot, base_pos, t.node_plane, t.node_front,
-            t.node_back, t.cell_origin, t.cell_inv_size, t.cell_flag, self.directions,
+            t.node_back, t.cell_origin, t.cell_inv_size, t.cell_node, self.directions,
             self.margin, out_depth, out_count,
         )  # fmt: skip
 
@@ -84,7 +84,7 @@ class _BspCollider:
         return collide_constrain_bsp(
             strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
             base_rot, base_pos, t.node_plane, t.node_front, t.node_back, t.cell_origin,
-            t.cell_inv_size, t.cell_flag, self.directions, self.margin, iterations,
+            t.cell_inv_size, t.cell_node, self.directions, self.margin, iterations,
             length_tolerance, inv_h, vertex_pos, vertex_vel, pos_before, out_depth, out_count,
             out_bad,
         )  # fmt: skip

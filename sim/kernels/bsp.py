@@ -13,11 +13,13 @@ front half-space n.x - d > 0 is outside for outward normals. ``node_front[i]`` a
 or :data:`BSP_SOLID` (-2, inside). Node 0 is the root.
 
 Most hair vertices are far from the body, so the tree also carries a coarse grid of
-cells over the body's bounds (:attr:`BspTree.cell_flag`): a cell is 0 only when every
-point of it is outside the solid (no triangle comes within a thousandth of a cell of it,
-and its centre is outside), and the collision kernels skip the tree walk for points in
-such a cell or outside the grid. The early-out is conservative: it never skips a point
-the tree puts inside, so it changes no result.
+cells over the body's bounds (:attr:`BspTree.cell_node`): a cell is -1 only when every
+point of it is outside the solid (no triangle comes within a thousandth of a cell of it
+and its centre is outside, or the whole cell lies in one EMPTY leaf), and the collision
+kernels skip the tree walk for points in such a cell or outside the grid. Other cells
+hold the deepest node that the walk of every point in the cell passes, and walks start
+there. Both are exact: they never skip a point the tree puts inside and a walk from the
+cell's node ends in the leaf a walk from the root ends in, so they change no result.
 """
 
 from __future__ import annotations
@@ -40,9 +42,9 @@ __all__ = [
     "BSP_MAX_DEPTH",
     "BSP_SOLID",
     "BspTree",
+    "bsp_cell_node",
     "bsp_classify_point",
     "bsp_classify_points",
-    "bsp_may_be_inside",
     "bsp_push_directions",
     "bsp_ray_exit",
     "build_bsp",
@@ -68,9 +70,9 @@ BSP_CELL_COUNT = 96
 _FAR = 1e30
 # Extra ray casts from the landing point when it is still inside (thin gaps).
 _RECAST_COUNT = 4
-# [m] a plane at least this much farther than a ray's length from its origin cannot be
-# crossed by it, whatever the rounding (which is ~1e-16 m here) and BSP_EPS
-_BALL_SLACK = 1e-6
+# [m] a plane at least this much farther than a cell's box cannot be reached by a point
+# of it, whatever the rounding (which is ~1e-16 m here) and BSP_EPS
+_CELL_SLACK = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,9 +86,10 @@ class BspTree:
         depth: number of planes on the longest root-to-leaf path.
         cell_origin: [m], shape (3,), float64: the low corner of cell (0, 0, 0).
         cell_inv_size: [1/m] one over the cells' edge length.
-        cell_flag: shape (nx, ny, nz), uint8: 0 where every point of the cell is outside
-            the solid, 1 where a point may be inside (:func:`bsp_may_be_inside`). The grid
-            covers the mesh's bounding box and one cell more on each side.
+        cell_node: shape (nx, ny, nz), int32: -1 where every point of the cell is
+            outside the solid, else a node that every walk of a point in the cell passes
+            (:func:`bsp_cell_node`). The grid covers the mesh's bounding box and one
+            cell more on each side.
     """
 
     node_plane: np.ndarray
@@ -95,7 +98,7 @@ class BspTree:
     depth: int
     cell_origin: np.ndarray
     cell_inv_size: float
-    cell_flag: np.ndarray
+    cell_node: np.ndarray
 
     @property
     def node_count(self) -> int:
@@ -308,7 +311,7 @@ def build_bsp_tree(
     node_plane = np.array(planes, dtype=np.float64).reshape(-1, 4)
     node_front = np.array(fronts, dtype=np.int64)
     node_back = np.array(backs, dtype=np.int64)
-    cell_origin, cell_size, cell_flag = _build_cell_grid(
+    cell_origin, cell_size, cell_node = _build_cell_grid(
         node_plane, node_front, node_back, tri, cell_count
     )
     return BspTree(
@@ -318,7 +321,7 @@ def build_bsp_tree(
         depth=max_depth,
         cell_origin=cell_origin,
         cell_inv_size=1.0 / cell_size,
-        cell_flag=cell_flag,
+        cell_node=cell_node,
     )
 
 
@@ -352,6 +355,44 @@ def _mark_surface_cells(tri, origin, size, pad, flag):  # outputs: flag (nx, ny,
                         flag[i, j, k] = 1
 
 
+@njit(cache=True, nogil=True)
+def _find_cell_nodes(
+    node_plane, node_front, node_back, origin, size, pad, flag, cell_node
+):  # outputs: cell_node (nx, ny, nz)
+    """For each flagged cell, walk down while the cell's box grown by ``pad`` (plus
+    _CELL_SLACK) lies wholly on one side of the node's plane: the node where it first
+    straddles one, -1 if the box lies in one EMPTY leaf, the leaf's parent if it lies in
+    one SOLID leaf (so that the walk from there still names the parent). Unflagged
+    cells get -1."""
+    nx, ny, nz = flag.shape
+    half = 0.5 * size + pad
+    for i in range(nx):
+        cx = origin[0] + (i + 0.5) * size
+        for j in range(ny):
+            cy = origin[1] + (j + 0.5) * size
+            for k in range(nz):
+                cz = origin[2] + (k + 0.5) * size
+                if flag[i, j, k] == 0:
+                    cell_node[i, j, k] = -1
+                    continue
+                node = 0
+                parent = 0
+                while node >= 0:
+                    a, b, c = node_plane[node, 0], node_plane[node, 1], node_plane[node, 2]
+                    s = a * cx + b * cy + c * cz - node_plane[node, 3]
+                    reach = half * (abs(a) + abs(b) + abs(c)) + _CELL_SLACK
+                    if -reach <= s <= reach:
+                        break
+                    parent = node
+                    node = node_front[node] if s > 0.0 else node_back[node]
+                if node >= 0:
+                    cell_node[i, j, k] = node
+                elif node == BSP_EMPTY:
+                    cell_node[i, j, k] = -1
+                else:
+                    cell_node[i, j, k] = parent
+
+
 def _build_cell_grid(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -359,13 +400,14 @@ def _build_cell_grid(
     tri: np.ndarray,
     cell_count: int,
 ) -> tuple[np.ndarray, float, np.ndarray]:
-    """The early-out grid of :class:`BspTree` (origin [m], cell size [m], flags).
+    """The early-out grid of :class:`BspTree` (origin [m], cell size [m], cell nodes).
 
     A cell that no triangle comes within ``1e-3`` cells of lies wholly on one side of
     the closed surface, so the tree classifies all of it as it classifies the centre:
-    such a cell is flagged only if its centre is inside. Cells a triangle may touch are
-    flagged. The pad is far above the rounding of a point's cell index, so a point
-    assigned to a neighbouring cell by rounding is still inside that cell's padded box.
+    such a cell is -1 if its centre is outside. The others get their start node
+    (:func:`_find_cell_nodes`). The pad is far above the rounding of a point's cell
+    index, so a point assigned to a neighbouring cell by rounding is still inside that
+    cell's padded box.
     """
     lo = tri.reshape(-1, 3).min(axis=0)
     hi = tri.reshape(-1, 3).max(axis=0)
@@ -379,7 +421,9 @@ def _build_cell_grid(
     inside = np.empty(len(free), dtype=bool)
     bsp_classify_points(node_plane, node_front, node_back, centre, inside)
     flag.reshape(-1)[free[inside]] = 1
-    return origin, size, flag
+    cell_node = np.empty(shape, dtype=np.int32)
+    _find_cell_nodes(node_plane, node_front, node_back, origin, size, 1e-3 * size, flag, cell_node)
+    return origin, size, cell_node
 
 
 @njit(cache=True, nogil=True)
@@ -393,12 +437,7 @@ def bsp_classify_point(
 ) -> bool:
     """Is the point (x, y, z) [m] inside the solid? Points within BSP_EPS of a plane go
     to its front (outside) side."""
-    return _leaf_from(node_plane, node_front, node_back, 0, x, y, z) == BSP_SOLID
-
-
-@njit(cache=True, nogil=True)
-def _leaf_from(node_plane, node_front, node_back, node, x, y, z):
-    """The leaf code of the point (x, y, z), walking down from ``node``."""
+    node = 0
     while node >= 0:
         s = (
             node_plane[node, 0] * x
@@ -407,38 +446,15 @@ def _leaf_from(node_plane, node_front, node_back, node, x, y, z):
             - node_plane[node, 3]
         )
         node = node_front[node] if s >= -BSP_EPS else node_back[node]
-    return node
+    return node == BSP_SOLID
 
 
 @njit(cache=True, nogil=True)
-def _ball_node(node_plane, node_front, node_back, x, y, z, radius):
-    """The first node whose plane comes within ``radius`` (+ _BALL_SLACK) of the point
-    (x, y, z), or the leaf code if the whole ball lies in one leaf. Every walk of a
-    point or ray segment inside that ball goes from the root to this node (each plane
-    above it has the whole ball on one side, beyond BSP_EPS), so it may start here."""
-    node = 0
-    reach = radius + _BALL_SLACK
-    while node >= 0:
-        s = (
-            node_plane[node, 0] * x
-            + node_plane[node, 1] * y
-            + node_plane[node, 2] * z
-            - node_plane[node, 3]
-        )
-        if s > reach:
-            node = node_front[node]
-        elif s < -reach:
-            node = node_back[node]
-        else:
-            return node
-    return node
-
-
-@njit(cache=True, nogil=True)
-def _solid_leaf_parent(node_plane, node_front, node_back, x, y, z):
-    """Like bsp_classify_point, but returns the node whose SOLID child holds the point
-    (its plane is a face plane the point lies behind), or -1 if the point is outside."""
-    node = 0
+def _solid_leaf_parent(node_plane, node_front, node_back, start, x, y, z):
+    """Like bsp_classify_point, but walks from ``start`` (a node the point's walk
+    passes) and returns the node whose SOLID child holds the point (its plane is a face
+    plane the point lies behind), or -1 if the point is outside."""
+    node = start
     parent = -1
     while node >= 0:
         s = (
@@ -480,17 +496,15 @@ def _ray_exit(
     dy,
     dz,
     max_t,
-    start,
     stack_node,
     stack_t0,
     stack_t1,
 ):
-    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses,
-    from node ``start`` (0, or a node every walk of the ray passes: :func:`_ball_node`);
+    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses;
     returns the entry t of the first EMPTY leaf, or max_t if there is none. The three
     stacks (BSP_MAX_DEPTH,) are scratch space."""
     top = 0
-    node = start
+    node = 0
     t0 = 0.0
     t1 = max_t
     while True:
@@ -553,7 +567,6 @@ def bsp_ray_exit(
         float(direction[1]),
         float(direction[2]),
         max_t,
-        0,
         stack_node,
         stack_t0,
         stack_t1,
@@ -573,14 +586,12 @@ def _push_distance(
     dz,
     margin,
     max_t,
-    start_node,
     stack_node,
     stack_t0,
     stack_t1,
 ):
     """Distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
-    exit and outside; >= max_t if that is not found before max_t. Walks start at
-    ``start_node`` (see :func:`_ray_exit`)."""
+    exit and outside; >= max_t if that is not found before max_t."""
     start = 0.0
     for _ in range(_RECAST_COUNT):
         t = start + _ray_exit(
@@ -594,7 +605,6 @@ def _push_distance(
             dy,
             dz,
             max_t - start,
-            start_node,
             stack_node,
             stack_t0,
             stack_t1,
@@ -602,36 +612,91 @@ def _push_distance(
         if t + margin >= max_t:
             return max_t
         land = t + margin
-        leaf = _leaf_from(
-            node_plane, node_front, node_back, start_node,
-            x + land * dx, y + land * dy, z + land * dz,
-        )  # fmt: skip
-        if leaf != BSP_SOLID:
+        if not bsp_classify_point(
+            node_plane, node_front, node_back, x + land * dx, y + land * dy, z + land * dz
+        ):
             return land
         start = land  # landed in another solid part (a gap thinner than margin): go on
     return max_t
 
 
 @njit(cache=True, nogil=True)
-def bsp_may_be_inside(
+def _push_limit(best, margin):
+    """[m] a ray from a pushed point wins only if its exit is below best - margin: this
+    bound on it leaves room for the rounding of best - margin, of the exit and of
+    exit + margin (1e-9 relative, 1e-12 m absolute)."""
+    return (best - margin) * (1.0 + 1e-9) + 1e-12
+
+
+@njit(cache=True, nogil=True)
+def _record_near_planes(
+    node_plane, node_front, node_back, x, y, z, limit, path
+):  # outputs: path (BSP_MAX_DEPTH, 4)
+    """Walk the point (x, y, z) from the root and keep the planes of its path nearer to
+    it than ``limit`` [m]: rows (nx, ny, nz, s) with s the signed distance as _ray_exit
+    computes it for a ray from the point. Returns their number, or -1 if the point lies
+    within 4 BSP_EPS of any plane of the path (then :func:`_cannot_exit_before` does not
+    apply)."""
+    count = 0
+    clear = True
+    reach = limit * (1.0 + 1e-12)  # |n.d| <= 1 up to rounding for unit n and d
+    node = 0
+    while node >= 0:
+        s = (
+            node_plane[node, 0] * x
+            + node_plane[node, 1] * y
+            + node_plane[node, 2] * z
+            - node_plane[node, 3]
+        )
+        clear &= abs(s) > 4.0 * BSP_EPS
+        if abs(s) < reach:
+            path[count, 0] = node_plane[node, 0]
+            path[count, 1] = node_plane[node, 1]
+            path[count, 2] = node_plane[node, 2]
+            path[count, 3] = s
+            count += 1
+        node = node_front[node] if s >= -BSP_EPS else node_back[node]
+    return count if clear else -1
+
+
+@njit(cache=True, nogil=True)
+def _cannot_exit_before(path, count, dx, dy, dz, limit):
+    """True if a ray along d from the recorded point cannot exit before ``limit``.
+
+    The point lies in a SOLID leaf, the intersection of the half-spaces on its path; a
+    ray from it stays in that leaf, and inside, until it crosses one of those planes.
+    With the point clear of every plane, _ray_exit follows the point's path until the
+    first such crossing t_c = -s / (n.d) (the same floating-point expressions), so the
+    exit it returns is at least the smallest positive t_c. Planes farther than the
+    limit were left out of ``path``: their t_c is beyond it for any d."""
+    for i in range(count):
+        sd = path[i, 0] * dx + path[i, 1] * dy + path[i, 2] * dz
+        sv = path[i, 3]
+        if sv * sd < 0.0 and abs(sv) < limit * abs(sd):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def bsp_cell_node(
     cell_origin: np.ndarray,
     cell_inv_size: float,
-    cell_flag: np.ndarray,
+    cell_node: np.ndarray,
     x: float,
     y: float,
     z: float,
-) -> bool:
-    """False only if the point (x, y, z) [m] is surely outside the solid: it lies
-    outside the early-out grid or in a cell flagged 0 (see :class:`BspTree`). A
-    non-finite point is outside too (the guard resets its strand)."""
+) -> int:
+    """-1 if the point (x, y, z) [m] is surely outside the solid (it lies outside the
+    early-out grid or in a cell marked -1, see :class:`BspTree`), else the node its
+    walk may start at. A non-finite point is outside too (the guard resets its strand)."""
     fx = (x - cell_origin[0]) * cell_inv_size
     fy = (y - cell_origin[1]) * cell_inv_size
     fz = (z - cell_origin[2]) * cell_inv_size
-    nx, ny, nz = cell_flag.shape
+    nx, ny, nz = cell_node.shape
     # & rather than `and`: no branch per comparison (NaN fails every one)
     if not ((fx >= 0.0) & (fx < nx) & (fy >= 0.0) & (fy < ny) & (fz >= 0.0) & (fz < nz)):
-        return False
-    return cell_flag[int(fx), int(fy), int(fz)] != 0
+        return -1
+    return cell_node[int(fx), int(fy), int(fz)]
 
 
 @njit(cache=True, nogil=True)
@@ -647,25 +712,27 @@ def _collide_bsp_range(
     node_back,
     cell_origin,
     cell_inv_size,
-    cell_flag,
+    cell_node,
     directions,
     margin,
     stack_node,
     stack_t0,
     stack_t1,
+    path,
     only_marked,
     marked,
 ):  # outputs: vertex_pos (rows a..b-1), marked
     """collide_bsp for the vertices a..b-1: returns (vertices pushed, largest push [m]).
-    With ``only_marked`` just the vertices v with marked[v - a] != 0, clearing those
-    marks; a non-empty ``marked`` gets a mark for each vertex pushed."""
+    With ``only_marked`` just the vertices v with bit 0 of marked[v - a] set, clearing
+    it; a non-empty ``marked`` gets, for each vertex v pushed, bit 0 of v and bit 1 of
+    the segments v - 1 and v (see constraints.project_strand_lengths)."""
     depth = 0.0
     count = 0
     for v in range(a, b):
         if only_marked:
-            if marked[v - a] == 0:
+            if marked[v - a] & 1 == 0:
                 continue
-            marked[v - a] = 0
+            marked[v - a] &= 2
         if vertex_inv_mass[v] <= 0.0:
             continue
         wx = float(vertex_pos[v, 0]) - base_pos[0]
@@ -674,30 +741,32 @@ def _collide_bsp_range(
         lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
         ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
         lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-        if not bsp_may_be_inside(cell_origin, cell_inv_size, cell_flag, lx, ly, lz):
+        cell = bsp_cell_node(cell_origin, cell_inv_size, cell_node, lx, ly, lz)
+        if cell < 0:
             continue
-        leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, lx, ly, lz)
+        leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, cell, lx, ly, lz)
         if leaf_parent < 0:
             continue
         bx = node_plane[leaf_parent, 0]
         by = node_plane[leaf_parent, 1]
         bz = node_plane[leaf_parent, 2]
         best = _push_distance(
-            node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR, 0,
+            node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR,
             stack_node, stack_t0, stack_t1,
         )  # fmt: skip
-        # the other rays only count up to best: their walks share the path to the ball's
-        # node; if the ball lies in one (solid) leaf, none of them exits before best
-        start = (
-            _ball_node(node_plane, node_front, node_back, lx, ly, lz, best) if best < _FAR else 0
+        # most other rays cannot leave the point's leaf before best: cast only the rest
+        near = _record_near_planes(
+            node_plane, node_front, node_back, lx, ly, lz, _push_limit(best, margin), path
         )
-        for k in range(directions.shape[0] if start >= 0 else 0):
+        for k in range(directions.shape[0]):
             dx = directions[k, 0]
             dy = directions[k, 1]
             dz = directions[k, 2]
+            if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, _push_limit(best, margin)):
+                continue
             t = _push_distance(
                 node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
-                start, stack_node, stack_t0, stack_t1,
+                stack_node, stack_t0, stack_t1,
             )  # fmt: skip
             if t < best:
                 best = t
@@ -715,7 +784,9 @@ def _collide_bsp_range(
         vertex_pos[v, 1] = y  # outputs
         vertex_pos[v, 2] = z  # outputs
         if marked.shape[0] > 0:
-            marked[v - a] = 1  # outputs
+            marked[v - a] = 3  # outputs
+            if v > a:
+                marked[v - 1 - a] |= 2  # outputs
         depth = max(depth, best)
         count += 1
     return count, depth
@@ -733,7 +804,7 @@ def collide_bsp(
     node_back: np.ndarray,
     cell_origin: np.ndarray,
     cell_inv_size: float,
-    cell_flag: np.ndarray,
+    cell_node: np.ndarray,
     directions: np.ndarray,
     margin: float,
     out_depth: np.ndarray,
@@ -743,7 +814,7 @@ def collide_bsp(
 
     Each free vertex (inv_mass > 0) is taken into the base frame,
     local = base_rot.T @ (x - base_pos). If the early-out grid says it may be inside
-    and the tree puts it in a solid leaf, rays are cast along the normal of the face
+    and the tree (walked from the cell's node) puts it in a solid leaf, rays are cast along the normal of the face
     plane that bounds that leaf (often close to the shortest way out; its exit also
     bounds the other rays) and along each of the K ``directions``; the vertex moves
     along the ray with the shortest exit, to exit + margin (if that lands in another
@@ -756,7 +827,7 @@ def collide_bsp(
         partition_vertex_offsets: shape (P + 1,), int64 vertex ranges per partition.
         base_rot: shape (3, 3), float64, world-from-local rotation of the base.
         base_pos: [m], shape (3,), float64, base origin in world coordinates.
-        node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_flag: the
+        node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node: the
             :class:`BspTree` arrays.
         directions: shape (K, 3), float64 unit vectors in the base frame
             (:func:`bsp_push_directions`).
@@ -769,12 +840,13 @@ def collide_bsp(
         stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
+        path = np.empty((BSP_MAX_DEPTH, 4))
         no_marks = np.empty(0, dtype=np.uint8)
         count, depth = _collide_bsp_range(
             vertex_pos, vertex_inv_mass, partition_vertex_offsets[p],
             partition_vertex_offsets[p + 1], base_rot, base_pos, node_plane, node_front,
-            node_back, cell_origin, cell_inv_size, cell_flag, directions, margin, stack_node,
-            stack_t0, stack_t1, False, no_marks,
+            node_back, cell_origin, cell_inv_size, cell_node, directions, margin, stack_node,
+            stack_t0, stack_t1, path, False, no_marks,
         )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
@@ -793,7 +865,7 @@ def collide_constrain_bsp(
     node_back: np.ndarray,
     cell_origin: np.ndarray,
     cell_inv_size: float,
-    cell_flag: np.ndarray,
+    cell_node: np.ndarray,
     directions: np.ndarray,
     margin: float,
     iterations: int,
@@ -815,8 +887,9 @@ def collide_constrain_bsp(
     stage over all strands in turn, bit for bit. Work that cannot change anything is
     skipped: after the first collision pass only the vertices that moved since the
     previous one (pushed by it or moved by the projection) are tested again (a vertex
-    that pass left alone is outside or has no exit, and stays so until it moves), and a
-    strand stops iterating once two
+    that pass left alone is outside or has no exit, and stays so until it moves), later
+    length sweeps decide only the segments with an end moved since the previous sweep
+    decided them, and a strand stops iterating once two
     stages in a row change nothing (the next stage would see the input of the one two
     back, which it repeats).
 
@@ -846,10 +919,11 @@ def collide_constrain_bsp(
         stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
+        path = np.empty((BSP_MAX_DEPTH, 4))
         longest = 0
         for s in range(first, last):
             longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-        moved = np.zeros(longest, dtype=np.uint8)  # vertices moved since their last test
+        moved = np.zeros(longest, dtype=np.uint8)  # marks: constraints.project_strand_lengths
         depth = 0.0
         count = 0
         for s in range(first, last):
@@ -862,8 +936,8 @@ def collide_constrain_bsp(
             for it in range(iterations):
                 pushed, d = _collide_bsp_range(
                     vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, node_plane,
-                    node_front, node_back, cell_origin, cell_inv_size, cell_flag, directions,
-                    margin, stack_node, stack_t0, stack_t1, it > 0, moved,
+                    node_front, node_back, cell_origin, cell_inv_size, cell_node, directions,
+                    margin, stack_node, stack_t0, stack_t1, path, it > 0, moved,
                 )  # fmt: skip
                 count += pushed
                 depth = max(depth, d)
@@ -873,7 +947,7 @@ def collide_constrain_bsp(
                 shifted = 0
                 if length_tolerance > 0.0:
                     shifted = project_strand_lengths(
-                        segment_rest_length, length_tolerance, a, b, vertex_pos, moved
+                        segment_rest_length, length_tolerance, a, b, vertex_pos, moved, it > 0
                     )
                 if shifted == 0 and idle:
                     break

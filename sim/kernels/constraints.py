@@ -68,16 +68,27 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
 
 @njit(cache=True, nogil=True)
 def project_strand_lengths(
-    rest_length, tolerance, a, b, pos, moved
-):  # outputs: pos (strand a..b-1), moved
+    rest_length, tolerance, a, b, pos, dirty, only_dirty
+):  # outputs: pos (strand a..b-1), dirty
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
     moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
     al. 2012): one sweep satisfies every segment, so collision response never changes hair
-    length (the solvers' own pass does the same per lane: lanes.finish_lanes). Sets
-    moved[j - a] = 1 for each vertex j it moves (uint8 scratch of at least b - a entries;
-    other entries are left as they are) and returns how many it moved."""
+    length (the solvers' own pass does the same per lane: lanes.finish_lanes). Returns
+    how many vertices it moved.
+
+    ``dirty`` (uint8, at least b - a entries, index j - a) carries two marks between
+    sweeps: bit 0 of vertex j, set when the sweep moves j (for the caller); bit 1 of
+    segment j (j to j + 1), set when the segment must be decided again by the next
+    sweep: the sweep moved j + 1 after deciding it, or found it of zero length (then the
+    decision depends on the parent segment too). A caller that moves vertex j sets bit 1
+    of segments j - 1 and j. With ``only_dirty`` a segment without bit 1 whose parent
+    vertex this sweep did not move is skipped: both its ends are where they were when
+    the previous sweep decided not to move it, so it would decide the same again."""
     count = 0
+    moved = False  # this sweep moved vertex j (the parent of segment j)
     for j in range(a, b - 1):
+        if only_dirty and not moved and (dirty[j - a] & 2) == 0:
+            continue
         px, py, pz = 0.0, 0.0, -1.0
         if j > a:
             px = pos[j, 0] - pos[j - 1, 0]
@@ -87,12 +98,18 @@ def project_strand_lengths(
             pos[j + 1, 0] - pos[j, 0], pos[j + 1, 1] - pos[j, 1], pos[j + 1, 2] - pos[j, 2],
             px, py, pz, rest_length[j], tolerance,
         )  # fmt: skip
+        moved = move
         if not move:
+            # a zero-length segment's decision also depends on its parent segment
+            dirty[j - a] = (
+                dirty[j - a] | 2 if ex * ex + ey * ey + ez * ez < 4e-60 else dirty[j - a] & 1
+            )
             continue
         pos[j + 1, 0] = pos[j, 0] + ex * f
         pos[j + 1, 1] = pos[j, 1] + ey * f
         pos[j + 1, 2] = pos[j, 2] + ez * f
-        moved[j + 1 - a] = 1
+        dirty[j - a] |= 2
+        dirty[j + 1 - a] |= 1
         count += 1
     return count
 
@@ -120,11 +137,12 @@ def constrain_lengths(
         longest = 0
         for s in range(first, last):
             longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-        moved = np.empty(longest, dtype=np.uint8)
+        dirty = np.empty(longest, dtype=np.uint8)
         for s in range(first, last):
             project_strand_lengths(
-                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, moved
-            )
+                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, dirty,
+                False,
+            )  # fmt: skip
 
 
 @njit(cache=True, nogil=True, parallel=True)
