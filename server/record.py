@@ -117,10 +117,10 @@ _CHUNK_HEADER = struct.Struct("<BQQQQII4sQ")  # ..., size, crc 0, "zstd", compre
 _FOOTER_HEAD = struct.Struct("<BQQQ")  # opcode, length, summary start, offsets start
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 CHUNK_SIZE_MAX = 4 * 2**20
-"""[bytes] Largest chunk (uncompressed). The MCAP writer copies a closing chunk with the
-GIL held (~1 ms per MB here, more on fresh pages), which would stall the loop thread for
-100-300 ms once a second with one-second chunks of the head scene (90 MB); zstd's
-window at level 3 is a few MB, so bigger chunks would not compress better anyway."""
+"""[bytes] Largest chunk (uncompressed). A reader decompresses a chunk whole (replaying
+the head with one-second chunks, 90 MB, drifted 21 ms instead of 5 ms) and the writer
+holds one in memory; zstd's window at these levels is at most a few MB, so bigger
+chunks would not compress better anyway."""
 _IDLE_FLUSH_S = 1.0  # [s] wall time without messages after which an open chunk is closed
 
 FRAME_SCHEMA_TEXT = """hairsim.Frame: one frame in the hairsim wire format (docs/WIRE.md).
@@ -502,7 +502,7 @@ class WriterMcap:
     the first chunk, message and chunk indexes, the summary), so any MCAP reader opens
     it; records other than messages and chunks are made with the `mcap` package's record
     classes. One difference: a chunk's integrity check is zstd's content checksum
-    (XXH64 of the chunk's records, checked by every zstd decoder) instead of MCAP's
+    (XXH64 of the chunk's records, which libzstd checks as it decompresses) instead of MCAP's
     CRC-32, whose field is 0 ("not computed", as the MCAP spec allows): zlib's CRC-32
     took a quarter of the writer's CPU (2.2 ms a head frame with it, 1.75 without).
 
