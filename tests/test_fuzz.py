@@ -66,7 +66,7 @@ from server.replay import RecordingError, read_recording
 from sim.bases.mesh import MeshError, check_closed, load_mesh
 from sim.frame import Frame, FrameDecodeError
 from sim.scene import SCENES_DIR, SceneError, load_scene, parse_scene
-from sim.simulation import Simulation
+from sim.simulation import RUNAWAY_SPEED, Simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -460,7 +460,8 @@ def run_batch(control_bus: tuple[Loop, Any, str], batch: list[bytes], target: st
     loop, session, key = control_bus
     assert _ask(session, key, json.dumps(BASELINE).encode())["ok"]
     loop.run_frames(1)
-    resets = loop.sim.stats.nonfinite_resets
+    stats0 = loop.sim.stats
+    resets = stats0.nonfinite_resets + stats0.runaway_resets
     for payload in batch:
         reply = _ask(session, key, payload)
         tally(target, "accepted" if reply["ok"] else "refused")
@@ -473,7 +474,9 @@ def run_batch(control_bus: tuple[Loop, Any, str], batch: list[bytes], target: st
     assert frame.positions.shape == (loop.sim.model.vertex_count, 3)
     assert loop.errors == 0
     check_state(loop.sim)
-    COUNTS[target]["guard_resets"] += loop.sim.stats.nonfinite_resets - resets
+    COUNTS[target]["guard_resets"] += (
+        loop.sim.stats.nonfinite_resets + loop.sim.stats.runaway_resets - resets
+    )
     stats = loop.stats()
     assert stats["frame"] == frame.index and stats["vertices"] == loop.sim.model.vertex_count
     info = json.loads(loop.info_bytes())
@@ -1377,9 +1380,9 @@ def test_found_damaged_first_chunk_loses_only_its_own_frames(
 
 def test_found_blow_up_keeps_every_segment_length(control_bus: tuple[Loop, Any, str]) -> None:
     """Explicit far past its stability limit (drag / mass = 1e11 /s, dt = 0.1 s) in a
-    storm: velocities of ~1e11 m/s stay finite, so the guard does not reset the strands,
-    and positions rounded at that speed put two neighbours on one point, a zero-length
-    segment the length projection skipped (max_stretch 1.0)."""
+    storm: velocities of ~1e11 m/s stay finite, and positions rounded at that speed put
+    two neighbours on one point, a zero-length segment the length projection skipped
+    (max_stretch 1.0). Since 2026-12-15 the guard also resets such finite blow-ups."""
     loop, _, _ = control_bus
     batch = [
         {"wind": {"velocity": [-100, -100, -100], "turbulence": 0}},
@@ -1387,8 +1390,10 @@ def test_found_blow_up_keeps_every_segment_length(control_bus: tuple[Loop, Any, 
         {"integrator": "explicit", "dt": 0.1},
         {"pause": True, "step": 1000},
     ]
+    runaway = loop.sim.stats.runaway_resets
     run_batch(control_bus, [json.dumps(c).encode() for c in batch], "loop.extreme")
-    assert loop.sim.measure()["max_speed"] > 1e6  # it did blow up (finite)
+    assert loop.sim.stats.runaway_resets > runaway  # it did blow up (finite), and was reset
+    assert loop.sim.measure()["max_speed"] <= RUNAWAY_SPEED
 
 
 def test_found_a_tiny_property_then_a_large_one(control_bus: tuple[Loop, Any, str]) -> None:
