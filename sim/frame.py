@@ -239,24 +239,23 @@ def encode_frame(
 
 def _quantise(positions: np.ndarray) -> tuple[np.ndarray, tuple[float, ...]]:
     """uint16 codes round((p - min) / (max - min) * 65535) and the float32 box (min, max)."""
-    p32 = np.asarray(positions, dtype=np.float32)
+    from sim.kernels.quantise import bounding_box, quantise_codes
+
+    p32 = np.ascontiguousarray(positions, dtype=np.float32)
     if p32.shape[0] == 0:
         return np.empty((0, 3), dtype="<u2"), (0.0,) * 6
-    # Column by column: a strided (N, 3) axis-0 reduction is ~20x slower.
-    lo = np.array([p32[:, a].min() for a in range(3)], dtype=np.float32)
-    hi = np.array([p32[:, a].max() for a in range(3)], dtype=np.float32)
-    # min/max propagate NaN, and an inf makes the box infinite: one check covers both.
+    lo, hi = np.empty(3, dtype=np.float32), np.empty(3, dtype=np.float32)
+    bounding_box(p32, lo, hi)
+    # NaN makes the box NaN, and an inf makes it infinite: one check covers both.
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise ValueError("uint16 quantisation needs finite positions (found NaN or inf)")
     lo64 = lo.astype(np.float64)
     extent = hi.astype(np.float64) - lo64
     # A flat axis (extent 0) codes every value as 0, which decodes to min exactly.
     scale = np.divide(_QUANT_LEVELS, extent, out=np.zeros(3, dtype=np.float64), where=extent > 0.0)
-    codes = np.subtract(p32, lo64)  # float64 so rounding to the nearest step is exact
-    codes *= scale
-    np.rint(codes, out=codes)
-    np.clip(codes, 0, _QUANT_LEVELS, out=codes)
-    return codes.astype("<u2"), (*lo.tolist(), *hi.tolist())
+    codes = np.empty(p32.shape, dtype="<u2")
+    quantise_codes(p32, lo64, scale, float(_QUANT_LEVELS), codes)  # float64 rounding: exact
+    return codes, (*lo.tolist(), *hi.tolist())
 
 
 def decode_frame(data: bytes | bytearray | memoryview) -> Frame:

@@ -151,6 +151,23 @@ def test_uint16_degenerate_axis_is_exact() -> None:
     assert quantisation_error_bound([0, 0.125, -2], [0, 0.125, -2]) == pytest.approx(2.0 * 2.0**-23)
 
 
+def test_uint16_codes_equal_the_numpy_formula() -> None:
+    """The kernel's codes are round((p - min) * 65535 / (max - min)) in float64, clipped,
+    as NumPy computes them, for float32 and float64 positions (taken as float32)."""
+    rng = np.random.default_rng(11)
+    for dtype in (np.float32, np.float64):
+        p = (rng.normal(size=(5000, 3)) * [0.1, 2.0, 1e-4] + [0.0, -3.0, 1.6]).astype(dtype)
+        data = encode_frame(Frame(0, 0.0, p, 1), dtype="uint16")
+        p32 = p.astype(np.float32)
+        lo, hi = p32.min(axis=0).astype(np.float64), p32.max(axis=0).astype(np.float64)
+        ref = np.clip(np.rint((p32.astype(np.float64) - lo) * (65535 / (hi - lo))), 0, 65535)
+        header = struct.unpack_from("<I", data, 4)[0]
+        codes = np.frombuffer(data, dtype="<u2", offset=header).reshape(-1, 3)
+        assert np.array_equal(codes, ref.astype(np.uint16))
+        assert codes.min(axis=0).tolist() == [0, 0, 0]
+        assert codes.max(axis=0).tolist() == [65535] * 3
+
+
 def test_uint16_rejects_nonfinite_positions() -> None:
     positions = np.zeros((3, 3), dtype=np.float32)
     positions[1, 2] = np.nan
