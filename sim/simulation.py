@@ -396,7 +396,7 @@ class Simulation:
                     base_rot=R, base_pos=np.asarray(bp, dtype=np.float64),
                     iterations=sim.collision_iterations,
                     length_tolerance=sim.length_tolerance if project else 0.0, inv_h=1.0 / h,
-                    vertex_pos=st.vertex_pos, vertex_vel=st.vertex_vel, pos_before=self.pos_before,
+                    vertex_pos=st.vertex_pos, vertex_vel=st.vertex_vel,
                     out_depth=self._depth, out_count=self._count, out_bad=self._bad,
                 )  # fmt: skip
                 self.stats.collisions += int(self._count.sum())

@@ -540,12 +540,11 @@ def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
     # ... and in one pass per strand, for one and for several partitions
     for parts in (strand_parts, np.array([0, 120], dtype=np.int64)):
         y, w = world0.copy(), vel0.copy()
-        before = np.zeros_like(y)
         depth2, count2 = np.zeros(len(parts) - 1), np.zeros(len(parts) - 1, dtype=np.int64)
         bad2 = np.zeros(120, dtype=np.uint8)
         bad_count2 = collide_constrain_bsp(
             offsets, parts, inv_mass, rest, rot, base, *_tree_args(tree), *_cell_args(tree),
-            dirs, MARGIN, iterations, tol, inv_h, y, w, before, depth2, count2, bad2,
+            dirs, MARGIN, iterations, tol, inv_h, y, w, depth2, count2, bad2,
         )  # fmt: skip
         np.testing.assert_array_equal(y, x)
         np.testing.assert_array_equal(w, v)

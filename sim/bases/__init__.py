@@ -73,7 +73,7 @@ class _BspCollider:
     def resolve(
         self, *, strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
         base_rot, base_pos, iterations, length_tolerance, inv_h, vertex_pos, vertex_vel,
-        pos_before, out_depth, out_count, out_bad,
+        out_depth, out_count, out_bad,
     ) -> int:  # fmt: skip
         """Collision, length projection, velocity correction and the non-finite flag in
         one pass per strand (sim.kernels.bsp.collide_constrain_bsp); returns the number
@@ -85,8 +85,7 @@ class _BspCollider:
             strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
             base_rot, base_pos, t.node_plane, t.node_front, t.node_back, t.cell_origin,
             t.cell_inv_size, t.cell_node, self.directions, self.margin, iterations,
-            length_tolerance, inv_h, vertex_pos, vertex_vel, pos_before, out_depth, out_count,
-            out_bad,
+            length_tolerance, inv_h, vertex_pos, vertex_vel, out_depth, out_count, out_bad,
         )  # fmt: skip
 
 

@@ -873,7 +873,6 @@ def collide_constrain_bsp(
     inv_h: float,
     vertex_pos: np.ndarray,
     vertex_vel: np.ndarray,
-    pos_before: np.ndarray,
     out_depth: np.ndarray,
     out_count: np.ndarray,
     out_bad: np.ndarray,
@@ -904,7 +903,6 @@ def collide_constrain_bsp(
         inv_h: [1/s] one over the step.
         vertex_pos: [m], shape (V, 3); updated in place.
         vertex_vel: [m/s], shape (V, 3); updated in place.
-        pos_before: [m], shape (V, 3), scratch: positions before the stages.
         out_depth: [m], shape (P,): largest push per partition (all iterations).
         out_count: shape (P,), int64: pushes per partition, summed over iterations.
         out_bad: shape (S,), uint8: 1 for a strand with a non-finite value.
@@ -924,6 +922,7 @@ def collide_constrain_bsp(
         for s in range(first, last):
             longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
         moved = np.zeros(longest, dtype=np.uint8)  # marks: constraints.project_strand_lengths
+        before = np.empty((longest, 3), dtype=vertex_pos.dtype)  # the strand before the stages
         depth = 0.0
         count = 0
         for s in range(first, last):
@@ -931,7 +930,7 @@ def collide_constrain_bsp(
             b = strand_offsets[s + 1]
             for i in range(a, b):
                 for k in range(3):
-                    pos_before[i, k] = vertex_pos[i, k]
+                    before[i - a, k] = vertex_pos[i, k]
             idle = False  # the previous stage changed nothing
             for it in range(iterations):
                 pushed, d = _collide_bsp_range(
@@ -955,7 +954,7 @@ def collide_constrain_bsp(
             moved[: b - a] = 0  # marks left by the last projection
             for i in range(a, b):
                 for k in range(3):
-                    vertex_vel[i, k] += (vertex_pos[i, k] - pos_before[i, k]) * inv_h
+                    vertex_vel[i, k] += (vertex_pos[i, k] - before[i - a, k]) * inv_h
             flag = 0 if strand_is_finite(vertex_pos, vertex_vel, a, b) else 1
             out_bad[s] = flag  # outputs
             bad_count += flag
