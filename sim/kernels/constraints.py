@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit, prange
 
 __all__ = [
@@ -76,7 +75,8 @@ def project_strand_lengths(
     length (the solvers' own pass does the same per lane: lanes.finish_lanes). Returns
     how many vertices it moved.
 
-    ``dirty`` (uint8, at least b - a entries, index j - a) carries two marks between
+    ``dirty`` (uint8, at least b - a entries, index j - a; None: no marks, and no
+    skipping, compiled out) carries two marks between
     sweeps: bit 0 of vertex j, set when the sweep moves j (for the caller); bit 1 of
     segment j (j to j + 1), set when the segment must be decided again by the next
     sweep: the sweep moved j + 1 after deciding it, or found it of zero length (then the
@@ -87,7 +87,7 @@ def project_strand_lengths(
     count = 0
     moved = False  # this sweep moved vertex j (the parent of segment j)
     for j in range(a, b - 1):
-        if only_dirty and not moved and (dirty[j - a] & 2) == 0:
+        if dirty is not None and only_dirty and not moved and (dirty[j - a] & 2) == 0:
             continue
         px, py, pz = 0.0, 0.0, -1.0
         if j > a:
@@ -100,16 +100,16 @@ def project_strand_lengths(
         )  # fmt: skip
         moved = move
         if not move:
-            # a zero-length segment's decision also depends on its parent segment
-            dirty[j - a] = (
-                dirty[j - a] | 2 if ex * ex + ey * ey + ez * ez < 4e-60 else dirty[j - a] & 1
-            )
+            if dirty is not None:  # a zero-length segment's decision also depends on its parent
+                zero = ex * ex + ey * ey + ez * ez < 4e-60
+                dirty[j - a] = dirty[j - a] | 2 if zero else dirty[j - a] & 1
             continue
         pos[j + 1, 0] = pos[j, 0] + ex * f
         pos[j + 1, 1] = pos[j, 1] + ey * f
         pos[j + 1, 2] = pos[j, 2] + ez * f
-        dirty[j - a] |= 2
-        dirty[j + 1 - a] |= 1
+        if dirty is not None:
+            dirty[j - a] |= 2
+            dirty[j + 1 - a] |= 1
         count += 1
     return count
 
@@ -132,17 +132,10 @@ def constrain_lengths(
     """project_strand_lengths over every strand (positions only: the caller corrects the
     velocities once the collision passes are done)."""
     for p in prange(len(partition_strand_offsets) - 1):
-        first = partition_strand_offsets[p]
-        last = partition_strand_offsets[p + 1]
-        longest = 0
-        for s in range(first, last):
-            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-        dirty = np.empty(longest, dtype=np.uint8)
-        for s in range(first, last):
+        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
             project_strand_lengths(
-                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, dirty,
-                False,
-            )  # fmt: skip
+                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, None, False
+            )
 
 
 @njit(cache=True, nogil=True, parallel=True)
