@@ -456,7 +456,7 @@ def test_bsp_cell_grid_is_exact(bunny, tree, tri_bunny, near_points):
     # the grid covers the bounds and a cell more; most of the box around the body is skipped
     assert np.all(tree.cell_origin <= lo - size * 0.999)
     assert np.all(tree.cell_origin + shape * size >= hi + size * 0.999)
-    assert max(shape) == 98 and tree.cell_node.max() < tree.node_count
+    assert max(shape) == 162 and tree.cell_node.max() < tree.node_count
     box_inside = inside[: len(box)]
     skipped = (start[: len(box)] < 0) & ~box_inside
     assert skipped.sum() / (~box_inside).sum() > 0.95

@@ -63,7 +63,7 @@ BSP_EPS = 1e-9
 face plane classify the same way every time (as outside)."""
 BSP_MAX_DEPTH = 256
 """Largest tree depth; the kernels' traversal stacks have this many entries."""
-BSP_CELL_COUNT = 96
+BSP_CELL_COUNT = 160
 """Cells of the early-out grid along the longest side of the mesh's bounding box."""
 
 # Far bound [m] of rays cast by collide_bsp: "no exit found" if none before it.
