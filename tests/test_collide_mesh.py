@@ -17,7 +17,7 @@ Stated tolerances (measured values in brackets, seed fixed):
 - Early-out grid: never skips a point the tree or its twin puts inside, and a walk
   from a cell's node ends in the leaf (and parent) the walk from the root ends in (all
   of 37,000 points near, on and far from the surface, and at cell corners); it skips
-  > 95 % of the outside points in a box 3 cm larger than the body [98.1 %]; collision
+  > 95 % of the outside points in a box 3 cm larger than the body [99.0 %]; collision
   with it equals collision without it bit for bit.
 - collide_constrain_bsp equals collide -> constrain passes, velocity correction and
   the non-finite flag run one after the other, bit for bit (float32 and float64).
