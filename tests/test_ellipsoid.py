@@ -506,3 +506,65 @@ def test_project_radial_on_surface_along_ray() -> None:
     cross = np.cross(out[off_centre], pos[off_centre])
     assert np.max(np.linalg.norm(cross, axis=1)) < 1e-15
     assert depth.max() == pytest.approx(disp[moved].max(), rel=1e-12)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_collide_constrain_ellipsoid_equals_separate_passes(dtype: str) -> None:
+    """The fused per-strand pass gives the separate passes' results bit for bit: three
+    collide -> length-projection rounds, the velocity correction and the non-finite flag,
+    on strands pushed deep into the head (some need every round), with a NaN strand."""
+    from sim.kernels.collide_ellipsoid import collide_constrain_ellipsoid
+    from sim.kernels.constraints import (
+        constrain_lengths,
+        correct_velocities,
+        find_nonfinite_strands,
+    )
+
+    rng = np.random.default_rng(5)
+    S, n = 40, 12
+    offsets = np.arange(S + 1, dtype=np.int64) * n
+    pso = np.array([0, 7, 7, 25, 40], dtype=np.int64)  # uneven, one empty partition
+    pvo = offsets[pso]
+    axes, margin = np.array([0.08, 0.10, 0.115]), 0.003
+    R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    centre = np.array([0.01, -0.02, 1.6])
+    # strands from just outside the scalp, heading down through the head and out again
+    dirs = rng.normal(size=(S, 3))
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    starts = dirs * (axes + margin) * 1.02
+    local = starts[:, None, :] + np.linspace(0, 0.3, n)[None, :, None] * (
+        rng.normal(size=(S, 1, 3)) * 0.5 - dirs[:, None, :]
+    )
+    pos0 = (local.reshape(-1, 3) @ R.T + centre).astype(dtype)
+    vel0 = rng.normal(size=pos0.shape).astype(dtype)
+    pos0[offsets[9] + 4, 1] = np.nan
+    inv_mass = np.ones(S * n)
+    inv_mass[offsets[:-1]] = 0.0  # roots stay
+    rest = np.full(S * n, 0.3 / (n - 1))
+    rest[offsets[1:] - 1] = 0.0
+    tol, h, iterations = 0.01, 1.0 / 600, 3
+    # separate passes (the path of a collider without `resolve`)
+    pos1, vel1, before = pos0.copy(), vel0.copy(), pos0.copy()
+    depth1, count1 = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
+    d_max, c_sum = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
+    for _ in range(iterations):
+        collide_ellipsoid(pos1, inv_mass, pvo, R, centre, axes, margin, depth1, count1)
+        d_max, c_sum = np.maximum(d_max, depth1), c_sum + count1
+        constrain_lengths(offsets, pso, rest, tol, pos1)
+    correct_velocities(pvo, before, pos1, 1.0 / h, vel1)
+    bad1 = np.zeros(S, dtype=np.uint8)
+    n1 = find_nonfinite_strands(offsets, pso, pos1, vel1, bad1)
+    # fused
+    pos2, vel2 = pos0.copy(), vel0.copy()
+    depth2, count2 = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
+    bad2 = np.zeros(S, dtype=np.uint8)
+    n2 = collide_constrain_ellipsoid(
+        offsets, pso, inv_mass, rest, R, centre, axes, margin, iterations, tol, 1.0 / h,
+        pos2, vel2, depth2, count2, bad2,
+    )  # fmt: skip
+    assert c_sum.sum() > 3 * S  # deep: most strands were pushed, in several rounds
+    assert n1 == n2 == 1 and bad2[9] == 1 and np.array_equal(bad1, bad2)
+    np.testing.assert_array_equal(pos2, pos1)  # NaN in the same places too
+    np.testing.assert_array_equal(vel2, vel1)
+    np.testing.assert_array_equal(depth2, d_max)
+    np.testing.assert_array_equal(count2, c_sum)

@@ -53,6 +53,22 @@ class _EllipsoidCollider:
             out_depth, out_count,
         )  # fmt: skip
 
+    def resolve(
+        self, *, strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
+        base_rot, base_pos, iterations, length_tolerance, inv_h, vertex_pos, vertex_vel,
+        out_depth, out_count, out_bad,
+    ) -> int:  # fmt: skip
+        """Collision, length projection, velocity correction and the non-finite flag in
+        one pass per strand (sim.kernels.collide_ellipsoid.collide_constrain_ellipsoid);
+        returns the number of strands flagged."""
+        from sim.kernels.collide_ellipsoid import collide_constrain_ellipsoid
+
+        return collide_constrain_ellipsoid(
+            strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
+            base_rot, base_pos, self.semi_axes, self.margin, iterations, length_tolerance,
+            inv_h, vertex_pos, vertex_vel, out_depth, out_count, out_bad,
+        )  # fmt: skip
+
 
 @dataclass
 class _BspCollider:

@@ -36,7 +36,14 @@ import math
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["closest_point_on_ellipsoid", "collide_ellipsoid", "project_radial"]
+from sim.kernels.constraints import project_strand_lengths, strand_is_finite
+
+__all__ = [
+    "closest_point_on_ellipsoid",
+    "collide_constrain_ellipsoid",
+    "collide_ellipsoid",
+    "project_radial",
+]
 
 _NEWTON_MAX_ITER = 64
 _NEWTON_RTOL = 1e-9
@@ -283,6 +290,81 @@ def collide_ellipsoid(
         # outputs
         out_depth[p] = depth
         out_count[p] = count
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def collide_constrain_ellipsoid(
+    strand_offsets,
+    partition_strand_offsets,
+    vertex_inv_mass,
+    segment_rest_length,
+    base_rot,
+    base_pos,
+    semi_axes,
+    margin,
+    iterations,
+    length_tolerance,
+    inv_h,
+    vertex_pos,
+    vertex_vel,
+    out_depth,
+    out_count,
+    out_bad,
+):
+    """The post-step stages with the ellipsoid, one strand at a time in one pass:
+    ``iterations`` x (closest-point push-out as :func:`collide_ellipsoid` ->
+    ``constraints.project_strand_lengths`` when ``length_tolerance`` > 0), then
+    v += (x - x_before) * inv_h and the non-finite flag, as the separate passes
+    (``constraints.constrain_lengths``, ``correct_velocities``, ``find_nonfinite_strands``)
+    give them, bit for bit: every stage touches only its own strand. A strand whose
+    stage pair changed nothing stops iterating (the next pair would see the same input).
+
+    Outputs: vertex_pos, vertex_vel (in place); out_depth (P,) largest push [m] and
+    out_count (P,) pushes summed over iterations, per partition; out_bad (S,) uint8, 1
+    for a strand with a non-finite value. Returns the number of strands flagged.
+    """
+    a0 = semi_axes[0] + margin
+    a1 = semi_axes[1] + margin
+    a2 = semi_axes[2] + margin
+    bad_count = 0
+    for p in prange(partition_strand_offsets.shape[0] - 1):
+        first = partition_strand_offsets[p]
+        last = partition_strand_offsets[p + 1]
+        longest = 0
+        for s in range(first, last):
+            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
+        before = np.empty((longest, 3), dtype=vertex_pos.dtype)
+        depth = 0.0
+        count = 0
+        for s in range(first, last):
+            a = strand_offsets[s]
+            b = strand_offsets[s + 1]
+            for i in range(a, b):
+                for k in range(3):
+                    before[i - a, k] = vertex_pos[i, k]
+            for _ in range(iterations):
+                d, c = _collide_range(
+                    vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, a0, a1, a2, True
+                )
+                depth = max(depth, d)
+                count += c
+                moved = 0
+                if length_tolerance > 0.0:
+                    moved = project_strand_lengths(
+                        segment_rest_length, length_tolerance, a, b, vertex_pos, None, False
+                    )
+                if c == 0 and moved == 0:
+                    break
+            for i in range(a, b):
+                for k in range(3):
+                    vertex_vel[i, k] += (vertex_pos[i, k] - before[i - a, k]) * inv_h
+            flag = 0 if strand_is_finite(vertex_pos, vertex_vel, a, b) else 1
+            out_bad[s] = flag
+            bad_count += flag
+        # outputs
+        out_depth[p] = depth
+        out_count[p] = count
+    return bad_count
 
 
 @njit(cache=True, nogil=True, parallel=True)
