@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import project_strand_lengths, strand_is_finite
+from sim.kernels.constraints import finish_strand, keep_strand, project_strand_lengths
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -928,9 +928,7 @@ def collide_constrain_bsp(
         for s in range(first, last):
             a = strand_offsets[s]
             b = strand_offsets[s + 1]
-            for i in range(a, b):
-                for k in range(3):
-                    before[i - a, k] = vertex_pos[i, k]
+            keep_strand(vertex_pos, a, b, before)
             idle = False  # the previous stage changed nothing
             for it in range(iterations):
                 pushed, d = _collide_bsp_range(
@@ -952,10 +950,7 @@ def collide_constrain_bsp(
                     break
                 idle = shifted == 0
             moved[: b - a] = 0  # marks left by the last projection
-            for i in range(a, b):
-                for k in range(3):
-                    vertex_vel[i, k] += (vertex_pos[i, k] - before[i - a, k]) * inv_h
-            flag = 0 if strand_is_finite(vertex_pos, vertex_vel, a, b) else 1
+            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
             out_bad[s] = flag  # outputs
             bad_count += flag
         out_depth[p] = depth  # outputs

@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import project_strand_lengths, strand_is_finite
+from sim.kernels.constraints import finish_strand, keep_strand, project_strand_lengths
 
 __all__ = [
     "closest_point_on_ellipsoid",
@@ -339,9 +339,7 @@ def collide_constrain_ellipsoid(
         for s in range(first, last):
             a = strand_offsets[s]
             b = strand_offsets[s + 1]
-            for i in range(a, b):
-                for k in range(3):
-                    before[i - a, k] = vertex_pos[i, k]
+            keep_strand(vertex_pos, a, b, before)
             for _ in range(iterations):
                 d, c = _collide_range(
                     vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, a0, a1, a2, True
@@ -355,10 +353,7 @@ def collide_constrain_ellipsoid(
                     )
                 if c == 0 and moved == 0:
                     break
-            for i in range(a, b):
-                for k in range(3):
-                    vertex_vel[i, k] += (vertex_pos[i, k] - before[i - a, k]) * inv_h
-            flag = 0 if strand_is_finite(vertex_pos, vertex_vel, a, b) else 1
+            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
             out_bad[s] = flag
             bad_count += flag
         # outputs

@@ -11,6 +11,8 @@ __all__ = [
     "correct_velocities",
     "find_nonfinite_strands",
     "find_runaway_strands",
+    "finish_strand",
+    "keep_strand",
     "length_target",
     "measure_strands",
     "place_roots",
@@ -136,6 +138,25 @@ def constrain_lengths(
             project_strand_lengths(
                 rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, None, False
             )
+
+
+@njit(cache=True, nogil=True)
+def keep_strand(pos, a, b, before):  # outputs: before (at least b - a, 3)
+    """Copy strand a..b-1's positions (before the post-step stages move them)."""
+    for i in range(a, b):
+        for k in range(3):
+            before[i - a, k] = pos[i, k]
+
+
+@njit(cache=True, nogil=True)
+def finish_strand(pos, vel, before, a, b, inv_h):  # outputs: vel (strand a..b-1)
+    """After a strand's post-step stages: v += (x - x_before) * inv_h (as
+    `correct_velocities`), then 1 if any of its values is non-finite, else 0 (as
+    `find_nonfinite_strands`)."""
+    for i in range(a, b):
+        for k in range(3):
+            vel[i, k] += (pos[i, k] - before[i - a, k]) * inv_h
+    return 0 if strand_is_finite(pos, vel, a, b) else 1
 
 
 @njit(cache=True, nogil=True, parallel=True)
