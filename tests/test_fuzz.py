@@ -1113,6 +1113,8 @@ def solid_objs(draw: st.DrawFn) -> str:
     return "\n".join(lines) + "\n"
 
 
+# trimesh's face normals of fuzzed meshes with huge coordinates overflow in NumPy: expected
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 @examples(0.3)
 @given(solid_objs(), st.sampled_from(["bsp", "sdf"]))
 def test_fuzz_mesh_bases_with_colliders_are_refused_or_run(
