@@ -239,7 +239,7 @@ def encode_frame(
 
 def _quantise(positions: np.ndarray) -> tuple[np.ndarray, tuple[float, ...]]:
     """uint16 codes round((p - min) / (max - min) * 65535) and the float32 box (min, max)."""
-    from sim.kernels.quantise import bounding_box, quantise_codes
+    from sim.kernels.quantise import bounding_box, quantise_codes  # numba: only for uint16
 
     p32 = np.ascontiguousarray(positions, dtype=np.float32)
     if p32.shape[0] == 0:

@@ -11,8 +11,8 @@ Stage order of a frame (written down once):
          d. guard: a strand with a non-finite value is reset to its rest pose and counted
        Without a collider the solver does c (one length projection) and d for each strand
        in its own pass, right after stepping that strand: the same stages in the same order.
-       A BSP collider does c and d (with the velocity correction) for each strand in one
-       pass of its own (sim.kernels.bsp.collide_constrain_bsp): again the same stages.
+       With one, the collider does c and d (`Collider.resolve`: the ellipsoid and the BSP
+       strand by strand in one pass, the SDF in whole-model passes): again the same stages.
     4. Frame(index, time, positions)
 """
 
@@ -31,14 +31,7 @@ from sim.bases import build_base
 from sim.builder import build, build_model, rest_state
 from sim.control import Control, quat_slerp, quat_to_matrix
 from sim.frame import Frame
-from sim.kernels.constraints import (
-    constrain_lengths,
-    correct_velocities,
-    find_nonfinite_strands,
-    find_runaway_strands,
-    measure_strands,
-    place_roots,
-)
+from sim.kernels.constraints import find_runaway_strands, measure_strands, place_roots
 from sim.kernels.wind import compute_air_velocity, gust_modes
 from sim.model import Model
 from sim.scene import MotionSpec, SceneSpec
@@ -164,7 +157,6 @@ class Simulation:
         self.root_pos = np.zeros((S, 3))
         self.root_frame = np.zeros((S, 3, 3))
         self._roots_pose = b""  # base pose root_pos / root_frame were placed at
-        self.pos_before = np.zeros((V, 3), dtype=model.dtype)
         self._bad = np.zeros(S, dtype=np.uint8)
         self._depth = np.zeros(P)
         self._count = np.zeros(P, dtype=np.int64)
@@ -362,7 +354,6 @@ class Simulation:
             p0, q0 = st.base_pos.copy(), st.base_quat.copy()
         inputs = StepInputs(c.gravity, self.air_vel, self.root_pos, self.root_frame)
         collider = self.base.collider
-        project = sim.length_tolerance > 0
         self.stats.max_push = 0.0
         for k in range(steps):
             u = (k + 1) / steps
@@ -386,55 +377,24 @@ class Simulation:
                 bad=self._bad if finish else None,
             )  # fmt: skip
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
-            resolve = getattr(collider, "resolve", None)
-            if resolve is not None:  # the collider runs c and d in one pass per strand
+            if collider is not None:  # stages c and d
                 tc = time.perf_counter()
-                bad = resolve(
-                    strand_offsets=m.strand_offsets,
-                    partition_strand_offsets=m.partition_strand_offsets,
-                    vertex_inv_mass=m.vertex_inv_mass, segment_rest_length=m.segment_rest_length,
-                    base_rot=R, base_pos=np.asarray(bp, dtype=np.float64),
-                    iterations=sim.collision_iterations,
-                    length_tolerance=sim.length_tolerance if project else 0.0, inv_h=1.0 / h,
-                    vertex_pos=st.vertex_pos, vertex_vel=st.vertex_vel,
-                    out_depth=self._depth, out_count=self._count, out_bad=self._bad,
+                bad = collider.resolve(
+                    m, st, R, np.asarray(bp, dtype=np.float64), sim.collision_iterations,
+                    sim.length_tolerance, 1.0 / h, self._depth, self._count, self._bad,
                 )  # fmt: skip
                 self.stats.collisions += int(self._count.sum())
                 self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
                 self.stats.collide_seconds += time.perf_counter() - tc
-            elif collider is not None:
-                tc = time.perf_counter()
-                self.pos_before[:] = st.vertex_pos
-                for _ in range(sim.collision_iterations):
-                    collider.collide(
-                        st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets, R,
-                        np.asarray(bp, dtype=np.float64), self._depth, self._count,
-                    )  # fmt: skip
-                    self.stats.collisions += int(self._count.sum())
-                    self.stats.max_push = max(self.stats.max_push, float(self._depth.max()))
-                    if project:
-                        constrain_lengths(
-                            m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
-                            sim.length_tolerance, st.vertex_pos,
-                        )  # fmt: skip
-                correct_velocities(
-                    m.partition_vertex_offsets, self.pos_before, st.vertex_pos, 1.0 / h,
-                    st.vertex_vel,
-                )  # fmt: skip
-                self.stats.collide_seconds += time.perf_counter() - tc
-                bad = find_nonfinite_strands(
-                    m.strand_offsets, m.partition_strand_offsets, st.vertex_pos, st.vertex_vel,
-                    self._bad,
-                )  # fmt: skip
             if bad:
-                self._reset_strands(np.flatnonzero(self._bad), R, bp, "non-finite values")
+                self._reset_strands(np.flatnonzero(self._bad), R, bp, runaway=False)
             st.time += h
             self.stats.steps += 1
         if steps and find_runaway_strands(
             m.strand_offsets, m.partition_strand_offsets, m.strand_length, self.root_pos,
             st.vertex_pos, st.vertex_vel, RUNAWAY_SPEED, self._bad,
         ):  # fmt: skip
-            self._reset_strands(np.flatnonzero(self._bad), R, bp, "a finite blow-up")
+            self._reset_strands(np.flatnonzero(self._bad), R, bp, runaway=True)
         self.stats.frames += 1
         self.stats.solver_failures = getattr(self.solver, "failures", 0)
         dt_wall = time.perf_counter() - t0
@@ -458,22 +418,26 @@ class Simulation:
         self.solver.reset()
         log.info("base teleported by %.3g m: hair carried along", float(np.linalg.norm(p1 - p0)))
 
-    def _reset_strands(self, strands: np.ndarray, R: np.ndarray, p: np.ndarray, why: str) -> None:
+    def _reset_strands(
+        self, strands: np.ndarray, R: np.ndarray, p: np.ndarray, *, runaway: bool
+    ) -> None:
+        """Strands back to rest at the base pose (R, p), counted as non-finite or runaway."""
         m, st = self.model, self.state
         for s in strands:
             a, b = m.strand_offsets[s], m.strand_offsets[s + 1]
             st.vertex_pos[a:b] = m.vertex_rest_local[a:b] @ R.T + p
             st.vertex_vel[a:b] = 0.0
-        if why == "non-finite values":
-            self.stats.nonfinite_resets += len(strands)
-        else:
+        if runaway:
             self.stats.runaway_resets += len(strands)
+        else:
+            self.stats.nonfinite_resets += len(strands)
         self.solver.reset()
         now = time.monotonic()
         if now - self._last_reset_log > 5.0:  # rate-limited: a blow-up must not flood the log
             log.warning(
                 "reset %d strand(s) with %s (%d non-finite, %d blown up so far)",
-                len(strands), why, self.stats.nonfinite_resets, self.stats.runaway_resets,
+                len(strands), "a finite blow-up" if runaway else "non-finite values",
+                self.stats.nonfinite_resets, self.stats.runaway_resets,
             )  # fmt: skip
             self._last_reset_log = now
 

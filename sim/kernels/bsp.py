@@ -30,7 +30,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strand, keep_strand, project_strand_lengths
+from sim.kernels.constraints import (
+    finish_strand,
+    keep_strand,
+    project_strand_lengths,
+    strand_buffer,
+)
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -918,11 +923,8 @@ def collide_constrain_bsp(
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
         path = np.empty((BSP_MAX_DEPTH, 4))
-        longest = 0
-        for s in range(first, last):
-            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-        moved = np.zeros(longest, dtype=np.uint8)  # marks: constraints.project_strand_lengths
-        before = np.empty((longest, 3), dtype=vertex_pos.dtype)  # the strand before the stages
+        before = strand_buffer(strand_offsets, first, last, vertex_pos)  # before the stages
+        moved = np.zeros(before.shape[0], dtype=np.uint8)  # marks: project_strand_lengths
         depth = 0.0
         count = 0
         for s in range(first, last):

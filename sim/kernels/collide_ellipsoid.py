@@ -36,7 +36,12 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strand, keep_strand, project_strand_lengths
+from sim.kernels.constraints import (
+    finish_strand,
+    keep_strand,
+    project_strand_lengths,
+    strand_buffer,
+)
 
 __all__ = [
     "closest_point_on_ellipsoid",
@@ -330,10 +335,7 @@ def collide_constrain_ellipsoid(
     for p in prange(partition_strand_offsets.shape[0] - 1):
         first = partition_strand_offsets[p]
         last = partition_strand_offsets[p + 1]
-        longest = 0
-        for s in range(first, last):
-            longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-        before = np.empty((longest, 3), dtype=vertex_pos.dtype)
+        before = strand_buffer(strand_offsets, first, last, vertex_pos)
         depth = 0.0
         count = 0
         for s in range(first, last):

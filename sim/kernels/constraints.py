@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
 __all__ = [
@@ -18,6 +19,7 @@ __all__ = [
     "place_roots",
     "project_strand_lengths",
     "projection_step",
+    "strand_buffer",
     "strand_is_finite",
 ]
 
@@ -138,6 +140,15 @@ def constrain_lengths(
             project_strand_lengths(
                 rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, None, False
             )
+
+
+@njit(cache=True, nogil=True)
+def strand_buffer(strand_offsets, first, last, pos):
+    """Room for the positions of the longest of strands first..last-1 (for `keep_strand`)."""
+    longest = 0
+    for s in range(first, last):
+        longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
+    return np.empty((longest, 3), dtype=pos.dtype)
 
 
 @njit(cache=True, nogil=True)
