@@ -160,6 +160,14 @@ def test_control_queryable_answers_ok_and_refusals(served: tuple) -> None:
 
 def test_settings_queryable_shows_what_any_client_applied(served: tuple) -> None:
     loop, bus, _, client = served
+    # commands of earlier tests are answered when queued and applied between frames:
+    # compare once the loop has applied every accepted command
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        stats = loop.stats()
+        if stats["control_seq"] >= stats["commands_accepted"]:
+            break
+        time.sleep(0.02)
     before = query_json(client, bus.keys.settings)
     assert before == json.loads(json.dumps(loop.settings()))
     assert before["integrator"] == loop.sim.spec.simulation.integrator
