@@ -16,7 +16,7 @@ from sim.bases.ellipsoid import (
     sample_ellipsoid_roots,
 )
 from sim.bases.expr import ExpressionError, compile_expression
-from sim.kernels.collide_ellipsoid import collide_ellipsoid, project_radial
+from sim.kernels.collide_ellipsoid import SHALLOW_DEPTH, collide_ellipsoid, project_radial
 from tests.reference.ellipsoid_ref import (
     closest_point_ref,
     collide_ellipsoid_ref,
@@ -29,6 +29,7 @@ MARGIN = 0.003  # [m]
 SURFACE_TOL_F64 = 1e-9  # |implicit - 1| of a moved float64 point
 SURFACE_TOL_F32 = 1e-5  # the same for float32 (relative)
 REF_TOL_F64 = 1e-10  # [m] kernel closest point vs the bisection reference
+SHALLOW_ERR = 3.8  # [1/m] shallow pushes of d land within SHALLOW_ERR d^2 of the closest point
 ROOT_SURFACE_TOL = 1e-12
 
 
@@ -409,16 +410,29 @@ def test_collide_closest_point_matches_reference_float64() -> None:
     assert moved.sum() > 2000
     assert count.sum() == moved.sum()
     assert np.all(np.abs(implicit_ref(out[moved], _AXES) - 1.0) < SURFACE_TOL_F64)
-    assert np.max(np.linalg.norm(out - ref, axis=1)) < REF_TOL_F64
+    # deep pushes: the closest point; shallow ones (up to SHALLOW_DEPTH) go along the normal
+    # at the point, within SHALLOW_ERR d^2 of it
+    shallow = moved & (disp <= SHALLOW_DEPTH)
+    deep = moved & ~shallow
+    assert shallow.sum() > 300 and deep.sum() > 1000
+    err = np.linalg.norm(out - ref, axis=1)
+    assert np.max(err[deep]) < REF_TOL_F64
+    assert np.all(err[shallow] <= SHALLOW_ERR * disp[shallow] ** 2 + REF_TOL_F64)
+    assert np.max(err[shallow] / disp[shallow]) > 0.002  # the bound is not loose by 10x
     assert np.array_equal(out[~moved], pos[~moved])  # outside and pinned: bit-identical
     assert np.array_equal(out[inv_mass == 0], pos[inv_mass == 0])
     assert depth.max() == pytest.approx(disp[moved].max(), rel=1e-9)
-    # The closest point: the move is along the surface normal there, and never
-    # longer than the radial push.
+    # The closest point: the move is along the surface normal there (for a shallow push,
+    # along the normal where it starts), and never longer than the radial push.
     n = out[moved] / _AXES**2
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     d = out[moved] - pos[moved]
-    assert np.max(np.linalg.norm(np.cross(d, n), axis=1)) < 1e-12
+    off_normal = np.linalg.norm(np.cross(d, n), axis=1)
+    assert np.max(off_normal[deep[moved]]) < 1e-12
+    assert np.all(off_normal <= SHALLOW_ERR * disp[moved] ** 2 + 1e-12)
+    n0 = pos[shallow] / _AXES**2
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    assert np.max(np.linalg.norm(np.cross(out[shallow] - pos[shallow], n0), axis=1)) < 1e-15
     radial, _, _ = _run(project_radial, pos, inv_mass)
     assert np.all(
         np.linalg.norm(d, axis=1) <= np.linalg.norm(radial[moved] - pos[moved], axis=1) + 1e-15
@@ -455,7 +469,9 @@ def test_collide_float32() -> None:
     ref, moved, _ = collide_ellipsoid_ref(pos, inv_mass, np.eye(3), np.zeros(3), HEAD, MARGIN)
     assert count.sum() == moved.sum()
     assert np.all(np.abs(implicit_ref(out[moved], _AXES) - 1.0) < SURFACE_TOL_F32)
-    assert np.max(np.linalg.norm(out - ref, axis=1)) < 1e-5 * np.max(_AXES)
+    disp = np.linalg.norm(ref - pos, axis=1)
+    err = np.linalg.norm(out - ref, axis=1)
+    assert np.all(err <= SHALLOW_ERR * disp**2 + 1e-5 * np.max(_AXES))
     assert np.array_equal(out[~moved], pos[~moved])
 
 
@@ -508,63 +524,109 @@ def test_project_radial_on_surface_along_ray() -> None:
     assert depth.max() == pytest.approx(disp[moved].max(), rel=1e-12)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
-def test_collide_constrain_ellipsoid_equals_separate_passes(dtype: str) -> None:
-    """The fused per-strand pass gives the separate passes' results bit for bit: three
-    collide -> length-projection rounds, the velocity correction and the non-finite flag,
-    on strands pushed deep into the head (some need every round), with a NaN strand."""
-    from sim.kernels.collide_ellipsoid import collide_constrain_ellipsoid
-    from sim.kernels.constraints import (
-        constrain_lengths,
-        correct_velocities,
-        find_nonfinite_strands,
-    )
-
+def _deep_strands(dtype: str):
+    """40 strands of 12 from just outside the scalp, heading down through the head and out
+    again (some need every collision round), with a NaN in strand 9; posed head."""
     rng = np.random.default_rng(5)
     S, n = 40, 12
     offsets = np.arange(S + 1, dtype=np.int64) * n
     pso = np.array([0, 7, 7, 25, 40], dtype=np.int64)  # uneven, one empty partition
-    pvo = offsets[pso]
     axes, margin = np.array([0.08, 0.10, 0.115]), 0.003
     R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
     centre = np.array([0.01, -0.02, 1.6])
-    # strands from just outside the scalp, heading down through the head and out again
     dirs = rng.normal(size=(S, 3))
     dirs /= np.linalg.norm(dirs, axis=1)[:, None]
     starts = dirs * (axes + margin) * 1.02
     local = starts[:, None, :] + np.linspace(0, 0.3, n)[None, :, None] * (
         rng.normal(size=(S, 1, 3)) * 0.5 - dirs[:, None, :]
     )
-    pos0 = (local.reshape(-1, 3) @ R.T + centre).astype(dtype)
-    vel0 = rng.normal(size=pos0.shape).astype(dtype)
-    pos0[offsets[9] + 4, 1] = np.nan
+    pos = (local.reshape(-1, 3) @ R.T + centre).astype(dtype)
+    vel = rng.normal(size=pos.shape).astype(dtype)
+    pos[offsets[9] + 4, 1] = np.nan
     inv_mass = np.ones(S * n)
     inv_mass[offsets[:-1]] = 0.0  # roots stay
     rest = np.full(S * n, 0.3 / (n - 1))
     rest[offsets[1:] - 1] = 0.0
-    tol, h, iterations = 0.01, 1.0 / 600, 3
-    # separate passes (the path of a collider without `resolve`)
-    pos1, vel1, before = pos0.copy(), vel0.copy(), pos0.copy()
-    depth1, count1 = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
-    d_max, c_sum = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
-    for _ in range(iterations):
-        collide_ellipsoid(pos1, inv_mass, pvo, R, centre, axes, margin, depth1, count1)
-        d_max, c_sum = np.maximum(d_max, depth1), c_sum + count1
-        constrain_lengths(offsets, pso, rest, tol, pos1)
-    correct_velocities(pvo, before, pos1, 1.0 / h, vel1)
-    bad1 = np.zeros(S, dtype=np.uint8)
-    n1 = find_nonfinite_strands(offsets, pso, pos1, vel1, bad1)
-    # fused
-    pos2, vel2 = pos0.copy(), vel0.copy()
-    depth2, count2 = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
-    bad2 = np.zeros(S, dtype=np.uint8)
-    n2 = collide_constrain_ellipsoid(
+    return offsets, pso, axes, margin, R, centre, pos, vel, inv_mass, rest
+
+
+def _sweep(strands, iterations: int, tol: float = 0.01, h: float = 1.0 / 600):
+    from sim.kernels.collide_ellipsoid import collide_constrain_ellipsoid
+
+    offsets, pso, axes, margin, R, centre, pos0, vel0, inv_mass, rest = strands
+    pos, vel = pos0.copy(), vel0.copy()
+    depth, count = np.zeros(len(pso) - 1), np.zeros(len(pso) - 1, dtype=np.int64)
+    bad = np.zeros(len(offsets) - 1, dtype=np.uint8)
+    flagged = collide_constrain_ellipsoid(
         offsets, pso, inv_mass, rest, R, centre, axes, margin, iterations, tol, 1.0 / h,
-        pos2, vel2, depth2, count2, bad2,
+        pos, vel, depth, count, bad,
     )  # fmt: skip
-    assert c_sum.sum() > 3 * S  # deep: most strands were pushed, in several rounds
-    assert n1 == n2 == 1 and bad2[9] == 1 and np.array_equal(bad1, bad2)
-    np.testing.assert_array_equal(pos2, pos1)  # NaN in the same places too
-    np.testing.assert_array_equal(vel2, vel1)
-    np.testing.assert_array_equal(depth2, d_max)
-    np.testing.assert_array_equal(count2, c_sum)
+    return pos, vel, depth, count, bad, flagged
+
+
+def test_collide_constrain_ellipsoid_matches_the_rounds_on_the_scalp() -> None:
+    """Hair lying on the scalp, pushed in by up to 3 mm and stretched as a solver step
+    leaves it: the one-pass sweep lands within 0.1 mm of the whole-strand rounds (every
+    vertex pushed, then every segment projected, three times), and holds both constraints."""
+    from sim.kernels.constraints import constrain_lengths
+
+    rng = np.random.default_rng(11)
+    S, n = 60, 16
+    axes, margin = np.array([0.08, 0.10, 0.115]), 0.004
+    a = axes + margin
+    phi = rng.uniform(0.3, 1.2, (S, 1)) + np.linspace(0.0, 1.2, n)[None, :]  # down the back
+    theta = rng.uniform(3.6, 5.8, (S, 1)) + np.zeros((1, n))
+    unit = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], -1)
+    surface = unit * a
+    rest = np.zeros(S * n)
+    rest.reshape(S, n)[:, :-1] = np.linalg.norm(np.diff(surface, axis=1), axis=2)
+    pushed = surface * (
+        1.0 - rng.uniform(0.0, 0.003, (S, n, 1)) / np.linalg.norm(surface, axis=2, keepdims=True)
+    )
+    pushed[:, 1:] += rng.normal(scale=0.001, size=(S, n - 1, 3))
+    pushed[:, 0] = surface[:, 0]
+    R, centre = np.eye(3), np.array([0.0, 0.0, 1.6])
+    pos0 = (pushed.reshape(-1, 3) + centre).astype(np.float64)
+    offsets = np.arange(S + 1, dtype=np.int64) * n
+    pso = np.array([0, 20, 45, 60], dtype=np.int64)
+    inv_mass = np.ones(S * n)
+    inv_mass[offsets[:-1]] = 0.0
+    pos1 = pos0.copy()
+    depth1, count1 = np.zeros(3), np.zeros(3, dtype=np.int64)
+    for _ in range(3):
+        collide_ellipsoid(pos1, inv_mass, offsets[pso], R, centre, axes, margin, depth1, count1)
+        constrain_lengths(offsets, pso, rest, 0.01, pos1)
+    strands = (offsets, pso, axes, margin, R, centre, pos0, np.zeros_like(pos0), inv_mass, rest)
+    pos2, _, depth2, count2, _, _ = _sweep(strands, 3)
+    assert count2.sum() > S * (n - 1) // 2 and depth2.max() > 0.002  # most vertices pushed
+    assert np.max(np.linalg.norm(pos2 - pos1, axis=1)) < 1e-4
+    g = np.sum(((pos2 - centre) / a) ** 2, axis=1)
+    assert np.max((1.0 - np.sqrt(np.minimum(g, 1.0))) * np.max(a)) < 1e-5
+    seg = np.linalg.norm(np.diff(pos2.reshape(S, n, 3), axis=1), axis=2)
+    assert np.all(np.abs(seg / rest.reshape(S, n)[:, :-1] - 1.0) <= 0.01 + 1e-12)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_collide_constrain_ellipsoid_holds_lengths_contact_and_velocity(dtype: str) -> None:
+    """After the default three rounds: every segment within 1 % of its rest length, no
+    vertex more than a tenth of a millimetre inside, v += (x - x_before) / h exactly, the
+    NaN strand flagged (and only it)."""
+    strands = _deep_strands(dtype)
+    _, _, axes, margin, R, centre, pos0, vel0, inv_mass, rest = strands
+    h = 1.0 / 600
+    pos, vel, depth, count, bad, flagged = _sweep(strands, 3, h=h)
+    assert flagged == 1 and bad[9] == 1 and bad.sum() == 1
+    good = np.repeat(bad == 0, 12)
+    x = pos[good].astype(np.float64)
+    seg = np.linalg.norm(np.diff(x.reshape(-1, 12, 3), axis=1), axis=2)
+    ratio = seg / rest[good].reshape(-1, 12)[:, :-1]
+    slack = 1e-12 if dtype == "float64" else 1e-5  # float32: ulp 1.2e-7 m on 2.7 cm
+    assert np.all(np.abs(ratio - 1.0) <= 0.01 + slack)
+    local = (x - centre) @ R
+    g = np.sum((local / (axes + margin)) ** 2, axis=1)
+    inside_by = (1.0 - np.sqrt(np.minimum(g, 1.0))) * np.max(axes + margin)  # >= the depth
+    assert np.max(inside_by[inv_mass[good] > 0]) < 1e-4
+    expected = vel0.astype(np.float64) + (pos - pos0).astype(np.float64) * (1.0 / h)
+    rtol = 1e-15 if dtype == "float64" else 2e-7  # float32: one rounding of the sum
+    np.testing.assert_allclose(vel[good], expected[good], rtol=rtol, atol=0)
+    assert count.sum() > 3 * 40 and depth.max() > 0.05

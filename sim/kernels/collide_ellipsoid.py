@@ -4,7 +4,10 @@ Two responses over the same arguments, so both can be measured
 (bench/bench_ellipsoid.py):
 
 - :func:`collide_ellipsoid` moves a vertex to the CLOSEST point of the
-  expanded surface (the smallest displacement that resolves the contact);
+  expanded surface (the smallest displacement that resolves the contact); a
+  shallow one (within SHALLOW_DEPTH) goes along the normal where it starts, to
+  the surface, which is within 1 % of the push of the closest point and costs
+  one square root instead of Newton's iterations;
 - :func:`project_radial` is the seed's push-out along the ray from the centre.
 
 The expanded ellipsoid has semi-axes ``semi_axes + margin`` (it is an
@@ -39,7 +42,7 @@ from numba import njit, prange
 from sim.kernels.constraints import (
     finish_strand,
     keep_strand,
-    project_strand_lengths,
+    projection_step,
     strand_buffer,
 )
 
@@ -53,6 +56,8 @@ __all__ = [
 _NEWTON_MAX_ITER = 64
 _NEWTON_RTOL = 1e-9
 _TIE_RTOL = 1e-12  # semi-axes this close to the smallest count as equal to it
+SHALLOW_DEPTH = 3e-3  # [m] pushes up to this long go along the normal (_shallow_point)
+CONTACT_SLOP = 1e-6  # [m] penetration a length step may leave (_sweep_strand)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -207,13 +212,59 @@ def _radial_point(y0, y1, y2, a0, a1, a2, g):
 
 
 @njit(cache=True, nogil=True)
+def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
+    """The surface point along the normal at an interior point y within SHALLOW_DEPTH of
+    the surface: y + t n with n = (y_i / a_i^2) and t the root of the quadratic
+    g(y + t n) = 1 (on the surface to rounding); NaN for a deeper point. The normal turns
+    little over so short a move: for head-like semi-axes (8-12 cm) the point is within
+    about 3.8 d^2 / m of the closest point for a push of d (1 % of a 3 mm push;
+    tests/test_ellipsoid.py)."""
+    if not g > 0.5:  # far from the surface (the centre too): never within SHALLOW_DEPTH
+        return math.nan, math.nan, math.nan
+    n0 = y0 * ia0 * ia0
+    n1 = y1 * ia1 * ia1
+    n2 = y2 * ia2 * ia2
+    qa = _square(n0 * ia0) + _square(n1 * ia1) + _square(n2 * ia2)
+    qb = 2.0 * (y0 * n0 * ia0 * ia0 + y1 * n1 * ia1 * ia1 + y2 * n2 * ia2 * ia2)
+    qc = g - 1.0  # < 0
+    t = -2.0 * qc / (qb + math.sqrt(qb * qb - 4.0 * qa * qc))  # the root > 0, no cancellation
+    if not t * math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) <= SHALLOW_DEPTH:
+        return math.nan, math.nan, math.nan
+    return y0 + t * n0, y1 + t * n1, y2 + t * n2
+
+
+@njit(cache=True, nogil=True)
+def _push_vertex(vertex_pos, v, rot, p0, p1, p2, a0, a1, a2, ia0, ia1, ia2, closest, g_in):
+    """Move vertex v to the expanded surface if it is inside, sum (y_i / a_i)^2 < g_in (1:
+    any penetration); returns the displacement [m], or -1.0 for a vertex left alone."""
+    w0 = np.float64(vertex_pos[v, 0]) - p0
+    w1 = np.float64(vertex_pos[v, 1]) - p1
+    w2 = np.float64(vertex_pos[v, 2]) - p2
+    # local = R^T (x - p)
+    y0 = rot[0, 0] * w0 + rot[1, 0] * w1 + rot[2, 0] * w2
+    y1 = rot[0, 1] * w0 + rot[1, 1] * w1 + rot[2, 1] * w2
+    y2 = rot[0, 2] * w0 + rot[1, 2] * w1 + rot[2, 2] * w2
+    g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
+    if not g < g_in:
+        return -1.0
+    if closest:
+        x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
+        if x0 != x0:  # NaN: not shallow
+            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
+    else:
+        x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
+    # world = R local + p
+    vertex_pos[v, 0] = rot[0, 0] * x0 + rot[0, 1] * x1 + rot[0, 2] * x2 + p0
+    vertex_pos[v, 1] = rot[1, 0] * x0 + rot[1, 1] * x1 + rot[1, 2] * x2 + p1
+    vertex_pos[v, 2] = rot[2, 0] * x0 + rot[2, 1] * x1 + rot[2, 2] * x2 + p2
+    return math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
+
+
+@njit(cache=True, nogil=True)
 def _collide_range(
     vertex_pos, vertex_inv_mass, begin, end, base_rot, base_pos, a0, a1, a2, closest
 ):
     """Resolve vertices begin..end; returns (largest displacement [m], moved count)."""
-    r00, r01, r02 = base_rot[0, 0], base_rot[0, 1], base_rot[0, 2]
-    r10, r11, r12 = base_rot[1, 0], base_rot[1, 1], base_rot[1, 2]
-    r20, r21, r22 = base_rot[2, 0], base_rot[2, 1], base_rot[2, 2]
     p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
     ia0 = 1.0 / a0
     ia1 = 1.0 / a1
@@ -223,28 +274,79 @@ def _collide_range(
     for v in range(begin, end):
         if not vertex_inv_mass[v] > 0.0:
             continue
-        w0 = np.float64(vertex_pos[v, 0]) - p0
-        w1 = np.float64(vertex_pos[v, 1]) - p1
-        w2 = np.float64(vertex_pos[v, 2]) - p2
-        # local = R^T (x - p)
-        y0 = r00 * w0 + r10 * w1 + r20 * w2
-        y1 = r01 * w0 + r11 * w1 + r21 * w2
-        y2 = r02 * w0 + r12 * w1 + r22 * w2
-        g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
-        if not g < 1.0:
-            continue
-        if closest:
-            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
-        else:
-            x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
-        moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
-        if moved > depth:
-            depth = moved
-        count += 1
-        # world = R local + p
-        vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
-        vertex_pos[v, 1] = r10 * x0 + r11 * x1 + r12 * x2 + p1
-        vertex_pos[v, 2] = r20 * x0 + r21 * x1 + r22 * x2 + p2
+        moved = _push_vertex(
+            vertex_pos, v, base_rot, p0, p1, p2, a0, a1, a2, ia0, ia1, ia2, closest, 1.0
+        )
+        if moved >= 0.0:
+            depth = max(depth, moved)
+            count += 1
+    return depth, count
+
+
+@njit(cache=True, nogil=True)
+def _sweep_strand(
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, base_rot, base_pos,
+    a0, a1, a2, iterations,
+):  # fmt: skip
+    """Collision and length projection for strand a..b-1 in one sweep, root to tip: each
+    vertex, once its parent is final, alternates up to ``iterations`` times between the
+    closest-point push-out and the follow-the-leader length step
+    (`constraints.projection_step`), ending on the length step, as the whole-strand rounds
+    (push every vertex, then project every segment) do, but with the parent already
+    settled. Returns (largest push [m], pushes)."""
+    p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
+    ia0 = 1.0 / a0
+    ia1 = 1.0 / a1
+    ia2 = 1.0 / a2
+    # a length step leaves a vertex less than CONTACT_SLOP inside (radially, so also along
+    # the normal) where g > g_slop: that ends its alternation
+    g_slop = 1.0 - 2.0 * CONTACT_SLOP / max(a0, max(a1, a2))
+    depth = 0.0
+    count = 0
+    for v in range(a, b):
+        free = vertex_inv_mass[v] > 0.0
+        for it in range(iterations):
+            pushed = False
+            if free:
+                moved = _push_vertex(
+                    vertex_pos,
+                    v,
+                    base_rot,
+                    p0,
+                    p1,
+                    p2,
+                    a0,
+                    a1,
+                    a2,
+                    ia0,
+                    ia1,
+                    ia2,
+                    True,
+                    1.0 if it == 0 else g_slop,
+                )
+                pushed = moved >= 0.0
+                if pushed:
+                    depth = max(depth, moved)
+                    count += 1
+            if it > 0 and not pushed:
+                break  # the length step left it outside: both hold
+            if v == a or not tolerance > 0.0:
+                break
+            j = v - 1  # segment j: parent j, child v
+            px, py, pz = 0.0, 0.0, -1.0
+            if j > a:
+                px = vertex_pos[j, 0] - vertex_pos[j - 1, 0]
+                py = vertex_pos[j, 1] - vertex_pos[j - 1, 1]
+                pz = vertex_pos[j, 2] - vertex_pos[j - 1, 2]
+            move, ex, ey, ez, f = projection_step(
+                vertex_pos[v, 0] - vertex_pos[j, 0], vertex_pos[v, 1] - vertex_pos[j, 1],
+                vertex_pos[v, 2] - vertex_pos[j, 2], px, py, pz, rest_length[j], tolerance,
+            )  # fmt: skip
+            if not move:
+                break  # the push left the length in tolerance: both hold
+            vertex_pos[v, 0] = vertex_pos[j, 0] + ex * f
+            vertex_pos[v, 1] = vertex_pos[j, 1] + ey * f
+            vertex_pos[v, 2] = vertex_pos[j, 2] + ez * f
     return depth, count
 
 
@@ -316,17 +418,19 @@ def collide_constrain_ellipsoid(
     out_count,
     out_bad,
 ):
-    """The post-step stages with the ellipsoid, one strand at a time in one pass:
-    ``iterations`` x (closest-point push-out as :func:`collide_ellipsoid` ->
-    ``constraints.project_strand_lengths`` when ``length_tolerance`` > 0), then
-    v += (x - x_before) * inv_h and the non-finite flag, as the separate passes
-    (``constraints.constrain_lengths``, ``correct_velocities``, ``find_nonfinite_strands``)
-    give them, bit for bit: every stage touches only its own strand. A strand whose
-    stage pair changed nothing stops iterating (the next pair would see the same input).
+    """The post-step stages with the ellipsoid, one strand at a time in one pass: the
+    collision and length sweep (`_sweep_strand`: per vertex up to ``iterations``
+    closest-point pushes, each followed by a follow-the-leader length step;
+    ``length_tolerance`` 0 turns the length steps off), then v += (x - x_before) * inv_h
+    and the non-finite flag, as ``correct_velocities`` and ``find_nonfinite_strands``
+    give them. On hair lying on the scalp this lands within 0.1 mm of as many
+    whole-strand rounds (`collide_ellipsoid` on every vertex, then
+    ``constraints.constrain_lengths``), at about half their cost: a vertex stops as soon
+    as both constraints hold, its parent being final (tests/test_ellipsoid.py).
 
     Outputs: vertex_pos, vertex_vel (in place); out_depth (P,) largest push [m] and
-    out_count (P,) pushes summed over iterations, per partition; out_bad (S,) uint8, 1
-    for a strand with a non-finite value. Returns the number of strands flagged.
+    out_count (P,) pushes summed, per partition; out_bad (S,) uint8, 1 for a strand with a
+    non-finite value. Returns the number of strands flagged.
     """
     a0 = semi_axes[0] + margin
     a1 = semi_axes[1] + margin
@@ -342,19 +446,12 @@ def collide_constrain_ellipsoid(
             a = strand_offsets[s]
             b = strand_offsets[s + 1]
             keep_strand(vertex_pos, a, b, before)
-            for _ in range(iterations):
-                d, c = _collide_range(
-                    vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, a0, a1, a2, True
-                )
-                depth = max(depth, d)
-                count += c
-                moved = 0
-                if length_tolerance > 0.0:
-                    moved = project_strand_lengths(
-                        segment_rest_length, length_tolerance, a, b, vertex_pos, None, False
-                    )
-                if c == 0 and moved == 0:
-                    break
+            d, c = _sweep_strand(
+                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
+                base_rot, base_pos, a0, a1, a2, iterations,
+            )  # fmt: skip
+            depth = max(depth, d)
+            count += c
             flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
             out_bad[s] = flag
             bad_count += flag
