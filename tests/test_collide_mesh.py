@@ -19,8 +19,8 @@ Stated tolerances (measured values in brackets, seed fixed):
   of 37,000 points near, on and far from the surface, and at cell corners); it skips
   > 95 % of the outside points in a box 3 cm larger than the body [99.0 %]; collision
   with it equals collision without it bit for bit.
-- collide_constrain_bsp equals collide -> constrain passes, velocity correction and
-  the non-finite flag run one after the other, bit for bit (float32 and float64).
+- collide_constrain_bsp's one-pass sweep holds both constraints, corrects the velocity
+  and flags the non-finite strand, for any partitions (float32 and float64).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from sim.kernels.bsp import (
     collide_bsp,
     collide_constrain_bsp,
 )
-from sim.kernels.constraints import constrain_lengths, correct_velocities, find_nonfinite_strands
+from sim.kernels.constraints import constrain_lengths
 from sim.kernels.sdf import (
     build_or_load_sdf_grid,
     build_sdf_grid,
@@ -507,7 +507,12 @@ def _strands_through(tri_bunny, strand_count, vertex_count, seed):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
+def test_collide_constrain_bsp_sweep_holds_both_constraints(tree, tri_bunny, dtype):
+    """The one-pass sweep on strands bent into the body: every segment within 1 % of its
+    rest length, the free vertices outside (or as far out as whole-strand rounds get
+    them), v += (x - x_before) / h, the NaN strand flagged; the same for any partitions;
+    and close to whole-strand rounds (collide_bsp, then constrain_lengths) where those
+    end outside."""
     pos0, offsets, rest = _strands_through(tri_bunny, 120, 14, seed=31)
     pos0 = pos0.astype(dtype)
     pos0[5 * 14 + 3, 1] = np.nan  # a non-finite strand is flagged, not pushed
@@ -522,22 +527,17 @@ def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
     inv_h, tol, iterations = 120.0, 0.01, 3
     strand_parts = np.array([0, 7, 40, 41, 90, 120], dtype=np.int64)
     vertex_parts = offsets[strand_parts]
-    # the stages one after the other, as Simulation.advance runs them for other colliders
-    x, v = world0.copy(), vel0.copy()
+    # whole-strand rounds
+    x = world0.copy()
     depth, count = np.zeros(5), np.zeros(5, dtype=np.int64)
-    pushes, deepest = 0, 0.0
     for _ in range(iterations):
         collide_bsp(
             x, inv_mass, vertex_parts, rot, base, *_tree_args(tree), *_cell_args(tree), dirs,
             MARGIN, depth, count,
         )  # fmt: skip
-        pushes, deepest = pushes + count.sum(), max(deepest, depth.max())
         constrain_lengths(offsets, strand_parts, rest, tol, x)
-    correct_velocities(vertex_parts, world0, x, inv_h, v)
-    bad = np.zeros(120, dtype=np.uint8)
-    bad_count = find_nonfinite_strands(offsets, strand_parts, x, v, bad)
-    assert pushes > 200 and bad_count == 1  # the case is not trivial
-    # ... and in one pass per strand, for one and for several partitions
+    # the sweep, for several partitions and for one
+    results = []
     for parts in (strand_parts, np.array([0, 120], dtype=np.int64)):
         y, w = world0.copy(), vel0.copy()
         depth2, count2 = np.zeros(len(parts) - 1), np.zeros(len(parts) - 1, dtype=np.int64)
@@ -546,7 +546,23 @@ def test_collide_constrain_bsp_equals_separate_passes(tree, tri_bunny, dtype):
             offsets, parts, inv_mass, rest, rot, base, *_tree_args(tree), *_cell_args(tree),
             dirs, MARGIN, iterations, tol, inv_h, y, w, depth2, count2, bad2,
         )  # fmt: skip
-        np.testing.assert_array_equal(y, x)
-        np.testing.assert_array_equal(w, v)
-        np.testing.assert_array_equal(bad2, bad)
-        assert bad_count2 == bad_count and count2.sum() == pushes and depth2.max() == deepest
+        results.append((y, w, bad2, bad_count2, count2.sum(), depth2.max()))
+    (y, w, bad2, bad_count2, pushes, deepest), other = results
+    np.testing.assert_array_equal(other[0], y)
+    np.testing.assert_array_equal(other[1], w)
+    assert np.array_equal(other[2], bad2) and other[3:] == (bad_count2, pushes, deepest)
+    assert pushes > 200 and bad_count2 == 1 and bad2[5] == 1  # the case is not trivial
+    good = np.repeat(bad2 == 0, 14)
+    seg = np.linalg.norm(np.diff(y[good].astype(np.float64).reshape(-1, 14, 3), axis=1), axis=2)
+    slack = 1e-12 if dtype == np.float64 else 1e-5
+    assert np.all(np.abs(seg / rest[good].reshape(-1, 14)[:, :-1] - 1.0) <= tol + slack)
+    local = lambda p: (p.astype(np.float64) - base) @ rot  # noqa: E731
+    inside_sweep = _classify(tree, local(y[good]))
+    inside_rounds = _classify(tree, local(x[good]))
+    assert inside_sweep.sum() <= inside_rounds.sum() + 2, (inside_sweep.sum(), inside_rounds.sum())
+    expected = vel0.astype(np.float64) + (y - world0).astype(np.float64) * inv_h
+    rtol = 1e-15 if dtype == np.float64 else 2e-7
+    np.testing.assert_allclose(w[good], expected[good], rtol=rtol, atol=1e-12)
+    both_out = ~inside_sweep & ~inside_rounds
+    diff = np.linalg.norm((y[good] - x[good]).astype(np.float64), axis=1)[both_out]
+    assert np.mean(diff < 1e-6) > 0.9  # the same place, but where deep tips take other paths

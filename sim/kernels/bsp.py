@@ -33,8 +33,8 @@ from numba import njit, prange
 from sim.kernels.constraints import (
     finish_strand,
     keep_strand,
-    project_strand_lengths,
     strand_buffer,
+    sweep_goes_on,
 )
 
 if TYPE_CHECKING:
@@ -705,96 +705,80 @@ def bsp_cell_node(
 
 
 @njit(cache=True, nogil=True)
-def _collide_bsp_range(
-    vertex_pos,
-    vertex_inv_mass,
-    a,
-    b,
-    base_rot,
-    base_pos,
-    node_plane,
-    node_front,
-    node_back,
-    cell_origin,
-    cell_inv_size,
-    cell_node,
-    directions,
-    margin,
-    stack_node,
-    stack_t0,
-    stack_t1,
-    path,
-    only_marked,
-    marked,
-):  # outputs: vertex_pos (rows a..b-1), marked
-    """collide_bsp for the vertices a..b-1: returns (vertices pushed, largest push [m]).
-    With ``only_marked`` just the vertices v with bit 0 of marked[v - a] set, clearing
-    it; a non-empty ``marked`` gets, for each vertex v pushed, bit 0 of v and bit 1 of
-    the segments v - 1 and v (see constraints.project_strand_lengths)."""
+def _sweep_bsp(
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
+    base_pos, node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node,
+    directions, margin, stack_node, stack_t0, stack_t1, path,
+):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
+    """Push-out and length steps for vertices a..b-1: returns (largest push [m], pushes).
+
+    With ``tolerance`` 0 each free vertex is pushed out once (`collide_bsp`). Otherwise
+    a..b-1 is one strand, swept root to tip: each vertex, once its parent is final,
+    alternates up to ``iterations`` times between the push-out and the follow-the-leader
+    length step (``constraints.length_step``), ending on the length step and stopping as
+    soon as both hold. (One function for both, with the push written out in the loop: a
+    call per vertex with the tree's arrays costs more than the push of most vertices.)"""
     depth = 0.0
     count = 0
     for v in range(a, b):
-        if only_marked:
-            if marked[v - a] & 1 == 0:
-                continue
-            marked[v - a] &= 2
-        if vertex_inv_mass[v] <= 0.0:
-            continue
-        wx = float(vertex_pos[v, 0]) - base_pos[0]
-        wy = float(vertex_pos[v, 1]) - base_pos[1]
-        wz = float(vertex_pos[v, 2]) - base_pos[2]
-        lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
-        ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
-        lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-        cell = bsp_cell_node(cell_origin, cell_inv_size, cell_node, lx, ly, lz)
-        if cell < 0:
-            continue
-        leaf_parent = _solid_leaf_parent(node_plane, node_front, node_back, cell, lx, ly, lz)
-        if leaf_parent < 0:
-            continue
-        bx = node_plane[leaf_parent, 0]
-        by = node_plane[leaf_parent, 1]
-        bz = node_plane[leaf_parent, 2]
-        best = _push_distance(
-            node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR,
-            stack_node, stack_t0, stack_t1,
-        )  # fmt: skip
-        # most other rays cannot leave the point's leaf before best: cast only the rest
-        near = _record_near_planes(
-            node_plane, node_front, node_back, lx, ly, lz, _push_limit(best, margin), path
-        )
-        for k in range(directions.shape[0]):
-            dx = directions[k, 0]
-            dy = directions[k, 1]
-            dz = directions[k, 2]
-            if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, _push_limit(best, margin)):
-                continue
-            t = _push_distance(
-                node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
-                stack_node, stack_t0, stack_t1,
-            )  # fmt: skip
-            if t < best:
-                best = t
-                bx, by, bz = dx, dy, dz
-        if best >= _FAR:
-            continue
-        lx += best * bx
-        ly += best * by
-        lz += best * bz
-        # Back to world coordinates: x = base_rot @ local + base_pos.
-        x = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
-        y = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
-        z = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
-        vertex_pos[v, 0] = x  # outputs
-        vertex_pos[v, 1] = y  # outputs
-        vertex_pos[v, 2] = z  # outputs
-        if marked.shape[0] > 0:
-            marked[v - a] = 3  # outputs
-            if v > a:
-                marked[v - 1 - a] |= 2  # outputs
-        depth = max(depth, best)
-        count += 1
-    return count, depth
+        free = vertex_inv_mass[v] > 0.0
+        for it in range(iterations):
+            best = _FAR
+            if free:
+                wx = float(vertex_pos[v, 0]) - base_pos[0]
+                wy = float(vertex_pos[v, 1]) - base_pos[1]
+                wz = float(vertex_pos[v, 2]) - base_pos[2]
+                lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+                ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+                lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+                cell = bsp_cell_node(cell_origin, cell_inv_size, cell_node, lx, ly, lz)
+                leaf_parent = -1
+                if cell >= 0:
+                    leaf_parent = _solid_leaf_parent(
+                        node_plane, node_front, node_back, cell, lx, ly, lz
+                    )
+                if leaf_parent >= 0:
+                    bx = node_plane[leaf_parent, 0]
+                    by = node_plane[leaf_parent, 1]
+                    bz = node_plane[leaf_parent, 2]
+                    best = _push_distance(
+                        node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin,
+                        _FAR, stack_node, stack_t0, stack_t1,
+                    )  # fmt: skip
+                    # most other rays cannot leave the point's leaf before best: cast the rest
+                    limit = _push_limit(best, margin)
+                    near = _record_near_planes(
+                        node_plane, node_front, node_back, lx, ly, lz, limit, path
+                    )
+                    for k in range(directions.shape[0]):
+                        dx = directions[k, 0]
+                        dy = directions[k, 1]
+                        dz = directions[k, 2]
+                        limit = _push_limit(best, margin)
+                        if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, limit):
+                            continue
+                        t = _push_distance(
+                            node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin,
+                            best, stack_node, stack_t0, stack_t1,
+                        )  # fmt: skip
+                        if t < best:
+                            best = t
+                            bx, by, bz = dx, dy, dz
+                    if best < _FAR:
+                        lx += best * bx
+                        ly += best * by
+                        lz += best * bz
+                        # back to world coordinates: x = base_rot @ local + base_pos
+                        for k in range(3):
+                            vertex_pos[v, k] = (
+                                base_rot[k, 0] * lx + base_rot[k, 1] * ly + base_rot[k, 2] * lz
+                                + base_pos[k]
+                            )  # fmt: skip
+                        depth = max(depth, best)
+                        count += 1
+            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, best < _FAR):
+                break
+    return depth, count
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -841,17 +825,17 @@ def collide_bsp(
         out_count: shape (P,), int64: vertices pushed per partition.
     """
     partition_count = partition_vertex_offsets.shape[0] - 1
+    no_lengths = np.empty(0)
     for p in prange(partition_count):
         stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
         path = np.empty((BSP_MAX_DEPTH, 4))
-        no_marks = np.empty(0, dtype=np.uint8)
-        count, depth = _collide_bsp_range(
-            vertex_pos, vertex_inv_mass, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], base_rot, base_pos, node_plane, node_front,
+        depth, count = _sweep_bsp(
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1], 1, base_rot, base_pos, node_plane, node_front,
             node_back, cell_origin, cell_inv_size, cell_node, directions, margin, stack_node,
-            stack_t0, stack_t1, path, False, no_marks,
+            stack_t0, stack_t1, path,
         )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
@@ -882,20 +866,14 @@ def collide_constrain_bsp(
     out_count: np.ndarray,
     out_bad: np.ndarray,
 ) -> int:
-    """The post-step stages with a BSP collider, one strand at a time in one pass:
-    ``iterations`` x (:func:`collide_bsp` -> ``constraints.project_strand_lengths``
-    when ``length_tolerance`` > 0), then v += (x - x_before) * inv_h and the non-finite
-    flag (``constraints.find_nonfinite_strands``).
-
-    Each stage touches only its own strand, so this gives the results of running each
-    stage over all strands in turn, bit for bit. Work that cannot change anything is
-    skipped: after the first collision pass only the vertices that moved since the
-    previous one (pushed by it or moved by the projection) are tested again (a vertex
-    that pass left alone is outside or has no exit, and stays so until it moves), later
-    length sweeps decide only the segments with an end moved since the previous sweep
-    decided them, and a strand stops iterating once two
-    stages in a row change nothing (the next stage would see the input of the one two
-    back, which it repeats).
+    """The post-step stages with a BSP collider, one strand at a time in one pass: root
+    to tip, each vertex, once its parent is final, alternates up to ``iterations`` times
+    between the push-out of :func:`collide_bsp` and the follow-the-leader length step
+    (``constraints.length_step``; none when ``length_tolerance`` is 0), ending on the
+    length step and stopping as soon as both hold; then v += (x - x_before) * inv_h and
+    the non-finite flag (``constraints.find_nonfinite_strands``). Whole-strand rounds
+    (:func:`collide_bsp`, then ``constraints.constrain_lengths``) do the same stages, but
+    test every moved vertex again in every round.
 
     Args:
         strand_offsets: shape (S + 1,), int64.
@@ -903,7 +881,7 @@ def collide_constrain_bsp(
         vertex_inv_mass: [1/kg], shape (V,).
         segment_rest_length: [m], shape (V,) (the last vertex of a strand has none).
         base_rot, base_pos, node_plane ... margin: as for :func:`collide_bsp`.
-        iterations: collide -> constrain passes (>= 1).
+        iterations: push-outs per vertex at most (>= 1).
         length_tolerance: relative length tolerance (0: no length projection).
         inv_h: [1/s] one over the step.
         vertex_pos: [m], shape (V, 3); updated in place.
@@ -924,34 +902,20 @@ def collide_constrain_bsp(
         stack_t1 = np.empty(BSP_MAX_DEPTH)
         path = np.empty((BSP_MAX_DEPTH, 4))
         before = strand_buffer(strand_offsets, first, last, vertex_pos)  # before the stages
-        moved = np.zeros(before.shape[0], dtype=np.uint8)  # marks: project_strand_lengths
         depth = 0.0
         count = 0
         for s in range(first, last):
             a = strand_offsets[s]
             b = strand_offsets[s + 1]
             keep_strand(vertex_pos, a, b, before)
-            idle = False  # the previous stage changed nothing
-            for it in range(iterations):
-                pushed, d = _collide_bsp_range(
-                    vertex_pos, vertex_inv_mass, a, b, base_rot, base_pos, node_plane,
-                    node_front, node_back, cell_origin, cell_inv_size, cell_node, directions,
-                    margin, stack_node, stack_t0, stack_t1, path, it > 0, moved,
-                )  # fmt: skip
-                count += pushed
-                depth = max(depth, d)
-                if pushed == 0 and idle:
-                    break
-                idle = pushed == 0
-                shifted = 0
-                if length_tolerance > 0.0:
-                    shifted = project_strand_lengths(
-                        segment_rest_length, length_tolerance, a, b, vertex_pos, moved, it > 0
-                    )
-                if shifted == 0 and idle:
-                    break
-                idle = shifted == 0
-            moved[: b - a] = 0  # marks left by the last projection
+            d, c = _sweep_bsp(
+                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
+                iterations, base_rot, base_pos, node_plane, node_front, node_back,
+                cell_origin, cell_inv_size, cell_node, directions, margin, stack_node,
+                stack_t0, stack_t1, path,
+            )  # fmt: skip
+            depth = max(depth, d)
+            count += c
             flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
             out_bad[s] = flag  # outputs
             bad_count += flag

@@ -42,8 +42,8 @@ from numba import njit, prange
 from sim.kernels.constraints import (
     finish_strand,
     keep_strand,
-    projection_step,
     strand_buffer,
+    sweep_goes_on,
 )
 
 __all__ = [
@@ -57,7 +57,7 @@ _NEWTON_MAX_ITER = 64
 _NEWTON_RTOL = 1e-9
 _TIE_RTOL = 1e-12  # semi-axes this close to the smallest count as equal to it
 SHALLOW_DEPTH = 3e-3  # [m] pushes up to this long go along the normal (_shallow_point)
-CONTACT_SLOP = 1e-6  # [m] penetration a length step may leave (_sweep_strand)
+CONTACT_SLOP = 1e-6  # [m] penetration a length step may leave (_sweep)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -234,66 +234,20 @@ def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
 
 
 @njit(cache=True, nogil=True)
-def _push_vertex(vertex_pos, v, rot, p0, p1, p2, a0, a1, a2, ia0, ia1, ia2, closest, g_in):
-    """Move vertex v to the expanded surface if it is inside, sum (y_i / a_i)^2 < g_in (1:
-    any penetration); returns the displacement [m], or -1.0 for a vertex left alone."""
-    w0 = np.float64(vertex_pos[v, 0]) - p0
-    w1 = np.float64(vertex_pos[v, 1]) - p1
-    w2 = np.float64(vertex_pos[v, 2]) - p2
-    # local = R^T (x - p)
-    y0 = rot[0, 0] * w0 + rot[1, 0] * w1 + rot[2, 0] * w2
-    y1 = rot[0, 1] * w0 + rot[1, 1] * w1 + rot[2, 1] * w2
-    y2 = rot[0, 2] * w0 + rot[1, 2] * w1 + rot[2, 2] * w2
-    g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
-    if not g < g_in:
-        return -1.0
-    if closest:
-        x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
-        if x0 != x0:  # NaN: not shallow
-            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
-    else:
-        x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
-    # world = R local + p
-    vertex_pos[v, 0] = rot[0, 0] * x0 + rot[0, 1] * x1 + rot[0, 2] * x2 + p0
-    vertex_pos[v, 1] = rot[1, 0] * x0 + rot[1, 1] * x1 + rot[1, 2] * x2 + p1
-    vertex_pos[v, 2] = rot[2, 0] * x0 + rot[2, 1] * x1 + rot[2, 2] * x2 + p2
-    return math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
-
-
-@njit(cache=True, nogil=True)
-def _collide_range(
-    vertex_pos, vertex_inv_mass, begin, end, base_rot, base_pos, a0, a1, a2, closest
-):
-    """Resolve vertices begin..end; returns (largest displacement [m], moved count)."""
-    p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
-    ia0 = 1.0 / a0
-    ia1 = 1.0 / a1
-    ia2 = 1.0 / a2
-    depth = 0.0
-    count = 0
-    for v in range(begin, end):
-        if not vertex_inv_mass[v] > 0.0:
-            continue
-        moved = _push_vertex(
-            vertex_pos, v, base_rot, p0, p1, p2, a0, a1, a2, ia0, ia1, ia2, closest, 1.0
-        )
-        if moved >= 0.0:
-            depth = max(depth, moved)
-            count += 1
-    return depth, count
-
-
-@njit(cache=True, nogil=True)
-def _sweep_strand(
+def _sweep(
     vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, base_rot, base_pos,
-    a0, a1, a2, iterations,
-):  # fmt: skip
-    """Collision and length projection for strand a..b-1 in one sweep, root to tip: each
-    vertex, once its parent is final, alternates up to ``iterations`` times between the
-    closest-point push-out and the follow-the-leader length step
-    (`constraints.projection_step`), ending on the length step, as the whole-strand rounds
-    (push every vertex, then project every segment) do, but with the parent already
-    settled. Returns (largest push [m], pushes)."""
+    a0, a1, a2, iterations, closest,
+):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
+    """Push-out and length steps for vertices a..b-1: returns (largest push [m], pushes).
+
+    With ``tolerance`` 0 each free vertex inside is moved to the surface once (``closest``:
+    the closest point, shallow pushes along the normal; else along the ray from the
+    centre). Otherwise a..b-1 is one strand, swept root to tip: each vertex, once its
+    parent is final, alternates up to ``iterations`` times between the push-out and the
+    follow-the-leader length step (`constraints.length_step`), ending on the length step
+    and stopping as soon as both hold, as the whole-strand rounds (push every vertex, then
+    project every segment) do, but with the parent already settled. (The push is written
+    out in the loop: a call per vertex costs about as much as the push.)"""
     p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
     ia0 = 1.0 / a0
     ia1 = 1.0 / a1
@@ -301,6 +255,9 @@ def _sweep_strand(
     # a length step leaves a vertex less than CONTACT_SLOP inside (radially, so also along
     # the normal) where g > g_slop: that ends its alternation
     g_slop = 1.0 - 2.0 * CONTACT_SLOP / max(a0, max(a1, a2))
+    r00, r01, r02 = base_rot[0, 0], base_rot[0, 1], base_rot[0, 2]
+    r10, r11, r12 = base_rot[1, 0], base_rot[1, 1], base_rot[1, 2]
+    r20, r21, r22 = base_rot[2, 0], base_rot[2, 1], base_rot[2, 2]
     depth = 0.0
     count = 0
     for v in range(a, b):
@@ -308,45 +265,29 @@ def _sweep_strand(
         for it in range(iterations):
             pushed = False
             if free:
-                moved = _push_vertex(
-                    vertex_pos,
-                    v,
-                    base_rot,
-                    p0,
-                    p1,
-                    p2,
-                    a0,
-                    a1,
-                    a2,
-                    ia0,
-                    ia1,
-                    ia2,
-                    True,
-                    1.0 if it == 0 else g_slop,
-                )
-                pushed = moved >= 0.0
-                if pushed:
+                w0 = np.float64(vertex_pos[v, 0]) - p0
+                w1 = np.float64(vertex_pos[v, 1]) - p1
+                w2 = np.float64(vertex_pos[v, 2]) - p2
+                y0 = r00 * w0 + r10 * w1 + r20 * w2
+                y1 = r01 * w0 + r11 * w1 + r21 * w2
+                y2 = r02 * w0 + r12 * w1 + r22 * w2
+                g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
+                if g < (1.0 if it == 0 else g_slop):
+                    if closest:
+                        x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
+                        if x0 != x0:  # NaN: not shallow
+                            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
+                    else:
+                        x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
+                    vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
+                    vertex_pos[v, 1] = r10 * x0 + r11 * x1 + r12 * x2 + p1
+                    vertex_pos[v, 2] = r20 * x0 + r21 * x1 + r22 * x2 + p2
+                    moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
+                    pushed = True
                     depth = max(depth, moved)
                     count += 1
-            if it > 0 and not pushed:
-                break  # the length step left it outside: both hold
-            if v == a or not tolerance > 0.0:
+            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, pushed):
                 break
-            j = v - 1  # segment j: parent j, child v
-            px, py, pz = 0.0, 0.0, -1.0
-            if j > a:
-                px = vertex_pos[j, 0] - vertex_pos[j - 1, 0]
-                py = vertex_pos[j, 1] - vertex_pos[j - 1, 1]
-                pz = vertex_pos[j, 2] - vertex_pos[j - 1, 2]
-            move, ex, ey, ez, f = projection_step(
-                vertex_pos[v, 0] - vertex_pos[j, 0], vertex_pos[v, 1] - vertex_pos[j, 1],
-                vertex_pos[v, 2] - vertex_pos[j, 2], px, py, pz, rest_length[j], tolerance,
-            )  # fmt: skip
-            if not move:
-                break  # the push left the length in tolerance: both hold
-            vertex_pos[v, 0] = vertex_pos[j, 0] + ex * f
-            vertex_pos[v, 1] = vertex_pos[j, 1] + ey * f
-            vertex_pos[v, 2] = vertex_pos[j, 2] + ez * f
     return depth, count
 
 
@@ -381,19 +322,12 @@ def collide_ellipsoid(
     a0 = semi_axes[0] + margin
     a1 = semi_axes[1] + margin
     a2 = semi_axes[2] + margin
+    no_lengths = np.empty(0)
     for p in prange(partition_vertex_offsets.shape[0] - 1):
-        depth, count = _collide_range(
-            vertex_pos,
-            vertex_inv_mass,
-            partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1],
-            base_rot,
-            base_pos,
-            a0,
-            a1,
-            a2,
-            True,
-        )
+        depth, count = _sweep(
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, True,
+        )  # fmt: skip
         # outputs
         out_depth[p] = depth
         out_count[p] = count
@@ -419,7 +353,7 @@ def collide_constrain_ellipsoid(
     out_bad,
 ):
     """The post-step stages with the ellipsoid, one strand at a time in one pass: the
-    collision and length sweep (`_sweep_strand`: per vertex up to ``iterations``
+    collision and length sweep (`_sweep`: per vertex up to ``iterations``
     closest-point pushes, each followed by a follow-the-leader length step;
     ``length_tolerance`` 0 turns the length steps off), then v += (x - x_before) * inv_h
     and the non-finite flag, as ``correct_velocities`` and ``find_nonfinite_strands``
@@ -446,9 +380,9 @@ def collide_constrain_ellipsoid(
             a = strand_offsets[s]
             b = strand_offsets[s + 1]
             keep_strand(vertex_pos, a, b, before)
-            d, c = _sweep_strand(
+            d, c = _sweep(
                 vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
-                base_rot, base_pos, a0, a1, a2, iterations,
+                base_rot, base_pos, a0, a1, a2, iterations, True,
             )  # fmt: skip
             depth = max(depth, d)
             count += c
@@ -483,19 +417,12 @@ def project_radial(
     a0 = semi_axes[0] + margin
     a1 = semi_axes[1] + margin
     a2 = semi_axes[2] + margin
+    no_lengths = np.empty(0)
     for p in prange(partition_vertex_offsets.shape[0] - 1):
-        depth, count = _collide_range(
-            vertex_pos,
-            vertex_inv_mass,
-            partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1],
-            base_rot,
-            base_pos,
-            a0,
-            a1,
-            a2,
-            False,
-        )
+        depth, count = _sweep(
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, False,
+        )  # fmt: skip
         # outputs
         out_depth[p] = depth
         out_count[p] = count

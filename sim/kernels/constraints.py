@@ -14,6 +14,7 @@ __all__ = [
     "find_runaway_strands",
     "finish_strand",
     "keep_strand",
+    "length_step",
     "length_target",
     "measure_strands",
     "place_roots",
@@ -21,6 +22,7 @@ __all__ = [
     "projection_step",
     "strand_buffer",
     "strand_is_finite",
+    "sweep_goes_on",
 ]
 
 
@@ -70,51 +72,50 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
 
 
 @njit(cache=True, nogil=True)
-def project_strand_lengths(
-    rest_length, tolerance, a, b, pos, dirty, only_dirty
-):  # outputs: pos (strand a..b-1), dirty
+def length_step(rest_length, tolerance, a, v, pos):  # outputs: pos[v]
+    """Follow-the-leader for the segment from v - 1 to v of the strand starting at a
+    (`projection_step`; the root's parent segment is -z): True if it moved vertex v."""
+    j = v - 1
+    px, py, pz = 0.0, 0.0, -1.0
+    if j > a:
+        px = pos[j, 0] - pos[j - 1, 0]
+        py = pos[j, 1] - pos[j - 1, 1]
+        pz = pos[j, 2] - pos[j - 1, 2]
+    move, ex, ey, ez, f = projection_step(
+        pos[v, 0] - pos[j, 0], pos[v, 1] - pos[j, 1], pos[v, 2] - pos[j, 2],
+        px, py, pz, rest_length[j], tolerance,
+    )  # fmt: skip
+    if move:
+        pos[v, 0] = pos[j, 0] + ex * f
+        pos[v, 1] = pos[j, 1] + ey * f
+        pos[v, 2] = pos[j, 2] + ez * f
+    return move
+
+
+@njit(cache=True, nogil=True)
+def sweep_goes_on(rest_length, tolerance, a, v, pos, it, pushed):  # outputs: pos[v]
+    """The rest of one alternation of a collider's root-to-tip sweep at vertex v of the
+    strand starting at a, after its push-out (``pushed``: the push moved it): the length
+    step, and whether to push again. It stops when a push after a length step found v
+    outside, at the root, without a length tolerance, or when the length step left v
+    alone (both constraints hold)."""
+    if it > 0 and not pushed:
+        return False
+    if v == a or not tolerance > 0.0:
+        return False
+    return length_step(rest_length, tolerance, a, v, pos)
+
+
+@njit(cache=True, nogil=True)
+def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (a..b-1)
     """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
     moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
     al. 2012): one sweep satisfies every segment, so collision response never changes hair
     length (the solvers' own pass does the same per lane: lanes.finish_lanes). Returns
-    how many vertices it moved.
-
-    ``dirty`` (uint8, at least b - a entries, index j - a; None: no marks, and no
-    skipping, compiled out) carries two marks between
-    sweeps: bit 0 of vertex j, set when the sweep moves j (for the caller); bit 1 of
-    segment j (j to j + 1), set when the segment must be decided again by the next
-    sweep: the sweep moved j + 1 after deciding it, or found it of zero length (then the
-    decision depends on the parent segment too). A caller that moves vertex j sets bit 1
-    of segments j - 1 and j. With ``only_dirty`` a segment without bit 1 whose parent
-    vertex this sweep did not move is skipped: both its ends are where they were when
-    the previous sweep decided not to move it, so it would decide the same again."""
+    how many vertices it moved."""
     count = 0
-    moved = False  # this sweep moved vertex j (the parent of segment j)
-    for j in range(a, b - 1):
-        if dirty is not None and only_dirty and not moved and (dirty[j - a] & 2) == 0:
-            continue
-        px, py, pz = 0.0, 0.0, -1.0
-        if j > a:
-            px = pos[j, 0] - pos[j - 1, 0]
-            py = pos[j, 1] - pos[j - 1, 1]
-            pz = pos[j, 2] - pos[j - 1, 2]
-        move, ex, ey, ez, f = projection_step(
-            pos[j + 1, 0] - pos[j, 0], pos[j + 1, 1] - pos[j, 1], pos[j + 1, 2] - pos[j, 2],
-            px, py, pz, rest_length[j], tolerance,
-        )  # fmt: skip
-        moved = move
-        if not move:
-            if dirty is not None:  # a zero-length segment's decision also depends on its parent
-                zero = ex * ex + ey * ey + ez * ez < 4e-60
-                dirty[j - a] = dirty[j - a] | 2 if zero else dirty[j - a] & 1
-            continue
-        pos[j + 1, 0] = pos[j, 0] + ex * f
-        pos[j + 1, 1] = pos[j, 1] + ey * f
-        pos[j + 1, 2] = pos[j, 2] + ez * f
-        if dirty is not None:
-            dirty[j - a] |= 2
-            dirty[j + 1 - a] |= 1
-        count += 1
+    for v in range(a + 1, b):
+        count += length_step(rest_length, tolerance, a, v, pos)
     return count
 
 
@@ -138,7 +139,7 @@ def constrain_lengths(
     for p in prange(len(partition_strand_offsets) - 1):
         for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
             project_strand_lengths(
-                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos, None, False
+                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos
             )
 
 
