@@ -6,13 +6,14 @@ Stage order of a frame (written down once):
     3. for each substep of h = dt:
          a. base pose at the end of the substep -> world roots and root frames
          b. solver step (roots kinematic)
-         c. collision_iterations x (collide in the base frame -> length projection);
-            the velocity takes the position change / h
+         c. collision and lengths, strand by strand, root to tip: each vertex alternates
+            push-out (in the base frame) and length step, at most collision_iterations
+            pushes; the velocity takes the position change / h
          d. guard: a strand with a non-finite value is reset to its rest pose and counted
        Without a collider the solver does c (one length projection) and d for each strand
        in its own pass, right after stepping that strand: the same stages in the same order.
-       With one, the collider does c and d (`Collider.resolve`: the ellipsoid and the BSP
-       strand by strand in one pass, the SDF in whole-model passes): again the same stages.
+       With one, the collider does c and d (`Collider.resolve`, one pass per strand for
+       each of the ellipsoid, the BSP and the SDF): again the same stages.
     4. Frame(index, time, positions)
 """
 

@@ -48,7 +48,6 @@ from sim.kernels.bsp import (
     collide_bsp,
     collide_constrain_bsp,
 )
-from sim.kernels.constraints import constrain_lengths
 from sim.kernels.sdf import (
     build_or_load_sdf_grid,
     build_sdf_grid,
@@ -65,6 +64,7 @@ from tests.reference.mesh_ref import (
     ray_exit_ref,
     sdf_sample_ref,
 )
+from tests.reference.rounds import constrain_lengths
 
 
 def _find_data() -> Path:

@@ -568,7 +568,7 @@ def test_collide_constrain_ellipsoid_matches_the_rounds_on_the_scalp() -> None:
     """Hair lying on the scalp, pushed in by up to 3 mm and stretched as a solver step
     leaves it: the one-pass sweep lands within 0.1 mm of the whole-strand rounds (every
     vertex pushed, then every segment projected, three times), and holds both constraints."""
-    from sim.kernels.constraints import constrain_lengths
+    from tests.reference.rounds import constrain_lengths
 
     rng = np.random.default_rng(11)
     S, n = 60, 16

@@ -7,7 +7,7 @@ the surface to draw.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -53,10 +53,11 @@ class Collider(Protocol):
         out_bad: np.ndarray,
     ) -> int:
         """The post-step stages after a solver step (sim/simulation.py, stage c and d):
-        `iterations` x (collide -> length projection when `length_tolerance` > 0), the
-        velocity correction v += (x - x_before) * inv_h and the non-finite flag per strand
-        in `out_bad`; `out_depth` / `out_count` per partition: the largest push over the
-        iterations and the pushes summed. Returns the number of strands flagged."""
+        per strand, root to tip, each vertex alternates push-out and length step (none
+        when `length_tolerance` is 0), at most `iterations` pushes, until both hold; then
+        the velocity correction v += (x - x_before) * inv_h and the non-finite flag in
+        `out_bad`; `out_depth` / `out_count` per partition: the largest push and the
+        pushes summed. Returns the number of strands flagged."""
         ...
 
 
@@ -126,7 +127,6 @@ class _BspCollider:
 class _SdfCollider:
     grid: Any
     margin: float
-    _before: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)
 
     def collide(self, vertex_pos, vertex_inv_mass, pvo, base_rot, base_pos, out_depth, out_count):
         from sim.kernels.sdf import collide_sdf
@@ -141,36 +141,16 @@ class _SdfCollider:
         self, model, state, base_rot, base_pos, iterations, length_tolerance, inv_h,
         out_depth, out_count, out_bad,
     ) -> int:  # fmt: skip
-        """`Collider.resolve` as whole-model passes: collide, then the length sweep over
-        every strand, `iterations` times; then the velocity correction and the flag."""
-        from sim.kernels.constraints import (
-            constrain_lengths,
-            correct_velocities,
-            find_nonfinite_strands,
-        )
+        """`Collider.resolve` in one pass per strand (collide_constrain_sdf)."""
+        from sim.kernels.sdf import collide_constrain_sdf
 
-        m, pos = model, state.vertex_pos
-        if self._before.shape != pos.shape or self._before.dtype != pos.dtype:
-            self._before = np.empty_like(pos)  # kept: one copy a substep, no allocation
-        self._before[:] = pos
-        depth, count = np.zeros_like(out_depth), np.zeros_like(out_count)
-        for _ in range(iterations):
-            self.collide(
-                pos, m.vertex_inv_mass, m.partition_vertex_offsets, base_rot, base_pos,
-                out_depth, out_count,
-            )  # fmt: skip
-            np.maximum(depth, out_depth, out=depth)
-            count += out_count
-            if length_tolerance > 0.0:
-                constrain_lengths(
-                    m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
-                    length_tolerance, pos,
-                )  # fmt: skip
-        out_depth[:], out_count[:] = depth, count
-        correct_velocities(m.partition_vertex_offsets, self._before, pos, inv_h, state.vertex_vel)
-        return find_nonfinite_strands(
-            m.strand_offsets, m.partition_strand_offsets, pos, state.vertex_vel, out_bad
-        )
+        m, g = model, self.grid
+        return collide_constrain_sdf(
+            m.strand_offsets, m.partition_strand_offsets, m.vertex_inv_mass,
+            m.segment_rest_length, base_rot, base_pos, g.origin, g.spacing, g.values,
+            self.margin, iterations, length_tolerance, inv_h, state.vertex_pos,
+            state.vertex_vel, out_depth, out_count, out_bad,
+        )  # fmt: skip
 
 
 @dataclass

@@ -871,8 +871,8 @@ def collide_constrain_bsp(
     between the push-out of :func:`collide_bsp` and the follow-the-leader length step
     (``constraints.length_step``; none when ``length_tolerance`` is 0), ending on the
     length step and stopping as soon as both hold; then v += (x - x_before) * inv_h and
-    the non-finite flag (``constraints.find_nonfinite_strands``). Whole-strand rounds
-    (:func:`collide_bsp`, then ``constraints.constrain_lengths``) do the same stages, but
+    the non-finite flag (``constraints.finish_strand``). Whole-strand rounds
+    (:func:`collide_bsp`, then tests/reference/rounds.py) do the same stages, but
     test every moved vertex again in every round.
 
     Args:

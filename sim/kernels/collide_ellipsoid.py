@@ -356,10 +356,9 @@ def collide_constrain_ellipsoid(
     collision and length sweep (`_sweep`: per vertex up to ``iterations``
     closest-point pushes, each followed by a follow-the-leader length step;
     ``length_tolerance`` 0 turns the length steps off), then v += (x - x_before) * inv_h
-    and the non-finite flag, as ``correct_velocities`` and ``find_nonfinite_strands``
-    give them. On hair lying on the scalp this lands within 0.1 mm of as many
+    and the non-finite flag (``constraints.finish_strand``). On hair lying on the scalp this lands within 0.1 mm of as many
     whole-strand rounds (`collide_ellipsoid` on every vertex, then
-    ``constraints.constrain_lengths``), at about half their cost: a vertex stops as soon
+    follow-the-leader over every segment, tests/reference/rounds.py), at about half their cost: a vertex stops as soon
     as both constraints hold, its parent being final (tests/test_ellipsoid.py).
 
     Outputs: vertex_pos, vertex_vel (in place); out_depth (P,) largest push [m] and

@@ -1,4 +1,4 @@
-"""Post-step stages: roots, length projection, velocity correction, guard, measures."""
+"""Post-step stages: roots, length steps, velocity correction, guard, measures."""
 
 from __future__ import annotations
 
@@ -8,9 +8,6 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = [
-    "constrain_lengths",
-    "correct_velocities",
-    "find_nonfinite_strands",
     "find_runaway_strands",
     "finish_strand",
     "keep_strand",
@@ -18,7 +15,6 @@ __all__ = [
     "length_target",
     "measure_strands",
     "place_roots",
-    "project_strand_lengths",
     "projection_step",
     "strand_buffer",
     "strand_is_finite",
@@ -107,19 +103,6 @@ def sweep_goes_on(rest_length, tolerance, a, v, pos, it, pushed):  # outputs: po
 
 
 @njit(cache=True, nogil=True)
-def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (a..b-1)
-    """Keep every segment of strand a..b-1 within (1 +- tolerance) of its rest length by
-    moving the child vertex along the segment, root to tip (follow-the-leader, Mueller et
-    al. 2012): one sweep satisfies every segment, so collision response never changes hair
-    length (the solvers' own pass does the same per lane: lanes.finish_lanes). Returns
-    how many vertices it moved."""
-    count = 0
-    for v in range(a + 1, b):
-        count += length_step(rest_length, tolerance, a, v, pos)
-    return count
-
-
-@njit(cache=True, nogil=True)
 def strand_is_finite(pos, vel, a, b):
     """True if every position and velocity of strand a..b-1 is finite."""
     bad = 0
@@ -128,19 +111,6 @@ def strand_is_finite(pos, vel, a, b):
             # x * 0 is NaN for an infinite or NaN x, else 0 (no branch: vectorises)
             bad |= pos[i, k] * 0.0 + vel[i, k] * 0.0 != 0.0
     return bad == 0
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def constrain_lengths(
-    strand_offsets, partition_strand_offsets, rest_length, tolerance, pos
-):  # outputs: pos
-    """project_strand_lengths over every strand (positions only: the caller corrects the
-    velocities once the collision passes are done)."""
-    for p in prange(len(partition_strand_offsets) - 1):
-        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            project_strand_lengths(
-                rest_length, tolerance, strand_offsets[s], strand_offsets[s + 1], pos
-            )
 
 
 @njit(cache=True, nogil=True)
@@ -162,36 +132,12 @@ def keep_strand(pos, a, b, before):  # outputs: before (at least b - a, 3)
 
 @njit(cache=True, nogil=True)
 def finish_strand(pos, vel, before, a, b, inv_h):  # outputs: vel (strand a..b-1)
-    """After a strand's post-step stages: v += (x - x_before) * inv_h (as
-    `correct_velocities`), then 1 if any of its values is non-finite, else 0 (as
-    `find_nonfinite_strands`)."""
+    """After a strand's post-step stages: v += (x - x_before) * inv_h, then 1 if any of
+    its values is non-finite, else 0 (the guard resets that strand)."""
     for i in range(a, b):
         for k in range(3):
             vel[i, k] += (pos[i, k] - before[i - a, k]) * inv_h
     return 0 if strand_is_finite(pos, vel, a, b) else 1
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def correct_velocities(partition_vertex_offsets, pos_before, pos, inv_h, vel):  # outputs: vel
-    """v += (x - x_before) / h for positions moved by collision or length projection."""
-    for p in prange(len(partition_vertex_offsets) - 1):
-        for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
-            for k in range(3):
-                vel[i, k] += (pos[i, k] - pos_before[i, k]) * inv_h
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def find_nonfinite_strands(
-    strand_offsets, partition_strand_offsets, pos, vel, bad
-):  # outputs: bad (S,) uint8
-    """Flag strands with any non-finite position or velocity. Returns the count."""
-    count = 0
-    for p in prange(len(partition_strand_offsets) - 1):
-        for s in range(partition_strand_offsets[p], partition_strand_offsets[p + 1]):
-            flag = 0 if strand_is_finite(pos, vel, strand_offsets[s], strand_offsets[s + 1]) else 1
-            bad[s] = flag
-            count += flag
-    return count
 
 
 @njit(cache=True, nogil=True, parallel=True)

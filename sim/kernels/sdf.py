@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from sim.kernels.bsp import BspTree, bsp_classify_point, build_bsp_tree
+from sim.kernels.constraints import finish_strand, keep_strand, strand_buffer, sweep_goes_on
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -32,6 +33,7 @@ __all__ = [
     "SdfGrid",
     "build_or_load_sdf_grid",
     "build_sdf_grid",
+    "collide_constrain_sdf",
     "collide_sdf",
     "load_sdf_grid",
     "point_triangle_distance2",
@@ -468,6 +470,55 @@ def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
     out_point[2] = z  # outputs
 
 
+@njit(cache=True, nogil=True)
+def _sweep_sdf(
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
+    base_pos, sdf_origin, sdf_spacing, sdf_values, margin, point,
+):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
+    """Push-out and length steps for vertices a..b-1, as `bsp._sweep_bsp` with the SDF's
+    push: returns (largest push [m], pushes). With ``tolerance`` 0 each free vertex is
+    pushed once (`collide_sdf`); otherwise a..b-1 is one strand swept root to tip."""
+    nx, ny, nz = sdf_values.shape
+    hi_x = sdf_origin[0] + (nx - 1) * sdf_spacing
+    hi_y = sdf_origin[1] + (ny - 1) * sdf_spacing
+    hi_z = sdf_origin[2] + (nz - 1) * sdf_spacing
+    depth = 0.0
+    count = 0
+    for v in range(a, b):
+        free = vertex_inv_mass[v] > 0.0
+        for it in range(iterations):
+            pushed = False
+            if free:
+                wx = float(vertex_pos[v, 0]) - base_pos[0]
+                wy = float(vertex_pos[v, 1]) - base_pos[1]
+                wz = float(vertex_pos[v, 2]) - base_pos[2]
+                lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+                ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+                lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+                if (
+                    sdf_origin[0] <= lx <= hi_x
+                    and sdf_origin[1] <= ly <= hi_y
+                    and sdf_origin[2] <= lz <= hi_z
+                    and sdf_sample(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz) < margin
+                ):
+                    _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin, point)
+                    dx, dy, dz = point[0] - lx, point[1] - ly, point[2] - lz
+                    moved = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    if moved > 0.0:
+                        # back to world coordinates: x = base_rot @ local + base_pos
+                        for k in range(3):
+                            vertex_pos[v, k] = (
+                                base_rot[k, 0] * point[0] + base_rot[k, 1] * point[1]
+                                + base_rot[k, 2] * point[2] + base_pos[k]
+                            )  # fmt: skip
+                        depth = max(depth, moved)
+                        count += 1
+                        pushed = True
+            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, pushed):
+                break
+    return depth, count
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def collide_sdf(
     vertex_pos: np.ndarray,
@@ -502,45 +553,66 @@ def collide_sdf(
         out_depth: [m], shape (P,), float64: largest push distance per partition.
         out_count: shape (P,), int64: vertices pushed per partition.
     """
-    nx, ny, nz = sdf_values.shape
-    hi_x = sdf_origin[0] + (nx - 1) * sdf_spacing
-    hi_y = sdf_origin[1] + (ny - 1) * sdf_spacing
-    hi_z = sdf_origin[2] + (nz - 1) * sdf_spacing
+    no_lengths = np.empty(0)
     for p in prange(partition_vertex_offsets.shape[0] - 1):
         point = np.empty(3)
-        depth = 0.0
-        count = 0
-        for v in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
-            if vertex_inv_mass[v] <= 0.0:
-                continue
-            wx = float(vertex_pos[v, 0]) - base_pos[0]
-            wy = float(vertex_pos[v, 1]) - base_pos[1]
-            wz = float(vertex_pos[v, 2]) - base_pos[2]
-            lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
-            ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
-            lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-            if not (
-                sdf_origin[0] <= lx <= hi_x
-                and sdf_origin[1] <= ly <= hi_y
-                and sdf_origin[2] <= lz <= hi_z
-            ):
-                continue
-            if sdf_sample(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz) >= margin:
-                continue
-            _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin, point)
-            dx, dy, dz = point[0] - lx, point[1] - ly, point[2] - lz
-            moved = np.sqrt(dx * dx + dy * dy + dz * dz)
-            if moved <= 0.0:
-                continue
-            lx, ly, lz = point[0], point[1], point[2]
-            # Back to world coordinates: x = base_rot @ local + base_pos.
-            x = base_rot[0, 0] * lx + base_rot[0, 1] * ly + base_rot[0, 2] * lz + base_pos[0]
-            y = base_rot[1, 0] * lx + base_rot[1, 1] * ly + base_rot[1, 2] * lz + base_pos[1]
-            z = base_rot[2, 0] * lx + base_rot[2, 1] * ly + base_rot[2, 2] * lz + base_pos[2]
-            vertex_pos[v, 0] = x  # outputs
-            vertex_pos[v, 1] = y  # outputs
-            vertex_pos[v, 2] = z  # outputs
-            depth = max(depth, moved)
-            count += 1
+        depth, count = _sweep_sdf(
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
+            partition_vertex_offsets[p + 1], 1, base_rot, base_pos, sdf_origin, sdf_spacing,
+            sdf_values, margin, point,
+        )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def collide_constrain_sdf(
+    strand_offsets: np.ndarray,
+    partition_strand_offsets: np.ndarray,
+    vertex_inv_mass: np.ndarray,
+    segment_rest_length: np.ndarray,
+    base_rot: np.ndarray,
+    base_pos: np.ndarray,
+    sdf_origin: np.ndarray,
+    sdf_spacing: float,
+    sdf_values: np.ndarray,
+    margin: float,
+    iterations: int,
+    length_tolerance: float,
+    inv_h: float,
+    vertex_pos: np.ndarray,
+    vertex_vel: np.ndarray,
+    out_depth: np.ndarray,
+    out_count: np.ndarray,
+    out_bad: np.ndarray,
+) -> int:
+    """The post-step stages with an SDF collider, one strand at a time in one pass: the
+    root-to-tip sweep of :func:`collide_sdf`'s push-out and the length step (as
+    ``bsp.collide_constrain_bsp``), then v += (x - x_before) * inv_h and the non-finite
+    flag. Arguments as there, with the :class:`SdfGrid` fields for the tree's; returns
+    the number of strands flagged in ``out_bad``."""
+    bad_count = 0
+    for p in prange(partition_strand_offsets.shape[0] - 1):
+        first = partition_strand_offsets[p]
+        last = partition_strand_offsets[p + 1]
+        point = np.empty(3)
+        before = strand_buffer(strand_offsets, first, last, vertex_pos)
+        depth = 0.0
+        count = 0
+        for s in range(first, last):
+            a = strand_offsets[s]
+            b = strand_offsets[s + 1]
+            keep_strand(vertex_pos, a, b, before)
+            d, c = _sweep_sdf(
+                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
+                iterations, base_rot, base_pos, sdf_origin, sdf_spacing, sdf_values, margin,
+                point,
+            )  # fmt: skip
+            depth = max(depth, d)
+            count += c
+            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
+            out_bad[s] = flag  # outputs
+            bad_count += flag
+        out_depth[p] = depth  # outputs
+        out_count[p] = count  # outputs
+    return bad_count
