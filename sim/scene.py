@@ -73,7 +73,7 @@ class SimulationSpec:
     partitions: int = 8
     iterations: int = 4  # pbd constraint iterations per step
     length_tolerance: float = 0.01  # post-step |l/l0 - 1| bound; 0 disables the projection
-    collision_iterations: int = 3  # collide -> constrain passes per step
+    collision_iterations: int = 3  # push-outs per vertex at most (each then a length step)
 
     @property
     def frame_dt(self) -> float:
