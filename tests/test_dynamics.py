@@ -238,3 +238,47 @@ def test_wind_drag_pushes_hair_downwind() -> None:
     sim.advance(1000)
     assert sim.state.vertex_pos[-1, 0] > 0.05
     assert abs(sim.state.vertex_pos[-1, 1]) < 1e-9
+
+
+def test_every_kernel_divides_by_zero_to_inf_instead_of_raising() -> None:
+    """Numba's default error model raises ZeroDivisionError, and inside `prange` that
+    exception is lost: the thread silently stops, leaving its partitions' outputs
+    unwritten. Every kernel uses error_model="numpy" (IEEE inf / NaN, which the guard
+    then resets), so a degenerate input can never drop work without a trace."""
+    import importlib
+    import pkgutil
+
+    from numba.core.registry import CPUDispatcher
+
+    import sim.kernels
+
+    names = [f"sim.kernels.{m.name}" for m in pkgutil.iter_modules(sim.kernels.__path__)]
+    dispatchers = {}
+    for name in [*names, "sim.bases.groom"]:
+        module = importlib.import_module(name)
+        for attr, obj in vars(module).items():
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == name:
+                dispatchers[f"{name}.{attr}"] = obj
+    assert len(dispatchers) > 60  # every kernel module is seen
+    wrong = sorted(
+        k for k, d in dispatchers.items() if d.targetoptions.get("error_model") != "numpy"
+    )
+    assert not wrong, wrong
+
+    @numba.njit(error_model="numpy")
+    def inverse(v: float) -> float:
+        return 1.0 / v
+
+    @numba.njit(parallel=True)
+    def run(x: np.ndarray, out: np.ndarray) -> None:
+        for p in numba.prange(4):
+            s = 0.0
+            for i in range(4 * p, 4 * p + 4):
+                s += inverse(x[i])
+            out[p] = s
+
+    x = np.ones(16)
+    x[9] = 0.0
+    out = np.full(4, -1.0)
+    run(x, out)
+    assert out[0] == out[1] == out[3] == 4.0 and out[2] == math.inf  # every partition ran

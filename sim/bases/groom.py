@@ -430,7 +430,7 @@ def strand_lengths(points: np.ndarray, strand_offsets: np.ndarray) -> np.ndarray
     return cum[offsets[1:] - 1] - cum[offsets[:-1]]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _resample_kernel(points, strand_offsets, keep, segments, out_points):
     # Serial: one strand after another, a linear merge of the old arc-length
     # stations with the new, evenly spaced ones.

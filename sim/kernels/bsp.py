@@ -330,7 +330,7 @@ def build_bsp_tree(
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _mark_surface_cells(tri, origin, size, pad, flag):  # outputs: flag (nx, ny, nz)
     """Set the cells that a triangle may touch: those in its bounding box (plus a cell)
     whose box, grown by ``pad``, meets the triangle's plane. A superset of the cells the
@@ -360,7 +360,7 @@ def _mark_surface_cells(tri, origin, size, pad, flag):  # outputs: flag (nx, ny,
                         flag[i, j, k] = 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _find_cell_nodes(
     node_plane, node_front, node_back, origin, size, pad, flag, cell_node
 ):  # outputs: cell_node (nx, ny, nz)
@@ -431,7 +431,7 @@ def _build_cell_grid(
     return origin, size, cell_node
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def bsp_classify_point(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -454,7 +454,7 @@ def bsp_classify_point(
     return node == BSP_SOLID
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _solid_leaf_parent(node_plane, node_front, node_back, start, x, y, z):
     """Like bsp_classify_point, but walks from ``start`` (a node the point's walk
     passes) and returns the node whose SOLID child holds the point (its plane is a face
@@ -473,7 +473,7 @@ def _solid_leaf_parent(node_plane, node_front, node_back, start, x, y, z):
     return parent if node == BSP_SOLID else -1
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def bsp_classify_points(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -489,7 +489,7 @@ def bsp_classify_points(
         out_inside[i] = inside  # outputs
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _ray_exit(
     node_plane,
     node_front,
@@ -545,7 +545,7 @@ def _ray_exit(
         t1 = stack_t1[top]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def bsp_ray_exit(
     node_plane: np.ndarray,
     node_front: np.ndarray,
@@ -578,7 +578,7 @@ def bsp_ray_exit(
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _push_distance(
     node_plane,
     node_front,
@@ -625,7 +625,7 @@ def _push_distance(
     return max_t
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _push_limit(best, margin):
     """[m] a ray from a pushed point wins only if its exit is below best - margin: this
     bound on it leaves room for the rounding of best - margin, of the exit and of
@@ -633,7 +633,7 @@ def _push_limit(best, margin):
     return (best - margin) * (1.0 + 1e-9) + 1e-12
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _record_near_planes(
     node_plane, node_front, node_back, x, y, z, limit, path
 ):  # outputs: path (BSP_MAX_DEPTH, 4)
@@ -664,7 +664,7 @@ def _record_near_planes(
     return count if clear else -1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _cannot_exit_before(path, count, dx, dy, dz, limit):
     """True if a ray along d from the recorded point cannot exit before ``limit``.
 
@@ -682,7 +682,7 @@ def _cannot_exit_before(path, count, dx, dy, dz, limit):
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def bsp_cell_node(
     cell_origin: np.ndarray,
     cell_inv_size: float,
@@ -704,7 +704,7 @@ def bsp_cell_node(
     return cell_node[int(fx), int(fy), int(fz)]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _sweep_bsp(
     vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
     base_pos, node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node,
@@ -781,7 +781,7 @@ def _sweep_bsp(
     return depth, count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_bsp(
     vertex_pos: np.ndarray,
     vertex_inv_mass: np.ndarray,
@@ -841,7 +841,7 @@ def collide_bsp(
         out_count[p] = count  # outputs
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_constrain_bsp(
     strand_offsets: np.ndarray,
     partition_strand_offsets: np.ndarray,

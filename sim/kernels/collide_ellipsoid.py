@@ -60,12 +60,12 @@ SHALLOW_DEPTH = 3e-3  # [m] pushes up to this long go along the normal (_shallow
 CONTACT_SLOP = 1e-6  # [m] penetration a length step may leave (_sweep)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _square(v):
     return v * v
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _sum_and_slope(u, c0, c1, c2, d0, d1, d2):
     """S(u) = sum (c_i / (d_i + u))^2 and dS/du, with c_i = a_i |y_i|.
 
@@ -92,13 +92,13 @@ def _sum_and_slope(u, c0, c1, c2, d0, d1, d2):
     return s, ds
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _newton_step(u, s, ds):
     """Newton step for G(u) = S(u)^(-1/2) = 1 (see the module docstring)."""
     return u - 2.0 * s * (math.sqrt(s) - 1.0) / ds
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
     """Closest point of the ellipsoid surface to an INTERIOR point (float64 scalars).
 
@@ -197,7 +197,7 @@ def closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2):
     return s0 * x0 * scale, s1 * x1 * scale, s2 * x2 * scale
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _radial_point(y0, y1, y2, a0, a1, a2, g):
     """Surface point on the centre-to-point ray; ``g`` = sum (y_i/a_i)^2 < 1."""
     if g == 0.0:
@@ -211,7 +211,7 @@ def _radial_point(y0, y1, y2, a0, a1, a2, g):
     return y0 * s, y1 * s, y2 * s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
     """The surface point along the normal at an interior point y within SHALLOW_DEPTH of
     the surface: y + t n with n = (y_i / a_i^2) and t the root of the quadratic
@@ -233,7 +233,7 @@ def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
     return y0 + t * n0, y1 + t * n1, y2 + t * n2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _sweep(
     vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, base_rot, base_pos,
     a0, a1, a2, iterations, closest,
@@ -291,7 +291,7 @@ def _sweep(
     return depth, count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_ellipsoid(
     vertex_pos,
     vertex_inv_mass,
@@ -333,7 +333,7 @@ def collide_ellipsoid(
         out_count[p] = count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_constrain_ellipsoid(
     strand_offsets,
     partition_strand_offsets,
@@ -394,7 +394,7 @@ def collide_constrain_ellipsoid(
     return bad_count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def project_radial(
     vertex_pos,
     vertex_inv_mass,

@@ -22,7 +22,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_frame):
     # outputs: root_pos (S, 3), root_frame (S, 3, 3)
     """World root positions and frames from the base pose (world = R local + p)."""
@@ -42,7 +42,7 @@ def place_roots(root_local, frame_local, base_rot, base_pos, root_pos, root_fram
                 )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def length_target(ex, ey, ez, rest, tolerance):
     """(segment e out of (1 +- tolerance) rest length, its length, the nearer bound): the
     follow-the-leader decision for one segment (a zero-length segment is left alone)."""
@@ -52,7 +52,7 @@ def length_target(ex, ey, ez, rest, tolerance):
     return (l > hi or l < lo) and l >= 1e-30, l, hi if l > hi else lo
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
     """Follow-the-leader for one segment e (child minus parent vertex) whose parent
     segment is p: (move, direction, factor), the child going to parent + direction *
@@ -67,7 +67,7 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
     return move, ex, ey, ez, target / l if move else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def length_step(rest_length, tolerance, a, v, pos):  # outputs: pos[v]
     """Follow-the-leader for the segment from v - 1 to v of the strand starting at a
     (`projection_step`; the root's parent segment is -z): True if it moved vertex v."""
@@ -88,7 +88,7 @@ def length_step(rest_length, tolerance, a, v, pos):  # outputs: pos[v]
     return move
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sweep_goes_on(rest_length, tolerance, a, v, pos, it, pushed):  # outputs: pos[v]
     """The rest of one alternation of a collider's root-to-tip sweep at vertex v of the
     strand starting at a, after its push-out (``pushed``: the push moved it): the length
@@ -102,7 +102,7 @@ def sweep_goes_on(rest_length, tolerance, a, v, pos, it, pushed):  # outputs: po
     return length_step(rest_length, tolerance, a, v, pos)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def strand_is_finite(pos, vel, a, b):
     """True if every position and velocity of strand a..b-1 is finite."""
     bad = 0
@@ -113,7 +113,7 @@ def strand_is_finite(pos, vel, a, b):
     return bad == 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def strand_buffer(strand_offsets, first, last, pos):
     """Room for the positions of the longest of strands first..last-1 (for `keep_strand`)."""
     longest = 0
@@ -122,7 +122,7 @@ def strand_buffer(strand_offsets, first, last, pos):
     return np.empty((longest, 3), dtype=pos.dtype)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def keep_strand(pos, a, b, before):  # outputs: before (at least b - a, 3)
     """Copy strand a..b-1's positions (before the post-step stages move them)."""
     for i in range(a, b):
@@ -130,7 +130,7 @@ def keep_strand(pos, a, b, before):  # outputs: before (at least b - a, 3)
             before[i - a, k] = pos[i, k]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def finish_strand(pos, vel, before, a, b, inv_h):  # outputs: vel (strand a..b-1)
     """After a strand's post-step stages: v += (x - x_before) * inv_h, then 1 if any of
     its values is non-finite, else 0 (the guard resets that strand)."""
@@ -140,7 +140,7 @@ def finish_strand(pos, vel, before, a, b, inv_h):  # outputs: vel (strand a..b-1
     return 0 if strand_is_finite(pos, vel, a, b) else 1
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def find_runaway_strands(
     strand_offsets, partition_strand_offsets, strand_length, root_pos, pos, vel, max_speed, bad
 ):  # outputs: bad (S,) uint8
@@ -175,7 +175,7 @@ def find_runaway_strands(
     return count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def measure_strands(
     strand_offsets, partition_strand_offsets, rest_length, pos, vel, out_stretch, out_speed
 ):  # outputs: out_stretch (P,), out_speed (P,)

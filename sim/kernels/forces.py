@@ -57,7 +57,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def compute_edges(pos, a, b, tangent, length):  # outputs: tangent, length
     """Unit tangent (V, 3) and length (V,) of each segment j in a..b-2."""
     for j in range(a, b - 1):
@@ -79,7 +79,7 @@ ANGLE_FACTOR_MAX = 10.0
 ANGLE_SERIES_MAX = 0.5
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def angle_factor(d):
     """psi / sin(psi) for a kink |t_i - t_{i-1}| = d = 2 sin(psi / 2).
 
@@ -96,7 +96,7 @@ def angle_factor(d):
     return psi / sp
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def angle_series(y):
     """sum_n c_n y^n to n = 12 (Horner): angle_factor for y = d^2 / 4 <= ANGLE_SERIES_MAX^2 / 4.
     No branch and no call, so that a loop over kinks vectorises."""
@@ -115,7 +115,7 @@ def angle_series(y):
     return 1.0 + y * p
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _rest_target(tx, ty, tz, ux, uy, uz, ca, cb, cc):
     """r = ca t + cb u1 + cc u2 in the frame (t, u1, u2 = t x u1)."""
     vx = ty * uz - tz * uy
@@ -124,7 +124,7 @@ def _rest_target(tx, ty, tz, ux, uy, uz, ca, cb, cc):
     return ca * tx + cb * ux + cc * vx, ca * ty + cb * uy + cc * vy, ca * tz + cb * uz + cc * vz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     """Parallel transport of u (perpendicular to t) onto the new tangent n."""
     d = 1.0 + tx * nx + ty * ny + tz * nz
@@ -145,7 +145,7 @@ def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
     return ux / m, uy / m, uz / m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs: bend_rest
     """Inverse of transport_bend_targets on a rest shape: the components (a, b, c) of
     t_i - t_{i-1} in the transported frame (t_{i-1}, u1, u2), so the rest shape has zero
@@ -173,7 +173,7 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
         bend_rest[i, 2] = dx * vx + dy * vy + dz * vz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def measure_bend_rest_all(
     rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest
 ):
@@ -186,7 +186,7 @@ def measure_bend_rest_all(
         measure_bend_rest(tangent, root_frame[s], clamped, a, b, bend_rest)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows W_R (3)
     """World rest targets r_i from the rest components (rows Q_BEND_REST: r_i = a t_{i-1} +
     b u1_{i-1} + c u2_{i-1}) in the root frame (rows: direction, u1, u2) parallel-
@@ -219,7 +219,7 @@ def lane_bend_targets(q, w, root_frame, clamped, s0, nl, n):  # outputs: w rows 
         r0[m] = r1[m] = r2[m] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _bend_gradient(tx, ty, tz, il, px, py, pz, ilp, dx, dy, dz, c):
     """dE/dx_{i+1} = P_i g / l_i and dE/dx_{i-1} = P_{i-1} g / l_{i-1} (dE/dx_i = -both)
     of the bending at i, P = I - t t^T, g = c d with c including the angle factor."""

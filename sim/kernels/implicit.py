@@ -81,13 +81,13 @@ C_D, C_E, C_F, C_R, C_INV = 0, 6, 15, 24, 27
 C_ROWS = 30
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _ci(base, row, lane):
     """Index of a slot's row for one lane (base: the slot's first index, unsigned)."""
     return base + np.uint64(row * SWEEP_LANES) + lane
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _slot(s):
     return np.uint64(s * C_ROWS * SWEEP_LANES)
 
@@ -233,7 +233,7 @@ def lane_bend_terms(nl, n, w, x):  # outputs: w rows W_AB, W_BW, W_AW (0 .. n)
         aw0[m], aw1[m], aw2[m] = _project(ta0, ta1, ta2, ila, g0, g1, g2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lo(r, c):
     """Row of entry (r, c) of a symmetric 3x3 stored as its lower triangle row by row."""
     if r < c:
@@ -510,7 +510,7 @@ def _put3(chol, base, row, lane, v):  # outputs: chol
     chol[_ci(base, row + 2, lane)] = v[2]
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def step_implicit(
     strand_offsets,
     groups,

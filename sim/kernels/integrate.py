@@ -63,7 +63,7 @@ def lane_kick_drift(q, w, h, nl, n, x):  # outputs: x (vertices 1 .. n-1)
             xc[m] += h * vc[m]
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def step_explicit(
     strand_offsets,
     groups,
@@ -122,7 +122,7 @@ def step_explicit(
     return np.count_nonzero(bad) if finish else 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
     """Solve the symmetric 3x3 system S x = r by cofactors."""
     c00 = s11 * s22 - s12 * s12
@@ -251,7 +251,7 @@ T_DLAM, T_PREV, T_CUR, T_NEXT = 13, 16, 19, 22
 T_ROWS = 25
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _ti(row, lane):
     """Index of (row, lane) in the bending scratch (lane unsigned, as in the sweeps)."""
     return np.uint64(row * SWEEP_LANES) + lane
@@ -430,7 +430,7 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
             x2[c] += t[_ti(T_NEXT + 2, lane)]
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def step_pbd(
     strand_offsets,
     groups,

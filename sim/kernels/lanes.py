@@ -132,14 +132,14 @@ def lane_major(values: np.ndarray, strand_offsets: np.ndarray, groups: np.ndarra
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def group_block(flat, rows, base, n, nl):
     """The C-contiguous (rows, n nl) block of a group in a lane_major array (a view: a
     strided slice of a 2D array would make every row access strided and unvectorisable)."""
     return flat[base * rows : (base + n * nl) * rows].reshape((rows, n * nl))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def load_lanes(src, strand_offsets, s0, nl, n, x, row):  # outputs: x[row .. row+2]
     """x[row + k, i nl + l] = src[first vertex of strand s0 + l + i, k]."""
     d0 = x[row]
@@ -153,7 +153,7 @@ def load_lanes(src, strand_offsets, s0, nl, n, x, row):  # outputs: x[row .. row
             d2[i * nl + lane] = src[a + i, 2]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
     """Inverse of load_lanes."""
     d0 = x[row]

@@ -8,7 +8,7 @@ from numba import njit
 __all__ = ["bounding_box", "quantise_codes"]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def bounding_box(pos, lo, hi):  # outputs: lo (3,), hi (3,) as pos's dtype
     """Per-axis min and max of pos (N, 3), N >= 1, in one pass; NaN propagates (any NaN
     in an axis makes that axis's min and max NaN)."""
@@ -28,7 +28,7 @@ def bounding_box(pos, lo, hi):  # outputs: lo (3,), hi (3,) as pos's dtype
             hi[a] = np.nan
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def quantise_codes(pos, lo, scale, levels, codes):  # outputs: codes (N, 3) uint16
     """codes = clip(rint((pos - lo) * scale), 0, levels), the arithmetic in float64 (as
     NumPy does it on float64 arrays: the same codes bit for bit)."""

@@ -86,7 +86,7 @@ def sdf_grid_key(mesh: MeshData, resolution: int, pad: float) -> str:
 # ---------------------------------------------------------------- distance kernels
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def point_triangle_distance2(
     px: float,
     py: float,
@@ -194,7 +194,7 @@ def _build_bvh(tri: np.ndarray) -> tuple[np.ndarray, ...]:
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _box_distance2(px, py, pz, node_lo, node_hi, n):
     """Squared distance [m^2] from p to the box of BVH node n (0 inside)."""
     ex = max(node_lo[n, 0] - px, 0.0, px - node_hi[n, 0])
@@ -203,7 +203,7 @@ def _box_distance2(px, py, pz, node_lo, node_hi, n):
     return ex * ex + ey * ey + ez * ez
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _closest_distance2(
     px, py, pz, tri, node_lo, node_hi, node_child, node_start, node_count, order, best, stack
 ):
@@ -251,7 +251,7 @@ def _closest_distance2(
     return best
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _fill_sdf(
     origin,
     spacing,
@@ -416,7 +416,7 @@ def build_or_load_sdf_grid(
 # ---------------------------------------------------------------- collision kernels
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sdf_sample(
     sdf_origin: np.ndarray, sdf_spacing: float, sdf_values: np.ndarray, x: float, y: float, z: float
 ) -> float:
@@ -439,7 +439,7 @@ def sdf_sample(
     return c0 * (1.0 - fw) + c1 * fw
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
     """Move (x, y, z) out to the level set phi = margin by Newton steps along the
     normalised gradient; writes the result to ``out_point`` (3,)."""
@@ -470,7 +470,7 @@ def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
     out_point[2] = z  # outputs
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _sweep_sdf(
     vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
     base_pos, sdf_origin, sdf_spacing, sdf_values, margin, point,
@@ -519,7 +519,7 @@ def _sweep_sdf(
     return depth, count
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_sdf(
     vertex_pos: np.ndarray,
     vertex_inv_mass: np.ndarray,
@@ -565,7 +565,7 @@ def collide_sdf(
         out_count[p] = count  # outputs
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def collide_constrain_sdf(
     strand_offsets: np.ndarray,
     partition_strand_offsets: np.ndarray,

@@ -31,7 +31,7 @@ def gust_modes(seed: int, gust_length: float, gust_period: float) -> np.ndarray:
     return rows
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def sin_poly(x):
     """sin(x) within 1e-9 for |x| < 1e6, without a libm call (so a loop over it
     vectorises): reduce to [-pi, pi], fold to [-pi/2, pi/2], odd Taylor polynomial to
@@ -49,7 +49,7 @@ def sin_poly(x):
     return r + r * r2 * p
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def compute_air_velocity(
     partition_vertex_offsets, pos, wind, amplitude, modes, t, air_vel
 ):  # outputs: air_vel (V, 3)
