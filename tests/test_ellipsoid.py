@@ -600,7 +600,7 @@ def test_collide_constrain_ellipsoid_matches_the_rounds_on_the_scalp() -> None:
     pos2, _, depth2, count2, _, _ = _sweep(strands, 3)
     assert count2.sum() > S * (n - 1) // 2 and depth2.max() > 0.002  # most vertices pushed
     assert np.max(np.linalg.norm(pos2 - pos1, axis=1)) < 1e-4
-    g = np.sum(((pos2 - centre) / a) ** 2, axis=1)
+    g = implicit_ref(pos2 - centre, a)
     assert np.max((1.0 - np.sqrt(np.minimum(g, 1.0))) * np.max(a)) < 1e-5
     seg = np.linalg.norm(np.diff(pos2.reshape(S, n, 3), axis=1), axis=2)
     assert np.all(np.abs(seg / rest.reshape(S, n)[:, :-1] - 1.0) <= 0.01 + 1e-12)
@@ -623,7 +623,7 @@ def test_collide_constrain_ellipsoid_holds_lengths_contact_and_velocity(dtype: s
     slack = 1e-12 if dtype == "float64" else 1e-5  # float32: ulp 1.2e-7 m on 2.7 cm
     assert np.all(np.abs(ratio - 1.0) <= 0.01 + slack)
     local = (x - centre) @ R
-    g = np.sum((local / (axes + margin)) ** 2, axis=1)
+    g = implicit_ref(local, axes + margin)
     inside_by = (1.0 - np.sqrt(np.minimum(g, 1.0))) * np.max(axes + margin)  # >= the depth
     assert np.max(inside_by[inv_mass[good] > 0]) < 1e-4
     expected = vel0.astype(np.float64) + (pos - pos0).astype(np.float64) * (1.0 / h)

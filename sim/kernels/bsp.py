@@ -732,11 +732,11 @@ def _sweep_bsp(
                 ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
                 lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
                 cell = bsp_cell_node(cell_origin, cell_inv_size, cell_node, lx, ly, lz)
-                leaf_parent = -1
-                if cell >= 0:
-                    leaf_parent = _solid_leaf_parent(
-                        node_plane, node_front, node_back, cell, lx, ly, lz
-                    )
+                leaf_parent = (
+                    _solid_leaf_parent(node_plane, node_front, node_back, cell, lx, ly, lz)
+                    if cell >= 0
+                    else -1
+                )
                 if leaf_parent >= 0:
                     bx = node_plane[leaf_parent, 0]
                     by = node_plane[leaf_parent, 1]

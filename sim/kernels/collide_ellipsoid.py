@@ -302,6 +302,7 @@ def collide_ellipsoid(
     margin,
     out_depth,
     out_count,
+    closest=True,
 ):
     """Move vertices inside the expanded ellipsoid to its closest surface point.
 
@@ -318,6 +319,7 @@ def collide_ellipsoid(
         margin: [m], added to each semi-axis.
         out_depth: float64 (P,), outputs: largest displacement [m] per partition.
         out_count: int64 (P,), outputs: number of vertices moved per partition.
+        closest: False moves along the ray from the centre instead (`project_radial`).
     """
     a0 = semi_axes[0] + margin
     a1 = semi_axes[1] + margin
@@ -326,7 +328,7 @@ def collide_ellipsoid(
     for p in prange(partition_vertex_offsets.shape[0] - 1):
         depth, count = _sweep(
             vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, True,
+            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, closest,
         )  # fmt: skip
         # outputs
         out_depth[p] = depth
@@ -394,18 +396,17 @@ def collide_constrain_ellipsoid(
     return bad_count
 
 
-@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def project_radial(
-    vertex_pos,
-    vertex_inv_mass,
-    partition_vertex_offsets,
-    base_rot,
-    base_pos,
-    semi_axes,
-    margin,
-    out_depth,
-    out_count,
-):
+    vertex_pos: np.ndarray,
+    vertex_inv_mass: np.ndarray,
+    partition_vertex_offsets: np.ndarray,
+    base_rot: np.ndarray,
+    base_pos: np.ndarray,
+    semi_axes: np.ndarray,
+    margin: float,
+    out_depth: np.ndarray,
+    out_count: np.ndarray,
+) -> None:
     """The seed's response: push inside vertices out along the centre-to-point ray.
 
     Same arguments and outputs as :func:`collide_ellipsoid`. The displacement is
@@ -413,15 +414,7 @@ def project_radial(
     on a non-spherical head except the six axis points). A vertex exactly at the
     centre leaves along the smallest semi-axis.
     """
-    a0 = semi_axes[0] + margin
-    a1 = semi_axes[1] + margin
-    a2 = semi_axes[2] + margin
-    no_lengths = np.empty(0)
-    for p in prange(partition_vertex_offsets.shape[0] - 1):
-        depth, count = _sweep(
-            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, False,
-        )  # fmt: skip
-        # outputs
-        out_depth[p] = depth
-        out_count[p] = count
+    collide_ellipsoid(
+        vertex_pos, vertex_inv_mass, partition_vertex_offsets, base_rot, base_pos, semi_axes,
+        margin, out_depth, out_count, False,
+    )  # fmt: skip
