@@ -13,7 +13,9 @@ Stage order of a frame (written down once):
        Without a collider the solver does c (one length projection) and d for each strand
        in its own pass, right after stepping that strand: the same stages in the same order.
        With one, the collider does c and d (`Collider.resolve`, one pass per strand for
-       each of the ellipsoid, the BSP and the SDF): again the same stages.
+       each of the ellipsoid, the BSP and the SDF): again the same stages. Without a
+       collider and with the base at rest, the solver runs every substep of a strand
+       (b, c, d each time) in one pass while the strand is in cache.
     4. Frame(index, time, positions)
 """
 
@@ -356,14 +358,20 @@ class Simulation:
         inputs = StepInputs(c.gravity, self.air_vel, self.root_pos, self.root_frame)
         collider = self.base.collider
         self.stats.max_push = 0.0
-        for k in range(steps):
-            u = (k + 1) / steps
+        # without a collider and with the base at rest the solver runs every step of a
+        # strand in one pass while the strand is in cache (same steps, same order)
+        resting = not self.control.base_scripted and self._pose_key(p0, q0) == self._pose_key(
+            p1, q1
+        )
+        chunk = steps if collider is None and resting and steps > 0 else 1
+        for k in range(0, steps, chunk):
+            u = (k + chunk) / steps
             if self.control.base_scripted:
                 bp, bq = self._target_pose(st.time + h)
             else:
                 bp, bq = p0 + u * (p1 - p0), quat_slerp(q0, q1, u)
             R = quat_to_matrix(bq)
-            pose = np.asarray(bp, dtype=np.float64).tobytes() + np.asarray(bq).tobytes()
+            pose = self._pose_key(bp, bq)
             if pose != self._roots_pose:  # a resting base keeps its roots: no kernel launch
                 place_roots(
                     m.strand_root_local, m.strand_frame_local, R, bp, self.root_pos,
@@ -375,7 +383,7 @@ class Simulation:
             bad = self.solver.step(
                 st, inputs, h,
                 length_tolerance=sim.length_tolerance if finish else 0.0,
-                bad=self._bad if finish else None,
+                bad=self._bad if finish else None, steps=chunk,
             )  # fmt: skip
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
             if collider is not None:  # stages c and d
@@ -389,8 +397,9 @@ class Simulation:
                 self.stats.collide_seconds += time.perf_counter() - tc
             if bad:
                 self._reset_strands(np.flatnonzero(self._bad), R, bp, runaway=False)
-            st.time += h
-            self.stats.steps += 1
+            for _ in range(chunk):
+                st.time += h
+            self.stats.steps += chunk
         if steps and find_runaway_strands(
             m.strand_offsets, m.partition_strand_offsets, m.strand_length, self.root_pos,
             st.vertex_pos, st.vertex_vel, RUNAWAY_SPEED, self._bad,
@@ -401,6 +410,11 @@ class Simulation:
         dt_wall = time.perf_counter() - t0
         self.stats.step_seconds = dt_wall
         self.stats.wall_seconds += dt_wall
+
+    @staticmethod
+    def _pose_key(p: np.ndarray, q: np.ndarray) -> bytes:
+        """A base pose as bytes: equal keys, equal roots."""
+        return np.asarray(p, dtype=np.float64).tobytes() + np.asarray(q).tobytes()
 
     def _is_teleport(self, p0, q0, p1, q1) -> bool:
         """A base jump too large to be motion within one frame (a teleport)."""

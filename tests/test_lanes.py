@@ -128,3 +128,36 @@ def test_lanes_and_partitions_do_not_change_results(integrator: str, dtype: str,
     for pos, vel in out[1:]:
         assert np.array_equal(pos, out[0][0]) and np.array_equal(vel, out[0][1])
     assert np.all(np.isfinite(out[0][0]))
+
+
+@pytest.mark.parametrize("integrator", ["explicit", "implicit", "pbd"])
+def test_steps_in_one_pass_equal_steps_one_at_a_time(integrator: str) -> None:
+    """A solver call of k steps (each strand's steps in one pass, in cache) gives bit for bit
+    the state of k calls of one step, guard flags included: a strand made non-finite is
+    flagged either way, and the other strands do not notice it."""
+    sim = bundle(integrator, "float32", curvature=30.0, torsion=10.0)
+    sim.advance(3)  # roots placed, air velocity from the gust field
+    inputs = StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos, sim.root_frame)
+    h, tol = sim.spec.simulation.dt, sim.spec.simulation.length_tolerance
+    st = sim.state
+    st.vertex_pos[sim.model.strand_offsets[5] + 4] = np.nan  # one strand goes bad
+    pos0, vel0 = st.vertex_pos.copy(), st.vertex_vel.copy()
+    flags = []
+    for calls, steps in ((1, 25), (25, 1)):
+        st.vertex_pos[:], st.vertex_vel[:] = pos0, vel0
+        bad = np.zeros(sim.model.strand_count, dtype=np.uint8)
+        flagged = 0
+        for _ in range(calls):
+            flagged = sim.solver.step(st, inputs, h, length_tolerance=tol, bad=bad, steps=steps)
+        flags.append((flagged, bad.copy()))
+        if steps == 25:
+            pos1, vel1 = st.vertex_pos.copy(), st.vertex_vel.copy()
+    assert np.array_equal(st.vertex_pos, pos1, equal_nan=True)
+    assert np.array_equal(st.vertex_vel, vel1, equal_nan=True)
+    assert flags[0][0] == flags[1][0] == 1 and np.flatnonzero(flags[0][1]).tolist() == [5]
+    assert np.array_equal(flags[0][1], flags[1][1])
+    good = np.ones(len(pos0), dtype=bool)
+    good[sim.model.strand_offsets[5] : sim.model.strand_offsets[6]] = False
+    assert np.all(np.isfinite(pos1[good])) and not np.array_equal(pos1[good], pos0[good])
+    with pytest.raises(ValueError, match="post-step stages"):
+        sim.solver.step(st, inputs, h, steps=2)

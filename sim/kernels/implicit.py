@@ -523,6 +523,7 @@ def step_implicit(
     root_pos,
     root_frame,
     h,
+    steps,
     length_tolerance,
     finish,
     work,
@@ -535,9 +536,9 @@ def step_implicit(
     vel,
     bad,
 ):  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel; bad
-    """One linearly implicit Euler step of every strand, in lane groups. A strand whose
+    """Linearly implicit Euler steps of every strand, in lane groups. A strand whose
     system is not positive definite keeps its explicit velocity (counted in failures).
-    ``finish``: as integrate.step_explicit. Returns (failures, flagged strands)."""
+    ``steps``, ``finish``: as integrate.step_explicit. Returns (failures, flagged strands)."""
     root_dir = root_frame[:, 0]
     inv_h = 1.0 / h
     for p in prange(len(partition_group_offsets) - 1):
@@ -553,36 +554,40 @@ def step_implicit(
             load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
-            lane_edges(q, x, nl, n, w)
-            if curved:
-                lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
-            lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
-            lane_forces(q, w, gravity, nl, n, x)
-            for lane in range(nl):  # v~: the root moves to its end-of-step pose
-                for k in range(3):
-                    x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h
-            lane_segment_terms(q, h, nl, n, w, x)
-            lane_bend_terms(nl, n, w, x)
-            lane_assemble(q, h, nl, n, w, ch)
-            lane_block_cholesky(nl, n, ch, ok)
-            unl = np.uint64(nl)
-            for i in range(1, n):
-                sb = _slot(i + 1)
-                c0 = np.uint64(i) * unl
-                for lane in range(unl):
-                    c = c0 + lane
-                    for k in range(3):
-                        if ok[lane]:
-                            x[X_VEL + k, c] += ch[_ci(sb, C_R + k, lane)]
-                        x[X_POS + k, c] += h * x[X_VEL + k, c]
-            for lane in range(nl):
-                failed += 1 - ok[lane]
-                for k in range(3):
-                    x[X_POS + k, lane] = root_pos[s0 + lane, k]
             if finish:
-                finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                 for lane in range(nl):
-                    bad[s0 + lane] = fl[lane]
+                    bad[s0 + lane] = 0
+            for _ in range(steps):
+                lane_edges(q, x, nl, n, w)
+                if curved:
+                    lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
+                lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
+                lane_forces(q, w, gravity, nl, n, x)
+                for lane in range(nl):  # v~: the root moves to its end-of-step pose
+                    for k in range(3):
+                        x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h
+                lane_segment_terms(q, h, nl, n, w, x)
+                lane_bend_terms(nl, n, w, x)
+                lane_assemble(q, h, nl, n, w, ch)
+                lane_block_cholesky(nl, n, ch, ok)
+                unl = np.uint64(nl)
+                for i in range(1, n):
+                    sb = _slot(i + 1)
+                    c0 = np.uint64(i) * unl
+                    for lane in range(unl):
+                        c = c0 + lane
+                        for k in range(3):
+                            if ok[lane]:
+                                x[X_VEL + k, c] += ch[_ci(sb, C_R + k, lane)]
+                            x[X_POS + k, c] += h * x[X_VEL + k, c]
+                for lane in range(nl):
+                    failed += 1 - ok[lane]
+                    for k in range(3):
+                        x[X_POS + k, lane] = root_pos[s0 + lane, k]
+                if finish:
+                    finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
+                    for lane in range(nl):
+                        bad[s0 + lane] |= fl[lane]
             store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
         failures[p] = failed

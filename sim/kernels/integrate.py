@@ -76,6 +76,7 @@ def step_explicit(
     root_pos,
     root_frame,
     h,
+    steps,
     length_tolerance,
     finish,
     work,
@@ -88,9 +89,11 @@ def step_explicit(
     """Symplectic Euler: v += h M^-1 f(x, v); x += h v (the seed's scheme), strands in lane
     groups (sim.kernels.lanes; lane_param: the static rows Q_*).
 
-    With ``finish`` each strand also gets the post-step stages in the same pass while it is
-    in cache: length projection within length_tolerance (0: none) with the velocity taking
-    the move / h, and the non-finite guard (bad[s] = 1). Returns the number flagged."""
+    ``steps`` steps of h run on each group while it is in cache, the roots held at
+    root_pos (a resting base; steps > 1 only with ``finish``). With ``finish`` each strand
+    also gets the post-step stages of every step in the same pass: length projection within
+    length_tolerance (0: none) with the velocity taking the move / h, and the non-finite
+    guard (bad[s] = 1 if any step flagged it). Returns the number flagged."""
     inv_h = 1.0 / h
     root_dir = root_frame[:, 0]
     for p in prange(len(partition_group_offsets) - 1):
@@ -103,20 +106,24 @@ def step_explicit(
             load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
-            lane_edges(q, x, nl, n, w)
-            if curved:
-                lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
-            lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
-            lane_forces(q, w, gravity, nl, n, x)
-            lane_kick_drift(q, w, h, nl, n, x)
-            for lane in range(nl):  # roots: kinematic, at the end-of-step pose
-                for k in range(3):
-                    x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h
-                    x[X_POS + k, lane] = root_pos[s0 + lane, k]
             if finish:
-                finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                 for lane in range(nl):
-                    bad[s0 + lane] = fl[lane]
+                    bad[s0 + lane] = 0
+            for _ in range(steps):
+                lane_edges(q, x, nl, n, w)
+                if curved:
+                    lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
+                lane_bend_gradients(q, w, root_dir, curved, clamped, s0, nl, n)
+                lane_forces(q, w, gravity, nl, n, x)
+                lane_kick_drift(q, w, h, nl, n, x)
+                for lane in range(nl):  # roots: kinematic, at the end-of-step pose
+                    for k in range(3):
+                        x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) / h
+                        x[X_POS + k, lane] = root_pos[s0 + lane, k]
+                if finish:
+                    finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
+                    for lane in range(nl):
+                        bad[s0 + lane] |= fl[lane]
             store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
     return np.count_nonzero(bad) if finish else 0
@@ -443,6 +450,7 @@ def step_pbd(
     root_pos,
     root_frame,
     h,
+    steps,
     iterations,
     length_tolerance,
     finish,
@@ -458,7 +466,7 @@ def step_pbd(
     then per iteration a direct (tridiagonal) solve of the stretch constraints and a
     Gauss-Seidel sweep over the bending constraints from root to tip, with compliances
     L/EA and l_vor/EI; v = (x - x_prev) / h. Strands in lane groups (sim.kernels.lanes);
-    ``finish``: as step_explicit."""
+    ``steps``, ``finish``: as step_explicit."""
     inv_h2 = 1.0 / (h * h)
     inv_h = 1.0 / h
     root_dir = root_frame[:, 0]
@@ -474,31 +482,35 @@ def step_pbd(
             load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
-            if curved:
-                lane_edges(q, x, nl, n, w)
-                lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
-            else:
-                w[W_R : W_R + 3, : n * nl] = 0.0
-            lane_predict(q, gravity, 1.0, h, nl, n, x)
-            for lane in range(nl):
-                for k in range(3):
-                    x[X_POS + k, lane] = root_pos[s0 + lane, k]
-            for m in range(n * nl):
-                w[W_LAM, m] = 0.0
-                w[W_LAM_BEND, m] = 0.0
-                w[W_LAM_BEND + 1, m] = 0.0
-                w[W_LAM_BEND + 2, m] = 0.0
-                w[W_COMPLIANCE, m] = inv_h2 / q[Q_BEND, m]  # inf where no constraint
-            for _ in range(iterations):
-                lane_solve_stretch(q, inv_h2, nl, n, w, x)
-                lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
-            for k in range(3):
-                for m in range(n * nl):
-                    x[X_VEL + k, m] = (x[X_POS + k, m] - x[X_PREV + k, m]) / h
             if finish:
-                finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                 for lane in range(nl):
-                    bad[s0 + lane] = fl[lane]
+                    bad[s0 + lane] = 0
+            for _ in range(steps):
+                if curved:
+                    lane_edges(q, x, nl, n, w)
+                    lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
+                else:
+                    w[W_R : W_R + 3, : n * nl] = 0.0
+                lane_predict(q, gravity, 1.0, h, nl, n, x)
+                for lane in range(nl):
+                    for k in range(3):
+                        x[X_POS + k, lane] = root_pos[s0 + lane, k]
+                for m in range(n * nl):
+                    w[W_LAM, m] = 0.0
+                    w[W_LAM_BEND, m] = 0.0
+                    w[W_LAM_BEND + 1, m] = 0.0
+                    w[W_LAM_BEND + 2, m] = 0.0
+                    w[W_COMPLIANCE, m] = inv_h2 / q[Q_BEND, m]  # inf where no constraint
+                for _ in range(iterations):
+                    lane_solve_stretch(q, inv_h2, nl, n, w, x)
+                    lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
+                for k in range(3):
+                    for m in range(n * nl):
+                        x[X_VEL + k, m] = (x[X_POS + k, m] - x[X_PREV + k, m]) / h
+                if finish:
+                    finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
+                    for lane in range(nl):
+                        bad[s0 + lane] |= fl[lane]
             store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
     return np.count_nonzero(bad) if finish else 0

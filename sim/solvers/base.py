@@ -62,12 +62,15 @@ class Solver:
         *,
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
+        steps: int = 1,
     ) -> int:
-        """Advance ``state`` by dt. With ``bad`` ((S,) uint8) each strand also gets the
+        """Advance ``state`` by ``steps`` steps of dt, each strand's steps in one pass while
+        it is in cache, with the roots held at inputs.root_pos (a resting base; more than
+        one step only with ``bad``). With ``bad`` ((S,) uint8) each strand also gets the
         post-step stages of a scene without a collider in the same pass: length projection
         within length_tolerance (0: none) with the velocity taking the move / dt, and the
-        non-finite guard (bad[s] = 1). Returns the number of flagged strands (0 without
-        ``bad``)."""
+        non-finite guard (bad[s] = 1 if any step flagged it). Returns the number of flagged
+        strands (0 without ``bad``)."""
         raise NotImplementedError
 
     def reset(self) -> None:
@@ -80,9 +83,12 @@ class Solver:
         dt: float,
         length_tolerance: float,
         bad: np.ndarray | None,
+        steps: int,
     ) -> dict:
         """The arguments every lane step kernel takes (sim.kernels: step_explicit,
-        step_pbd, step_implicit), for one step of ``state``."""
+        step_pbd, step_implicit), for ``steps`` steps of ``state``."""
+        if steps > 1 and bad is None:
+            raise ValueError("more than one step per call needs the post-step stages (bad)")
         m = self.model
         return dict(
             strand_offsets=m.strand_offsets,
@@ -96,6 +102,7 @@ class Solver:
             root_pos=inputs.root_pos,
             root_frame=inputs.root_frame,
             h=float(dt),
+            steps=int(steps),
             length_tolerance=float(length_tolerance),
             finish=bad is not None,
             work=self.lane_work,

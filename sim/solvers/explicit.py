@@ -29,7 +29,8 @@ class SolverExplicit(Solver):
         *,
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
+        steps: int = 1,
     ) -> int:
         return step_explicit(
-            **self._lane_args(state, inputs, dt, length_tolerance, bad),
+            **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
         )

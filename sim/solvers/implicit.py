@@ -34,9 +34,10 @@ class SolverImplicit(Solver):
         *,
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
+        steps: int = 1,
     ) -> int:
         failures, flagged = step_implicit(
-            **self._lane_args(state, inputs, dt, length_tolerance, bad),
+            **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
             chol=self.chol,
             solved=self.solved,
             failures=self.partition_failures,

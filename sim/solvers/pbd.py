@@ -30,9 +30,10 @@ class SolverPbd(Solver):
         *,
         length_tolerance: float = 0.0,
         bad: np.ndarray | None = None,
+        steps: int = 1,
     ) -> int:
         return step_pbd(
-            **self._lane_args(state, inputs, dt, length_tolerance, bad),
+            **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
             iterations=int(self.iterations),
             bend_scratch=self.bend_scratch,
         )
