@@ -47,9 +47,11 @@ def read():
     while True:
         with lock:
             sub = state["sub"]
-            sample = sub.try_recv() if sub is not None else None
+        if sub is None:
+            time.sleep(0.05)
+            continue
+        sample = sub.recv(0.1)  # sleeps until a frame comes
         if sample is None:
-            time.sleep(0.0005)
             continue
         data = sample.payload.to_bytes()
         decode_frame(data)

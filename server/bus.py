@@ -37,6 +37,7 @@ import os
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -362,47 +363,50 @@ class LinkWatch:
 
 
 class RingSubscriber:
-    """A subscriber that keeps only the newest `capacity` samples (Zenoh ring channel).
+    """A subscriber that keeps only the newest `capacity` samples.
 
     A reader that falls behind gets the latest data, never a backlog: memory stays bounded
-    however slow it is. ``recv(timeout)`` polls every `poll` seconds.
+    however slow it is. Zenoh hands each sample to a callback that appends it to a bounded
+    deque and wakes a waiting reader, so ``recv(timeout)`` sleeps until a sample comes
+    (no polling: an idle subscriber costs no CPU).
     """
 
-    def __init__(
-        self, session: zenoh.Session, key: str, *, capacity: int = 2, poll: float = 0.0005
-    ) -> None:
-        import zenoh
-
+    def __init__(self, session: zenoh.Session, key: str, *, capacity: int = 2) -> None:
         if not 1 <= capacity <= 16:
             raise ValueError(f"capacity must be in [1, 16], got {capacity}")
         self.key = key
-        self.poll = poll
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._kept: deque[zenoh.Sample] = deque(maxlen=capacity)
+        self._ready = threading.Condition()
+        import zenoh
+
+        # called on Zenoh's own thread (not "indirect": no Python thread of its own, which
+        # would keep the interpreter from exiting until the subscriber is closed)
+        callback = zenoh.handlers.Callback(self._on_sample, indirect=False)
+        self._sub = session.declare_subscriber(key, callback)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        with self._ready:
+            self._kept.append(sample)
+            self._ready.notify_all()
 
     def try_recv(self) -> zenoh.Sample | None:
         """The oldest kept sample, or None at once."""
-        return self._sub.try_recv()
+        with self._ready:
+            return self._kept.popleft() if self._kept else None
 
     def recv(self, timeout: float) -> zenoh.Sample | None:
         """The oldest kept sample, waiting up to `timeout` [s]; None if none came."""
-        deadline = time.monotonic() + timeout
-        while True:
-            sample = self._sub.try_recv()
-            if sample is not None:
-                return sample
-            if time.monotonic() >= deadline:
-                return None
-            time.sleep(self.poll)
+        with self._ready:
+            self._ready.wait_for(lambda: self._kept, timeout)
+            return self._kept.popleft() if self._kept else None
 
     def latest(self, timeout: float) -> zenoh.Sample | None:
         """The newest kept sample (older ones discarded), waiting up to `timeout` [s]."""
-        sample = self.recv(timeout)
-        while sample is not None:
-            newer = self._sub.try_recv()
-            if newer is None:
-                break
-            sample = newer
-        return sample
+        with self._ready:
+            self._ready.wait_for(lambda: self._kept, timeout)
+            sample = self._kept.pop() if self._kept else None
+            self._kept.clear()
+            return sample
 
     def close(self) -> None:
         try:
