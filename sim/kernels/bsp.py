@@ -30,12 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import (
-    finish_strand,
-    keep_strand,
-    strand_buffer,
-    sweep_goes_on,
-)
+from sim.kernels.constraints import finish_strands, follow_leader
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -706,78 +701,114 @@ def bsp_cell_node(
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sweep_bsp(
-    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
-    base_pos, node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node,
-    directions, margin, stack_node, stack_t0, stack_t1, path,
-):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
-    """Push-out and length steps for vertices a..b-1: returns (largest push [m], pushes).
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, offsets, first, last, iterations,
+    base_rot, base_pos, node_plane, node_front, node_back, cell_origin, cell_inv_size,
+    cell_node, directions, margin, stack_node, stack_t0, stack_t1, path,
+):  # fmt: skip  # outputs: vertex_pos (rows offsets[first] .. offsets[last] - 1)
+    """Push-out and length steps for the vertex ranges offsets[s]..offsets[s+1]-1 of
+    s in first..last-1: returns (largest push [m], pushes).
 
     With ``tolerance`` 0 each free vertex is pushed out once (`collide_bsp`). Otherwise
-    a..b-1 is one strand, swept root to tip: each vertex, once its parent is final,
+    each range is one strand, swept root to tip: each vertex, once its parent is final,
     alternates up to ``iterations`` times between the push-out and the follow-the-leader
-    length step (``constraints.length_step``), ending on the length step and stopping as
-    soon as both hold. (One function for both, with the push written out in the loop: a
-    call per vertex with the tree's arrays costs more than the push of most vertices.)"""
+    length step (``constraints.follow_leader``), ending on the length step and stopping as
+    soon as both hold. (One function for both, with the early-out grid, the walk to the
+    point's leaf and the push written out in the loop: a call with the tree's arrays costs
+    more than the work of most vertices.)"""
+    ox, oy, oz = cell_origin[0], cell_origin[1], cell_origin[2]
+    cx, cy, cz = cell_node.shape
     depth = 0.0
     count = 0
-    for v in range(a, b):
-        free = vertex_inv_mass[v] > 0.0
-        for it in range(iterations):
-            best = _FAR
-            if free:
-                wx = float(vertex_pos[v, 0]) - base_pos[0]
-                wy = float(vertex_pos[v, 1]) - base_pos[1]
-                wz = float(vertex_pos[v, 2]) - base_pos[2]
-                lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
-                ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
-                lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-                cell = bsp_cell_node(cell_origin, cell_inv_size, cell_node, lx, ly, lz)
-                leaf_parent = (
-                    _solid_leaf_parent(node_plane, node_front, node_back, cell, lx, ly, lz)
-                    if cell >= 0
-                    else -1
-                )
-                if leaf_parent >= 0:
-                    bx = node_plane[leaf_parent, 0]
-                    by = node_plane[leaf_parent, 1]
-                    bz = node_plane[leaf_parent, 2]
-                    best = _push_distance(
-                        node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin,
-                        _FAR, stack_node, stack_t0, stack_t1,
-                    )  # fmt: skip
-                    # most other rays cannot leave the point's leaf before best: cast the rest
-                    limit = _push_limit(best, margin)
-                    near = _record_near_planes(
-                        node_plane, node_front, node_back, lx, ly, lz, limit, path
-                    )
-                    for k in range(directions.shape[0]):
-                        dx = directions[k, 0]
-                        dy = directions[k, 1]
-                        dz = directions[k, 2]
-                        limit = _push_limit(best, margin)
-                        if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, limit):
-                            continue
-                        t = _push_distance(
-                            node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin,
-                            best, stack_node, stack_t0, stack_t1,
+    lengths = tolerance > 0.0
+    for s in range(first, last):
+        a = offsets[s]
+        qx, qy, qz = 0.0, 0.0, -1.0  # the parent's own segment (-z at the root)
+        jx, jy, jz = vertex_pos[a, 0], vertex_pos[a, 1], vertex_pos[a, 2]  # the parent
+        for v in range(a, offsets[s + 1]):
+            free = vertex_inv_mass[v] > 0.0
+            for it in range(iterations):
+                best = _FAR
+                if free:
+                    wx = float(vertex_pos[v, 0]) - base_pos[0]
+                    wy = float(vertex_pos[v, 1]) - base_pos[1]
+                    wz = float(vertex_pos[v, 2]) - base_pos[2]
+                    lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+                    ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+                    lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+                    # bsp_cell_node, then _solid_leaf_parent from the cell's node
+                    fx = (lx - ox) * cell_inv_size
+                    fy = (ly - oy) * cell_inv_size
+                    fz = (lz - oz) * cell_inv_size
+                    node = -1
+                    if (fx >= 0.0) & (fx < cx) & (fy >= 0.0) & (fy < cy) & (fz >= 0.0) & (fz < cz):
+                        node = cell_node[int(fx), int(fy), int(fz)]
+                    leaf_parent = -1
+                    while node >= 0:
+                        sd = (
+                            node_plane[node, 0] * lx
+                            + node_plane[node, 1] * ly
+                            + node_plane[node, 2] * lz
+                            - node_plane[node, 3]
+                        )
+                        leaf_parent = node
+                        node = node_front[node] if sd >= -BSP_EPS else node_back[node]
+                    if node != BSP_SOLID:
+                        leaf_parent = -1
+                    if leaf_parent >= 0:
+                        bx = node_plane[leaf_parent, 0]
+                        by = node_plane[leaf_parent, 1]
+                        bz = node_plane[leaf_parent, 2]
+                        best = _push_distance(
+                            node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin,
+                            _FAR, stack_node, stack_t0, stack_t1,
                         )  # fmt: skip
-                        if t < best:
-                            best = t
-                            bx, by, bz = dx, dy, dz
-                    if best < _FAR:
-                        lx += best * bx
-                        ly += best * by
-                        lz += best * bz
-                        # back to world coordinates: x = base_rot @ local + base_pos
-                        for k in range(3):
-                            vertex_pos[v, k] = (
-                                base_rot[k, 0] * lx + base_rot[k, 1] * ly + base_rot[k, 2] * lz
-                                + base_pos[k]
+                        # most other rays cannot leave the point's leaf before best
+                        limit = _push_limit(best, margin)
+                        near = _record_near_planes(
+                            node_plane, node_front, node_back, lx, ly, lz, limit, path
+                        )
+                        for k in range(directions.shape[0]):
+                            dx = directions[k, 0]
+                            dy = directions[k, 1]
+                            dz = directions[k, 2]
+                            limit = _push_limit(best, margin)
+                            if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, limit):
+                                continue
+                            t = _push_distance(
+                                node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz,
+                                margin, best, stack_node, stack_t0, stack_t1,
                             )  # fmt: skip
-                        depth = max(depth, best)
-                        count += 1
-            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, best < _FAR):
-                break
+                            if t < best:
+                                best = t
+                                bx, by, bz = dx, dy, dz
+                        if best < _FAR:
+                            lx += best * bx
+                            ly += best * by
+                            lz += best * bz
+                            # back to world coordinates: x = base_rot @ local + base_pos
+                            for k in range(3):
+                                vertex_pos[v, k] = (
+                                    base_rot[k, 0] * lx + base_rot[k, 1] * ly
+                                    + base_rot[k, 2] * lz + base_pos[k]
+                                )  # fmt: skip
+                            depth = max(depth, best)
+                            count += 1
+                if v == a or not lengths or (it > 0 and not best < _FAR):
+                    break
+                go, x0, x1, x2 = follow_leader(
+                    rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz,
+                    vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2],
+                )  # fmt: skip
+                if not go:
+                    break
+                vertex_pos[v, 0] = x0
+                vertex_pos[v, 1] = x1
+                vertex_pos[v, 2] = x2
+            if v > a:
+                qx = vertex_pos[v, 0] - jx
+                qy = vertex_pos[v, 1] - jy
+                qz = vertex_pos[v, 2] - jz
+            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
     return depth, count
 
 
@@ -832,10 +863,9 @@ def collide_bsp(
         stack_t1 = np.empty(BSP_MAX_DEPTH)
         path = np.empty((BSP_MAX_DEPTH, 4))
         depth, count = _sweep_bsp(
-            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], 1, base_rot, base_pos, node_plane, node_front,
-            node_back, cell_origin, cell_inv_size, cell_node, directions, margin, stack_node,
-            stack_t0, stack_t1, path,
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets, p, p + 1,
+            1, base_rot, base_pos, node_plane, node_front, node_back, cell_origin,
+            cell_inv_size, cell_node, directions, margin, stack_node, stack_t0, stack_t1, path,
         )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
@@ -869,9 +899,9 @@ def collide_constrain_bsp(
     """The post-step stages with a BSP collider, one strand at a time in one pass: root
     to tip, each vertex, once its parent is final, alternates up to ``iterations`` times
     between the push-out of :func:`collide_bsp` and the follow-the-leader length step
-    (``constraints.length_step``; none when ``length_tolerance`` is 0), ending on the
+    (``constraints.follow_leader``; none when ``length_tolerance`` is 0), ending on the
     length step and stopping as soon as both hold; then v += (x - x_before) * inv_h and
-    the non-finite flag (``constraints.finish_strand``). Whole-strand rounds
+    the non-finite flag (``constraints.finish_strands``). Whole-strand rounds
     (:func:`collide_bsp`, then tests/reference/rounds.py) do the same stages, but
     test every moved vertex again in every round.
 
@@ -901,24 +931,16 @@ def collide_constrain_bsp(
         stack_t0 = np.empty(BSP_MAX_DEPTH)
         stack_t1 = np.empty(BSP_MAX_DEPTH)
         path = np.empty((BSP_MAX_DEPTH, 4))
-        before = strand_buffer(strand_offsets, first, last, vertex_pos)  # before the stages
-        depth = 0.0
-        count = 0
-        for s in range(first, last):
-            a = strand_offsets[s]
-            b = strand_offsets[s + 1]
-            keep_strand(vertex_pos, a, b, before)
-            d, c = _sweep_bsp(
-                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
-                iterations, base_rot, base_pos, node_plane, node_front, node_back,
-                cell_origin, cell_inv_size, cell_node, directions, margin, stack_node,
-                stack_t0, stack_t1, path,
-            )  # fmt: skip
-            depth = max(depth, d)
-            count += c
-            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
-            out_bad[s] = flag  # outputs
-            bad_count += flag
+        before = vertex_pos[strand_offsets[first] : strand_offsets[last]].copy()
+        depth, count = _sweep_bsp(
+            vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, strand_offsets,
+            first, last, iterations, base_rot, base_pos, node_plane, node_front, node_back,
+            cell_origin, cell_inv_size, cell_node, directions, margin, stack_node, stack_t0,
+            stack_t1, path,
+        )  # fmt: skip
+        bad_count += finish_strands(
+            strand_offsets, first, last, vertex_pos, vertex_vel, before, inv_h, out_bad
+        )
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
     return bad_count

@@ -39,12 +39,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import (
-    finish_strand,
-    keep_strand,
-    strand_buffer,
-    sweep_goes_on,
-)
+from sim.kernels.constraints import finish_strands, follow_leader
 
 __all__ = [
     "closest_point_on_ellipsoid",
@@ -235,19 +230,21 @@ def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sweep(
-    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, base_rot, base_pos,
-    a0, a1, a2, iterations, closest,
-):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
-    """Push-out and length steps for vertices a..b-1: returns (largest push [m], pushes).
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, offsets, first, last, base_rot,
+    base_pos, a0, a1, a2, iterations, closest,
+):  # fmt: skip  # outputs: vertex_pos (rows offsets[first] .. offsets[last] - 1)
+    """Push-out and length steps for the vertex ranges offsets[s]..offsets[s+1]-1 of
+    s in first..last-1: returns (largest push [m], pushes).
 
     With ``tolerance`` 0 each free vertex inside is moved to the surface once (``closest``:
     the closest point, shallow pushes along the normal; else along the ray from the
-    centre). Otherwise a..b-1 is one strand, swept root to tip: each vertex, once its
+    centre). Otherwise each range is one strand, swept root to tip: each vertex, once its
     parent is final, alternates up to ``iterations`` times between the push-out and the
-    follow-the-leader length step (`constraints.length_step`), ending on the length step
+    follow-the-leader length step (`constraints.follow_leader`), ending on the length step
     and stopping as soon as both hold, as the whole-strand rounds (push every vertex, then
-    project every segment) do, but with the parent already settled. (The push is written
-    out in the loop: a call per vertex costs about as much as the push.)"""
+    project every segment) do, but with the parent already settled. (The push and the
+    position reads are written out in the loop: a call with array arguments costs more
+    than the work of most vertices.)"""
     p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
     ia0 = 1.0 / a0
     ia1 = 1.0 / a1
@@ -260,34 +257,53 @@ def _sweep(
     r20, r21, r22 = base_rot[2, 0], base_rot[2, 1], base_rot[2, 2]
     depth = 0.0
     count = 0
-    for v in range(a, b):
-        free = vertex_inv_mass[v] > 0.0
-        for it in range(iterations):
-            pushed = False
-            if free:
-                w0 = np.float64(vertex_pos[v, 0]) - p0
-                w1 = np.float64(vertex_pos[v, 1]) - p1
-                w2 = np.float64(vertex_pos[v, 2]) - p2
-                y0 = r00 * w0 + r10 * w1 + r20 * w2
-                y1 = r01 * w0 + r11 * w1 + r21 * w2
-                y2 = r02 * w0 + r12 * w1 + r22 * w2
-                g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
-                if g < (1.0 if it == 0 else g_slop):
-                    if closest:
-                        x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
-                        if x0 != x0:  # NaN: not shallow
-                            x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
-                    else:
-                        x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
-                    vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
-                    vertex_pos[v, 1] = r10 * x0 + r11 * x1 + r12 * x2 + p1
-                    vertex_pos[v, 2] = r20 * x0 + r21 * x1 + r22 * x2 + p2
-                    moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
-                    pushed = True
-                    depth = max(depth, moved)
-                    count += 1
-            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, pushed):
-                break
+    lengths = tolerance > 0.0
+    for s in range(first, last):
+        a = offsets[s]
+        qx, qy, qz = 0.0, 0.0, -1.0  # the parent's own segment (-z at the root)
+        jx, jy, jz = vertex_pos[a, 0], vertex_pos[a, 1], vertex_pos[a, 2]  # the parent
+        for v in range(a, offsets[s + 1]):
+            free = vertex_inv_mass[v] > 0.0
+            for it in range(iterations):
+                pushed = False
+                if free:
+                    w0 = np.float64(vertex_pos[v, 0]) - p0
+                    w1 = np.float64(vertex_pos[v, 1]) - p1
+                    w2 = np.float64(vertex_pos[v, 2]) - p2
+                    y0 = r00 * w0 + r10 * w1 + r20 * w2
+                    y1 = r01 * w0 + r11 * w1 + r21 * w2
+                    y2 = r02 * w0 + r12 * w1 + r22 * w2
+                    g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
+                    if g < (1.0 if it == 0 else g_slop):
+                        if closest:
+                            x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
+                            if x0 != x0:  # NaN: not shallow
+                                x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
+                        else:
+                            x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
+                        vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
+                        vertex_pos[v, 1] = r10 * x0 + r11 * x1 + r12 * x2 + p1
+                        vertex_pos[v, 2] = r20 * x0 + r21 * x1 + r22 * x2 + p2
+                        moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
+                        pushed = True
+                        depth = max(depth, moved)
+                        count += 1
+                if v == a or not lengths or (it > 0 and not pushed):
+                    break
+                go, x0, x1, x2 = follow_leader(
+                    rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz,
+                    vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2],
+                )  # fmt: skip
+                if not go:
+                    break
+                vertex_pos[v, 0] = x0
+                vertex_pos[v, 1] = x1
+                vertex_pos[v, 2] = x2
+            if v > a:
+                qx = vertex_pos[v, 0] - jx
+                qy = vertex_pos[v, 1] - jy
+                qz = vertex_pos[v, 2] - jz
+            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
     return depth, count
 
 
@@ -327,8 +343,8 @@ def collide_ellipsoid(
     no_lengths = np.empty(0)
     for p in prange(partition_vertex_offsets.shape[0] - 1):
         depth, count = _sweep(
-            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], base_rot, base_pos, a0, a1, a2, 1, closest,
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets, p, p + 1,
+            base_rot, base_pos, a0, a1, a2, 1, closest,
         )  # fmt: skip
         # outputs
         out_depth[p] = depth
@@ -358,7 +374,7 @@ def collide_constrain_ellipsoid(
     collision and length sweep (`_sweep`: per vertex up to ``iterations``
     closest-point pushes, each followed by a follow-the-leader length step;
     ``length_tolerance`` 0 turns the length steps off), then v += (x - x_before) * inv_h
-    and the non-finite flag (``constraints.finish_strand``). On hair lying on the scalp this lands within 0.1 mm of as many
+    and the non-finite flag (``constraints.finish_strands``). On hair lying on the scalp this lands within 0.1 mm of as many
     whole-strand rounds (`collide_ellipsoid` on every vertex, then
     follow-the-leader over every segment, tests/reference/rounds.py), at about half their cost: a vertex stops as soon
     as both constraints hold, its parent being final (tests/test_ellipsoid.py).
@@ -374,22 +390,14 @@ def collide_constrain_ellipsoid(
     for p in prange(partition_strand_offsets.shape[0] - 1):
         first = partition_strand_offsets[p]
         last = partition_strand_offsets[p + 1]
-        before = strand_buffer(strand_offsets, first, last, vertex_pos)
-        depth = 0.0
-        count = 0
-        for s in range(first, last):
-            a = strand_offsets[s]
-            b = strand_offsets[s + 1]
-            keep_strand(vertex_pos, a, b, before)
-            d, c = _sweep(
-                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
-                base_rot, base_pos, a0, a1, a2, iterations, True,
-            )  # fmt: skip
-            depth = max(depth, d)
-            count += c
-            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
-            out_bad[s] = flag
-            bad_count += flag
+        before = vertex_pos[strand_offsets[first] : strand_offsets[last]].copy()
+        depth, count = _sweep(
+            vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, strand_offsets,
+            first, last, base_rot, base_pos, a0, a1, a2, iterations, True,
+        )  # fmt: skip
+        bad_count += finish_strands(
+            strand_offsets, first, last, vertex_pos, vertex_vel, before, inv_h, out_bad
+        )
         # outputs
         out_depth[p] = depth
         out_count[p] = count

@@ -4,21 +4,16 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit, prange
 
 __all__ = [
     "find_runaway_strands",
-    "finish_strand",
-    "keep_strand",
-    "length_step",
+    "finish_strands",
+    "follow_leader",
     "length_target",
     "measure_strands",
     "place_roots",
     "projection_step",
-    "strand_buffer",
-    "strand_is_finite",
-    "sweep_goes_on",
 ]
 
 
@@ -68,76 +63,41 @@ def projection_step(ex, ey, ez, px, py, pz, rest, tolerance):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def length_step(rest_length, tolerance, a, v, pos):  # outputs: pos[v]
-    """Follow-the-leader for the segment from v - 1 to v of the strand starting at a
-    (`projection_step`; the root's parent segment is -z): True if it moved vertex v."""
-    j = v - 1
-    px, py, pz = 0.0, 0.0, -1.0
-    if j > a:
-        px = pos[j, 0] - pos[j - 1, 0]
-        py = pos[j, 1] - pos[j - 1, 1]
-        pz = pos[j, 2] - pos[j - 1, 2]
-    move, ex, ey, ez, f = projection_step(
-        pos[v, 0] - pos[j, 0], pos[v, 1] - pos[j, 1], pos[v, 2] - pos[j, 2],
-        px, py, pz, rest_length[j], tolerance,
-    )  # fmt: skip
+def follow_leader(rest, tolerance, qx, qy, qz, jx, jy, jz, x, y, z):
+    """Follow-the-leader for the segment from a parent vertex at j to its child at (x, y,
+    z), the parent's own segment being q (-z at the root): (moved, the child's new
+    position; the old one if it did not move). Scalars only: a call with array arguments
+    costs ~18 ns per array (reference counting), more than this step, so the sweeps read
+    and write the positions themselves."""
+    move, ex, ey, ez, f = projection_step(x - jx, y - jy, z - jz, qx, qy, qz, rest, tolerance)
     if move:
-        pos[v, 0] = pos[j, 0] + ex * f
-        pos[v, 1] = pos[j, 1] + ey * f
-        pos[v, 2] = pos[j, 2] + ez * f
-    return move
+        return True, jx + ex * f, jy + ey * f, jz + ez * f
+    return False, x + 0.0, y + 0.0, z + 0.0
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def sweep_goes_on(rest_length, tolerance, a, v, pos, it, pushed):  # outputs: pos[v]
-    """The rest of one alternation of a collider's root-to-tip sweep at vertex v of the
-    strand starting at a, after its push-out (``pushed``: the push moved it): the length
-    step, and whether to push again. It stops when a push after a length step found v
-    outside, at the root, without a length tolerance, or when the length step left v
-    alone (both constraints hold)."""
-    if it > 0 and not pushed:
-        return False
-    if v == a or not tolerance > 0.0:
-        return False
-    return length_step(rest_length, tolerance, a, v, pos)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def strand_is_finite(pos, vel, a, b):
-    """True if every position and velocity of strand a..b-1 is finite."""
-    bad = 0
-    for i in range(a, b):
-        for k in range(3):
-            # x * 0 is NaN for an infinite or NaN x, else 0 (no branch: vectorises)
-            bad |= pos[i, k] * 0.0 + vel[i, k] * 0.0 != 0.0
-    return bad == 0
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def strand_buffer(strand_offsets, first, last, pos):
-    """Room for the positions of the longest of strands first..last-1 (for `keep_strand`)."""
-    longest = 0
+def finish_strands(strand_offsets, first, last, pos, vel, before, inv_h, out_bad):
+    # outputs: vel (strands first..last-1), out_bad (first..last-1)
+    """After the post-step stages of strands first..last-1 (``before``: their positions
+    before the stages, from vertex strand_offsets[first] on): v += (x - x_before) * inv_h,
+    then out_bad[s] = 1 if strand s has a non-finite value (the guard resets it), else 0.
+    Returns the number flagged."""
+    a0 = strand_offsets[first]
+    n = 3 * (strand_offsets[last] - a0)
+    x = pos[a0 : strand_offsets[last]].reshape(n)  # flat loops vectorise
+    u = vel[a0 : strand_offsets[last]].reshape(n)
+    x0 = before[: strand_offsets[last] - a0].reshape(n)
+    for i in range(n):
+        u[i] += (x[i] - x0[i]) * inv_h
+    flagged = 0
     for s in range(first, last):
-        longest = max(longest, strand_offsets[s + 1] - strand_offsets[s])
-    return np.empty((longest, 3), dtype=pos.dtype)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def keep_strand(pos, a, b, before):  # outputs: before (at least b - a, 3)
-    """Copy strand a..b-1's positions (before the post-step stages move them)."""
-    for i in range(a, b):
-        for k in range(3):
-            before[i - a, k] = pos[i, k]
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def finish_strand(pos, vel, before, a, b, inv_h):  # outputs: vel (strand a..b-1)
-    """After a strand's post-step stages: v += (x - x_before) * inv_h, then 1 if any of
-    its values is non-finite, else 0 (the guard resets that strand)."""
-    for i in range(a, b):
-        for k in range(3):
-            vel[i, k] += (pos[i, k] - before[i - a, k]) * inv_h
-    return 0 if strand_is_finite(pos, vel, a, b) else 1
+        bad = 0
+        for i in range(3 * (strand_offsets[s] - a0), 3 * (strand_offsets[s + 1] - a0)):
+            # x * 0 is NaN for an infinite or NaN x, else 0 (no branch: vectorises)
+            bad |= x[i] * 0.0 + u[i] * 0.0 != 0.0
+        out_bad[s] = bad
+        flagged += bad
+    return flagged
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)

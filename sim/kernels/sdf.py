@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from sim.kernels.bsp import BspTree, bsp_classify_point, build_bsp_tree
-from sim.kernels.constraints import finish_strand, keep_strand, strand_buffer, sweep_goes_on
+from sim.kernels.constraints import finish_strands, follow_leader
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -472,50 +472,70 @@ def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin, out_point):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sweep_sdf(
-    vertex_pos, vertex_inv_mass, rest_length, tolerance, a, b, iterations, base_rot,
-    base_pos, sdf_origin, sdf_spacing, sdf_values, margin, point,
-):  # fmt: skip  # outputs: vertex_pos (rows a..b-1)
-    """Push-out and length steps for vertices a..b-1, as `bsp._sweep_bsp` with the SDF's
-    push: returns (largest push [m], pushes). With ``tolerance`` 0 each free vertex is
-    pushed once (`collide_sdf`); otherwise a..b-1 is one strand swept root to tip."""
+    vertex_pos, vertex_inv_mass, rest_length, tolerance, offsets, first, last, iterations,
+    base_rot, base_pos, sdf_origin, sdf_spacing, sdf_values, margin, point,
+):  # fmt: skip  # outputs: vertex_pos (rows offsets[first] .. offsets[last] - 1)
+    """Push-out and length steps for the vertex ranges offsets[s]..offsets[s+1]-1 of
+    s in first..last-1, as `bsp._sweep_bsp` with the SDF's push: returns (largest push
+    [m], pushes). With ``tolerance`` 0 each free vertex is pushed once (`collide_sdf`);
+    otherwise each range is one strand swept root to tip."""
     nx, ny, nz = sdf_values.shape
     hi_x = sdf_origin[0] + (nx - 1) * sdf_spacing
     hi_y = sdf_origin[1] + (ny - 1) * sdf_spacing
     hi_z = sdf_origin[2] + (nz - 1) * sdf_spacing
     depth = 0.0
     count = 0
-    for v in range(a, b):
-        free = vertex_inv_mass[v] > 0.0
-        for it in range(iterations):
-            pushed = False
-            if free:
-                wx = float(vertex_pos[v, 0]) - base_pos[0]
-                wy = float(vertex_pos[v, 1]) - base_pos[1]
-                wz = float(vertex_pos[v, 2]) - base_pos[2]
-                lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
-                ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
-                lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-                if (
-                    sdf_origin[0] <= lx <= hi_x
-                    and sdf_origin[1] <= ly <= hi_y
-                    and sdf_origin[2] <= lz <= hi_z
-                    and sdf_sample(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz) < margin
-                ):
-                    _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin, point)
-                    dx, dy, dz = point[0] - lx, point[1] - ly, point[2] - lz
-                    moved = np.sqrt(dx * dx + dy * dy + dz * dz)
-                    if moved > 0.0:
-                        # back to world coordinates: x = base_rot @ local + base_pos
-                        for k in range(3):
-                            vertex_pos[v, k] = (
-                                base_rot[k, 0] * point[0] + base_rot[k, 1] * point[1]
-                                + base_rot[k, 2] * point[2] + base_pos[k]
-                            )  # fmt: skip
-                        depth = max(depth, moved)
-                        count += 1
-                        pushed = True
-            if not sweep_goes_on(rest_length, tolerance, a, v, vertex_pos, it, pushed):
-                break
+    lengths = tolerance > 0.0
+    for s in range(first, last):
+        a = offsets[s]
+        qx, qy, qz = 0.0, 0.0, -1.0  # the parent's own segment (-z at the root)
+        jx, jy, jz = vertex_pos[a, 0], vertex_pos[a, 1], vertex_pos[a, 2]  # the parent
+        for v in range(a, offsets[s + 1]):
+            free = vertex_inv_mass[v] > 0.0
+            for it in range(iterations):
+                pushed = False
+                if free:
+                    wx = float(vertex_pos[v, 0]) - base_pos[0]
+                    wy = float(vertex_pos[v, 1]) - base_pos[1]
+                    wz = float(vertex_pos[v, 2]) - base_pos[2]
+                    lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
+                    ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
+                    lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
+                    if (
+                        sdf_origin[0] <= lx <= hi_x
+                        and sdf_origin[1] <= ly <= hi_y
+                        and sdf_origin[2] <= lz <= hi_z
+                        and sdf_sample(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz) < margin
+                    ):
+                        _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin, point)
+                        dx, dy, dz = point[0] - lx, point[1] - ly, point[2] - lz
+                        moved = np.sqrt(dx * dx + dy * dy + dz * dz)
+                        if moved > 0.0:
+                            # back to world coordinates: x = base_rot @ local + base_pos
+                            for k in range(3):
+                                vertex_pos[v, k] = (
+                                    base_rot[k, 0] * point[0] + base_rot[k, 1] * point[1]
+                                    + base_rot[k, 2] * point[2] + base_pos[k]
+                                )  # fmt: skip
+                            depth = max(depth, moved)
+                            count += 1
+                            pushed = True
+                if v == a or not lengths or (it > 0 and not pushed):
+                    break
+                go, x0, x1, x2 = follow_leader(
+                    rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz,
+                    vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2],
+                )  # fmt: skip
+                if not go:
+                    break
+                vertex_pos[v, 0] = x0
+                vertex_pos[v, 1] = x1
+                vertex_pos[v, 2] = x2
+            if v > a:
+                qx = vertex_pos[v, 0] - jx
+                qy = vertex_pos[v, 1] - jy
+                qz = vertex_pos[v, 2] - jz
+            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
     return depth, count
 
 
@@ -557,9 +577,8 @@ def collide_sdf(
     for p in prange(partition_vertex_offsets.shape[0] - 1):
         point = np.empty(3)
         depth, count = _sweep_sdf(
-            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets[p],
-            partition_vertex_offsets[p + 1], 1, base_rot, base_pos, sdf_origin, sdf_spacing,
-            sdf_values, margin, point,
+            vertex_pos, vertex_inv_mass, no_lengths, 0.0, partition_vertex_offsets, p, p + 1,
+            1, base_rot, base_pos, sdf_origin, sdf_spacing, sdf_values, margin, point,
         )  # fmt: skip
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
@@ -596,23 +615,15 @@ def collide_constrain_sdf(
         first = partition_strand_offsets[p]
         last = partition_strand_offsets[p + 1]
         point = np.empty(3)
-        before = strand_buffer(strand_offsets, first, last, vertex_pos)
-        depth = 0.0
-        count = 0
-        for s in range(first, last):
-            a = strand_offsets[s]
-            b = strand_offsets[s + 1]
-            keep_strand(vertex_pos, a, b, before)
-            d, c = _sweep_sdf(
-                vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, a, b,
-                iterations, base_rot, base_pos, sdf_origin, sdf_spacing, sdf_values, margin,
-                point,
-            )  # fmt: skip
-            depth = max(depth, d)
-            count += c
-            flag = finish_strand(vertex_pos, vertex_vel, before, a, b, inv_h)
-            out_bad[s] = flag  # outputs
-            bad_count += flag
+        before = vertex_pos[strand_offsets[first] : strand_offsets[last]].copy()
+        depth, count = _sweep_sdf(
+            vertex_pos, vertex_inv_mass, segment_rest_length, length_tolerance, strand_offsets,
+            first, last, iterations, base_rot, base_pos, sdf_origin, sdf_spacing, sdf_values,
+            margin, point,
+        )  # fmt: skip
+        bad_count += finish_strands(
+            strand_offsets, first, last, vertex_pos, vertex_vel, before, inv_h, out_bad
+        )
         out_depth[p] = depth  # outputs
         out_count[p] = count  # outputs
     return bad_count

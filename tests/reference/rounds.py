@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from numba import njit, prange
 
-from sim.kernels.constraints import length_step
+from sim.kernels.constraints import follow_leader
 
 
 @njit(cache=True, nogil=True)
@@ -18,7 +18,21 @@ def project_strand_lengths(rest_length, tolerance, a, b, pos):  # outputs: pos (
     how many vertices it moved."""
     count = 0
     for v in range(a + 1, b):
-        count += length_step(rest_length, tolerance, a, v, pos)
+        j = v - 1
+        qx, qy, qz = 0.0, 0.0, -1.0  # the parent's own segment (-z at the root)
+        if j > a:
+            qx = pos[j, 0] - pos[j - 1, 0]
+            qy = pos[j, 1] - pos[j - 1, 1]
+            qz = pos[j, 2] - pos[j - 1, 2]
+        move, x, y, z = follow_leader(
+            rest_length[j], tolerance, qx, qy, qz, pos[j, 0], pos[j, 1], pos[j, 2],
+            pos[v, 0], pos[v, 1], pos[v, 2],
+        )  # fmt: skip
+        if move:
+            pos[v, 0] = x
+            pos[v, 1] = y
+            pos[v, 2] = z
+            count += 1
     return count
 
 
