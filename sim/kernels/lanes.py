@@ -210,7 +210,7 @@ def lane_edges(q, x, nl, n, w):  # outputs: w rows W_T .. W_TENSION (0 .. n-1; n
 @njit(cache=True, nogil=True, error_model="numpy")
 def finish_lanes(q, tolerance, inv_h, nl, n, x, bad):  # outputs: x (positions, velocities), bad
     """The post-step stages of a scene without a collider, in the solver's pass, lane by
-    lane: constraints.length_step root to tip within tolerance (0: none) with the velocity
+    lane: constraints.follow_leader root to tip within tolerance (0: none) with the velocity
     taking the move / h, then the non-finite flag of each lane (bad, (nl,) uint8).
 
     A flat (vectorised) pass first checks every segment and value: the sweep moves nothing
