@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strands, follow_leader
+from sim.kernels.constraints import finish_strands, follow_leader, next_parent
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -42,6 +42,7 @@ __all__ = [
     "BSP_MAX_DEPTH",
     "BSP_SOLID",
     "BspTree",
+    "bsp_cell_index",
     "bsp_cell_node",
     "bsp_classify_point",
     "bsp_classify_points",
@@ -449,25 +450,6 @@ def bsp_classify_point(
     return node == BSP_SOLID
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _solid_leaf_parent(node_plane, node_front, node_back, start, x, y, z):
-    """Like bsp_classify_point, but walks from ``start`` (a node the point's walk
-    passes) and returns the node whose SOLID child holds the point (its plane is a face
-    plane the point lies behind), or -1 if the point is outside."""
-    node = start
-    parent = -1
-    while node >= 0:
-        s = (
-            node_plane[node, 0] * x
-            + node_plane[node, 1] * y
-            + node_plane[node, 2] * z
-            - node_plane[node, 3]
-        )
-        parent = node
-        node = node_front[node] if s >= -BSP_EPS else node_back[node]
-    return parent if node == BSP_SOLID else -1
-
-
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def bsp_classify_points(
     node_plane: np.ndarray,
@@ -678,6 +660,21 @@ def _cannot_exit_before(path, count, dx, dy, dz, limit):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def bsp_cell_index(ox, oy, oz, inv_size, nx, ny, nz, x, y, z):
+    """(inside the early-out grid, cell indices i, j, k) of the point (x, y, z) [m] for a
+    grid of nx x ny x nz cells of 1 / inv_size from (ox, oy, oz); a non-finite point is
+    outside. Scalars only: the sweeps call it per vertex."""
+    fx = (x - ox) * inv_size
+    fy = (y - oy) * inv_size
+    fz = (z - oz) * inv_size
+    # & rather than `and`: no branch per comparison (NaN fails every one)
+    inside = (fx >= 0.0) & (fx < nx) & (fy >= 0.0) & (fy < ny) & (fz >= 0.0) & (fz < nz)
+    if not inside:
+        return False, 0, 0, 0
+    return True, int(fx), int(fy), int(fz)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def bsp_cell_node(
     cell_origin: np.ndarray,
     cell_inv_size: float,
@@ -689,14 +686,11 @@ def bsp_cell_node(
     """-1 if the point (x, y, z) [m] is surely outside the solid (it lies outside the
     early-out grid or in a cell marked -1, see :class:`BspTree`), else the node its
     walk may start at. A non-finite point is outside too (the guard resets its strand)."""
-    fx = (x - cell_origin[0]) * cell_inv_size
-    fy = (y - cell_origin[1]) * cell_inv_size
-    fz = (z - cell_origin[2]) * cell_inv_size
     nx, ny, nz = cell_node.shape
-    # & rather than `and`: no branch per comparison (NaN fails every one)
-    if not ((fx >= 0.0) & (fx < nx) & (fy >= 0.0) & (fy < ny) & (fz >= 0.0) & (fz < nz)):
-        return -1
-    return cell_node[int(fx), int(fy), int(fz)]
+    inside, i, j, k = bsp_cell_index(
+        cell_origin[0], cell_origin[1], cell_origin[2], cell_inv_size, nx, ny, nz, x, y, z
+    )
+    return cell_node[i, j, k] if inside else -1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -735,13 +729,13 @@ def _sweep_bsp(
                     lx = base_rot[0, 0] * wx + base_rot[1, 0] * wy + base_rot[2, 0] * wz
                     ly = base_rot[0, 1] * wx + base_rot[1, 1] * wy + base_rot[2, 1] * wz
                     lz = base_rot[0, 2] * wx + base_rot[1, 2] * wy + base_rot[2, 2] * wz
-                    # bsp_cell_node, then _solid_leaf_parent from the cell's node
-                    fx = (lx - ox) * cell_inv_size
-                    fy = (ly - oy) * cell_inv_size
-                    fz = (lz - oz) * cell_inv_size
-                    node = -1
-                    if (fx >= 0.0) & (fx < cx) & (fy >= 0.0) & (fy < cy) & (fz >= 0.0) & (fz < cz):
-                        node = cell_node[int(fx), int(fy), int(fz)]
+                    # bsp_cell_node, then the walk from the cell's node: leaf_parent is
+                    # the node whose SOLID child holds the point (its plane is a face
+                    # plane the point lies behind), or -1 if the point is outside
+                    inside, ci, cj, ck = bsp_cell_index(
+                        ox, oy, oz, cell_inv_size, cx, cy, cz, lx, ly, lz
+                    )
+                    node = cell_node[ci, cj, ck] if inside else -1
                     leaf_parent = -1
                     while node >= 0:
                         sd = (
@@ -804,11 +798,10 @@ def _sweep_bsp(
                 vertex_pos[v, 0] = x0
                 vertex_pos[v, 1] = x1
                 vertex_pos[v, 2] = x2
-            if v > a:
-                qx = vertex_pos[v, 0] - jx
-                qy = vertex_pos[v, 1] - jy
-                qz = vertex_pos[v, 2] - jz
-            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
+            qx, qy, qz, jx, jy, jz = next_parent(
+                v == a, qx, qy, qz, jx, jy, jz, vertex_pos[v, 0], vertex_pos[v, 1],
+                vertex_pos[v, 2],
+            )  # fmt: skip
     return depth, count
 
 

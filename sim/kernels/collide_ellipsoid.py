@@ -39,7 +39,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strands, follow_leader
+from sim.kernels.constraints import finish_strands, follow_leader, next_parent
 
 __all__ = [
     "closest_point_on_ellipsoid",
@@ -299,11 +299,10 @@ def _sweep(
                 vertex_pos[v, 0] = x0
                 vertex_pos[v, 1] = x1
                 vertex_pos[v, 2] = x2
-            if v > a:
-                qx = vertex_pos[v, 0] - jx
-                qy = vertex_pos[v, 1] - jy
-                qz = vertex_pos[v, 2] - jz
-            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
+            qx, qy, qz, jx, jy, jz = next_parent(
+                v == a, qx, qy, qz, jx, jy, jz, vertex_pos[v, 0], vertex_pos[v, 1],
+                vertex_pos[v, 2],
+            )  # fmt: skip
     return depth, count
 
 

@@ -12,6 +12,7 @@ __all__ = [
     "follow_leader",
     "length_target",
     "measure_strands",
+    "next_parent",
     "place_roots",
     "projection_step",
 ]
@@ -73,6 +74,16 @@ def follow_leader(rest, tolerance, qx, qy, qz, jx, jy, jz, x, y, z):
     if move:
         return True, jx + ex * f, jy + ey * f, jz + ez * f
     return False, x + 0.0, y + 0.0, z + 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def next_parent(at_root, qx, qy, qz, jx, jy, jz, x, y, z):
+    """Once a root-to-tip sweep has settled a vertex at (x, y, z) whose parent is at j:
+    the parent segment and the parent position for its child, (q, x). The root keeps q
+    (-z: follow_leader's parent segment at the root)."""
+    if at_root:
+        return qx, qy, qz, x, y, z
+    return x - jx, y - jy, z - jz, x, y, z
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from sim.kernels.bsp import BspTree, bsp_classify_point, build_bsp_tree
-from sim.kernels.constraints import finish_strands, follow_leader
+from sim.kernels.constraints import finish_strands, follow_leader, next_parent
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData
@@ -531,11 +531,10 @@ def _sweep_sdf(
                 vertex_pos[v, 0] = x0
                 vertex_pos[v, 1] = x1
                 vertex_pos[v, 2] = x2
-            if v > a:
-                qx = vertex_pos[v, 0] - jx
-                qy = vertex_pos[v, 1] - jy
-                qz = vertex_pos[v, 2] - jz
-            jx, jy, jz = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
+            qx, qy, qz, jx, jy, jz = next_parent(
+                v == a, qx, qy, qz, jx, jy, jz, vertex_pos[v, 0], vertex_pos[v, 1],
+                vertex_pos[v, 2],
+            )  # fmt: skip
     return depth, count
 
 
