@@ -372,13 +372,13 @@ class RingSubscriber:
     """
 
     def __init__(self, session: zenoh.Session, key: str, *, capacity: int = 2) -> None:
+        import zenoh
+
         if not 1 <= capacity <= 16:
             raise ValueError(f"capacity must be in [1, 16], got {capacity}")
         self.key = key
         self._kept: deque[zenoh.Sample] = deque(maxlen=capacity)
         self._ready = threading.Condition()
-        import zenoh
-
         # called on Zenoh's own thread (not "indirect": no Python thread of its own, which
         # would keep the interpreter from exiting until the subscriber is closed)
         callback = zenoh.handlers.Callback(self._on_sample, indirect=False)

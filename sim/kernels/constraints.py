@@ -89,15 +89,15 @@ def next_parent(at_root, qx, qy, qz, jx, jy, jz, x, y, z):
 @njit(cache=True, nogil=True, error_model="numpy")
 def finish_strands(strand_offsets, first, last, pos, vel, before, inv_h, out_bad):
     # outputs: vel (strands first..last-1), out_bad (first..last-1)
-    """After the post-step stages of strands first..last-1 (``before``: their positions
-    before the stages, from vertex strand_offsets[first] on): v += (x - x_before) * inv_h,
+    """After the post-step stages of strands first..last-1 (``before``: a copy of their
+    vertices' positions taken before the stages): v += (x - x_before) * inv_h,
     then out_bad[s] = 1 if strand s has a non-finite value (the guard resets it), else 0.
     Returns the number flagged."""
     a0 = strand_offsets[first]
     n = 3 * (strand_offsets[last] - a0)
     x = pos[a0 : strand_offsets[last]].reshape(n)  # flat loops vectorise
     u = vel[a0 : strand_offsets[last]].reshape(n)
-    x0 = before[: strand_offsets[last] - a0].reshape(n)
+    x0 = before.reshape(n)
     for i in range(n):
         u[i] += (x[i] - x0[i]) * inv_h
     flagged = 0
