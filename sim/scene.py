@@ -71,7 +71,7 @@ class SimulationSpec:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # [m/s^2]
     dtype: Literal["float32", "float64"] = "float32"
     partitions: int = 8
-    iterations: int = 4  # pbd constraint iterations per step
+    iterations: int = 4  # constraint iterations per step: pbd's, implicit's stretch projections
     length_tolerance: float = 0.01  # post-step |l/l0 - 1| bound; 0 disables the projection
     collision_iterations: int = 3  # push-outs per vertex at most (each then a length step)
 

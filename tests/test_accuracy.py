@@ -101,3 +101,28 @@ def test_temporal_order(integrator: str, dt: float, order: float) -> None:
     d1 = np.abs(x[0] - x[1]).max()
     d2 = np.abs(x[1] - x[2]).max()
     assert math.log2(d1 / d2) == pytest.approx(order, abs=0.2)
+
+
+def released_hair(integrator: str, dt: float, T: float = 0.2) -> np.ndarray:
+    """One real human hair (0.2 m, 32 segments, EI 4e-9 N m^2, EA 13 N) released from
+    horizontal, clamped, undamped: nearly inextensible, its tip whips round fast."""
+    doc = {
+        "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
+                       "length_tolerance": 0.0},
+        "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    sim = Simulation(parse_scene(doc))
+    sim.advance(round(T / dt))
+    return sim.state.vertex_pos.copy()
+
+
+def test_implicit_follows_released_hair() -> None:
+    """The implicit step's stretch projection: without it one linearised step lengthens
+    each rotating segment and the stiff spring's recoil drains the swing (0.51 of L at
+    1/240 s, 0.45 at 1/960 s); with it the error is first order and small."""
+    ref = released_hair("explicit", 2.5e-6)
+    err = [np.linalg.norm(released_hair("implicit", dt) - ref, axis=1).max() / 0.2
+           for dt in (1 / 240, 1 / 960)]  # fmt: skip
+    assert err[0] < 0.05 and err[1] < 0.015
+    assert math.log(err[0] / err[1], 4) == pytest.approx(1.0, abs=0.2)

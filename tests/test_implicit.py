@@ -11,7 +11,7 @@ from sim.kernels.lanes import SWEEP_LANES as LANES
 from sim.scene import parse_scene
 from sim.simulation import Simulation
 from tests.reference import forces_ref as ref
-from tests.reference.implicit_ref import implicit_step, stiffness
+from tests.reference.implicit_ref import implicit_step, project_stretch, stiffness
 
 
 def block_system(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -76,9 +76,10 @@ def test_block_cholesky_reports_indefinite() -> None:
     assert ok[0] == 1 and ok[1] == 0
 
 
+@pytest.mark.parametrize("iterations", [0, 4])
 @pytest.mark.parametrize("root", ["clamped", "spring"])
 @pytest.mark.parametrize("seed", range(3))
-def test_implicit_step_matches_dense_twin(root: str, seed: int) -> None:
+def test_implicit_step_matches_dense_twin(root: str, seed: int, iterations: int) -> None:
     doc = {
         "simulation": {"integrator": "implicit", "dt": 0.01, "dtype": "float64",
                        "length_tolerance": 0.0, "gravity": [0.0, 0.0, -9.81]},
@@ -86,6 +87,7 @@ def test_implicit_step_matches_dense_twin(root: str, seed: int) -> None:
         "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
     }  # fmt: skip
     sim = Simulation(parse_scene(doc))
+    sim.solver.iterations = iterations  # 0: the linear step alone
     m = sim.model
     rng = np.random.default_rng(seed)
     sim.state.vertex_pos[1:] += 0.01 * rng.normal(size=(7, 3))
@@ -101,6 +103,7 @@ def test_implicit_step_matches_dense_twin(root: str, seed: int) -> None:
     K = stiffness(x, rest, k, c, rd)
     x_ref, v_ref = implicit_step(x, v, (sim.root_pos[0] - x[0]) / h, m.vertex_mass,
                                  m.vertex_damping, f, K, h)  # fmt: skip
+    x_ref, v_ref = project_stretch(x, x_ref, v_ref, m.vertex_inv_mass, rest, h, iterations)
     from sim.solvers import StepInputs
 
     sim.solver.step(sim.state, StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos,

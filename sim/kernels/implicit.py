@@ -7,7 +7,9 @@ l < L; bending: the Gauss-Newton term c J^T J) and C = -df/dv (drag + damping, d
 v~ is v with each kinematic root's end-of-step velocity. Bending couples vertices two
 apart, so A is block-pentadiagonal in 3x3 blocks over the free vertices of a strand
 (a band of half-width 8 scalar rows), factored by block Cholesky in float64. Cost per
-strand is linear in its vertex count.
+strand is linear in its vertex count. Then ``iterations`` Newton steps of a projection
+(integrate.lane_project_stretch) take out the lengthening that one linearised step gives
+a rotating segment.
 
 Strands run in lane groups (sim.kernels.lanes): the forces and the per-segment and
 per-bend terms of K are flat vector loops; assembly, factorisation and the two
@@ -31,6 +33,7 @@ from sim.kernels.forces import (
     lane_bend_targets,
     lane_forces,
 )
+from sim.kernels.integrate import W_TARGET, lane_project_stretch
 from sim.kernels.lanes import (
     Q_DAMPING,
     Q_DRAG,
@@ -71,6 +74,7 @@ __all__ = [
 W_S, W_Y, W_P2 = W_FORCE_ROWS, W_FORCE_ROWS + 6, W_FORCE_ROWS + 9
 W_AB, W_BW, W_AW = W_FORCE_ROWS + 15, W_FORCE_ROWS + 24, W_FORCE_ROWS + 27
 W_IMPLICIT_ROWS = W_FORCE_ROWS + 30
+assert W_TARGET < W_IMPLICIT_ROWS  # the projection's rows lie in the implicit work rows
 
 # rows of a vertex slot of the block scratch: the diagonal block (6, lower triangle row
 # by row; its Cholesky factor in place), the blocks to vertex i-1 and i-2 (9 each,
@@ -524,6 +528,7 @@ def step_implicit(
     root_frame,
     h,
     steps,
+    iterations,
     length_tolerance,
     finish,
     work,
@@ -538,7 +543,8 @@ def step_implicit(
 ):  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel; bad
     """Linearly implicit Euler steps of every strand, in lane groups. A strand whose
     system is not positive definite keeps its explicit velocity (counted in failures).
-    ``steps``, ``finish``: as integrate.step_explicit. Returns (failures, flagged strands)."""
+    ``iterations``: Newton steps of the stretch projection per step (0: none). ``steps``, ``finish``: as
+    integrate.step_explicit. Returns (failures, flagged strands)."""
     root_dir = root_frame[:, 0]
     inv_h = 1.0 / h
     for p in prange(len(partition_group_offsets) - 1):
@@ -584,6 +590,7 @@ def step_implicit(
                     failed += 1 - ok[lane]
                     for k in range(3):
                         x[X_POS + k, lane] = root_pos[s0 + lane, k]
+                lane_project_stretch(q, inv_h, iterations, nl, n, w, x)
                 if finish:
                     finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                     for lane in range(nl):

@@ -47,7 +47,7 @@ from sim.kernels.lanes import (
     store_lanes,
 )
 
-__all__ = ["W_PBD_ROWS", "step_explicit", "step_pbd"]
+__all__ = ["W_PBD_ROWS", "lane_project_stretch", "step_explicit", "step_pbd"]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -154,6 +154,7 @@ W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_COMPLIANCE = (
     W_COMMON, W_COMMON + 1, W_COMMON + 4, W_COMMON + 5, W_COMMON + 6, W_COMMON + 7,
 )  # fmt: skip
 W_PBD_ROWS = W_COMMON + 8
+W_TARGET = W_PBD_ROWS  # the implicit step's projection targets (its work rows reach past)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -181,19 +182,18 @@ def lane_predict(q, gravity, air_weight, h, nl, n, x):  # outputs: x (positions,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_LAM, scratch)
-    """All stretch constraints of each strand at once: one Newton step of the XPBD system
-    (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, tridiagonal for a chain (neighbours
-    couple through their shared vertex: -w_{j+1} t_j . t_{j+1}), solved by the Thomas
-    algorithm, lane by lane. Gauss-Seidel needs O(n) sweeps to pass a tension along a
-    strand; this needs one."""
+def lane_solve_stretch(q, rest, inv_h2, nl, n, w, x):  # outputs: x, w (W_LAM, scratch)
+    """All stretch constraints |e_j| = rest_j of each strand at once: one Newton step of
+    the XPBD system (J M^-1 J^T + alpha~) dlam = -C - alpha~ lam, alpha~ = inv_h2 / k_j
+    (inv_h2 0: hard constraints), tridiagonal for a chain (neighbours couple through their
+    shared vertex: -w_{j+1} t_j . t_{j+1}), solved by the Thomas algorithm, lane by lane.
+    Gauss-Seidel needs O(n) sweeps to pass a tension along a strand; this needs one."""
     if n < 2:
         return
     lane_edges(q, x, nl, n, w)
     inv_mass = q[Q_INV_MASS]
     wn = inv_mass[nl:]
     stretch_k = q[Q_STRETCH]
-    rest = q[Q_REST]
     tx = w[W_T]
     ty = w[W_T + 1]
     tz = w[W_T + 2]
@@ -206,7 +206,7 @@ def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_
     upper = w[W_UPPER]
     rhs = w[W_RHS]
     for m in range((n - 1) * nl):
-        alpha = inv_h2 / stretch_k[m]
+        alpha = inv_h2 / stretch_k[m] if inv_h2 > 0.0 else 0.0
         diag[m] = inv_mass[m] + wn[m] + alpha
         rhs[m] = -(length[m] - rest[m]) - alpha * lam[m]
     for m in range((n - 2) * nl):
@@ -240,6 +240,40 @@ def lane_solve_stretch(q, inv_h2, nl, n, w, x):  # outputs: x (positions), w (W_
             xc[m] += wn[m] * rhs[m] * t[m]
         for m in range((n - 1) * nl):
             xk[m] -= inv_mass[m] * rhs[m] * t[m]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_project_stretch(q, inv_h, iterations, nl, n, w, x):  # outputs: x, w (scratch)
+    """The implicit step's projection of the stretch it did not mean (after Goldenthal et
+    al. 2007's fast projection): one linearised step moves a rotating segment along its
+    old tangent t, so the new edge e is longer than the length the step gave it, t . e,
+    by |e_perp|^2 / 2l; the next step's stiff spring takes that out together with the
+    kinetic energy it carries, and released hair lags far behind (0.45 of L at 1 ms).
+    ``iterations`` Newton steps of the constraints |e| = t . e (at least half the rest
+    length; mass-weighted, all of a strand at once: lane_solve_stretch) move the
+    vertices back, and v += (x - x_stepped) / h. Motion along the tangents is left as
+    the step made it, so the stretch spring's own dynamics are untouched. Needs the
+    tangents of the step's start in w rows W_T."""
+    rest = q[Q_REST]
+    target = w[W_TARGET]
+    x0 = x[X_POS]
+    x1 = x[X_POS + 1]
+    x2 = x[X_POS + 2]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    for m in range((n - 1) * nl):
+        along = tx[m] * (x0[m + nl] - x0[m])
+        along += ty[m] * (x1[m + nl] - x1[m]) + tz[m] * (x2[m + nl] - x2[m])
+        target[m] = max(along, 0.5 * rest[m])
+    for k in range(3):
+        for m in range(n * nl):
+            x[X_PREV + k, m] = x[X_POS + k, m]
+    for _ in range(iterations):
+        lane_solve_stretch(q, target, 0.0, nl, n, w, x)
+    for k in range(3):
+        for m in range(n * nl):
+            x[X_VEL + k, m] += (x[X_POS + k, m] - x[X_PREV + k, m]) * inv_h
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -502,7 +536,7 @@ def step_pbd(
                     w[W_LAM_BEND + 2, m] = 0.0
                     w[W_COMPLIANCE, m] = inv_h2 / q[Q_BEND, m]  # inf where no constraint
                 for _ in range(iterations):
-                    lane_solve_stretch(q, inv_h2, nl, n, w, x)
+                    lane_solve_stretch(q, q[Q_REST], inv_h2, nl, n, w, x)
                     lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
                 for k in range(3):
                     for m in range(n * nl):

@@ -28,6 +28,6 @@ SOLVERS: dict[str, type[Solver]] = {
 def make_solver(name: str, model: Model, *, iterations: int = 4) -> Solver:
     if name not in SOLVERS:
         raise ValueError(f"unknown integrator {name!r}; expected one of {', '.join(SOLVERS)}")
-    if name == "pbd":
-        return SolverPbd(model, iterations=iterations)
-    return SOLVERS[name](model)
+    if name == "explicit":
+        return SolverExplicit(model)
+    return SOLVERS[name](model, iterations=iterations)

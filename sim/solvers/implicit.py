@@ -1,4 +1,5 @@
-"""Linearly implicit backward Euler with a per-strand block-pentadiagonal Cholesky solve."""
+"""Linearly implicit backward Euler with a per-strand block-pentadiagonal Cholesky solve,
+then a fast projection of the stretch constraints."""
 
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ __all__ = ["SolverImplicit"]
 class SolverImplicit(Solver):
     name = "implicit"
 
-    def __init__(self, model: Model) -> None:
+    def __init__(self, model: Model, *, iterations: int = 4) -> None:
         super().__init__(model)
+        self.iterations = iterations
         self._lanes(work_rows=W_IMPLICIT_ROWS, state_rows=X_ROWS, lanes=SWEEP_LANES)
         P = model.partition_count
         slots = model.max_strand_vertices + 3
@@ -38,6 +40,7 @@ class SolverImplicit(Solver):
     ) -> int:
         failures, flagged = step_implicit(
             **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
+            iterations=int(self.iterations),
             chol=self.chol,
             solved=self.solved,
             failures=self.partition_failures,

@@ -48,3 +48,24 @@ def implicit_step(x, v, v_root_next, mass, damp, force, K, h):
     v_new = vt.copy()
     v_new[1:] += dv.reshape(-1, 3)
     return x + h * v_new, v_new
+
+
+def project_stretch(x_start, x, v, inv_mass, rest, h, iterations):
+    """The step's stretch projection: Newton steps of |e_j| = max(t_j . e_j, rest_j / 2)
+    (t_j the tangents at x_start, the targets fixed from the stepped x), each a dense
+    mass-weighted solve (J W J^T) dlam = -C, dx = W J^T dlam; then v += (x' - x) / h."""
+    n = len(x)
+    t0, _ = ref.tangents(x_start)
+    e = np.diff(x, axis=0)
+    target = np.maximum(np.einsum("ij,ij->i", t0, e), 0.5 * rest)
+    W = np.diag(np.repeat(inv_mass, 3))
+    y = x.copy()
+    for _ in range(iterations):
+        t, length = ref.tangents(y)
+        J = np.zeros((n - 1, 3 * n))
+        for j in range(n - 1):
+            J[j, 3 * j : 3 * j + 3] = -t[j]
+            J[j, 3 * j + 3 : 3 * j + 6] = t[j]
+        dlam = np.linalg.solve(J @ W @ J.T, -(length - target))
+        y = y + (W @ J.T @ dlam).reshape(-1, 3)
+    return y, v + (y - x) / h
