@@ -78,12 +78,16 @@ def test_first_bending_mode_within_one_percent() -> None:
     assert measured == pytest.approx(omega, rel=1e-2)
 
 
-def released_tip(integrator: str, dt: float, T: float = 0.1) -> np.ndarray:
-    """A soft strand released from horizontal (clamped), after T seconds."""
+def released_tip(
+    integrator: str, dt: float, T: float = 0.1, preset: str = "wisp", segments: int = 16
+) -> np.ndarray:
+    """A strand (default: a soft wisp of 16 segments) released from horizontal, clamped,
+    undamped, after T seconds."""
     doc = {
         "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
                        "length_tolerance": 0.0},
-        "hair": {"preset": "wisp", "length": 0.2, "segments": 16, "damping": 0.0, "drag": 0.0},
+        "hair": {"preset": preset, "length": 0.2, "segments": segments, "damping": 0.0,
+                 "drag": 0.0},
         "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
     }  # fmt: skip
     sim = Simulation(parse_scene(doc))
@@ -103,26 +107,18 @@ def test_temporal_order(integrator: str, dt: float, order: float) -> None:
     assert math.log2(d1 / d2) == pytest.approx(order, abs=0.2)
 
 
-def released_hair(integrator: str, dt: float, T: float = 0.2) -> np.ndarray:
-    """One real human hair (0.2 m, 32 segments, EI 4e-9 N m^2, EA 13 N) released from
-    horizontal, clamped, undamped: nearly inextensible, its tip whips round fast."""
-    doc = {
-        "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
-                       "length_tolerance": 0.0},
-        "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0, "drag": 0.0},
-        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
-    }  # fmt: skip
-    sim = Simulation(parse_scene(doc))
-    sim.advance(round(T / dt))
-    return sim.state.vertex_pos.copy()
-
-
 def test_implicit_follows_released_hair() -> None:
-    """The implicit step's stretch projection: without it one linearised step lengthens
-    each rotating segment and the stiff spring's recoil drains the swing (0.51 of L at
-    1/240 s, 0.45 at 1/960 s); with it the error is first order and small."""
-    ref = released_hair("explicit", 2.5e-6)
-    err = [np.linalg.norm(released_hair("implicit", dt) - ref, axis=1).max() / 0.2
+    """One real human hair (32 segments, EI 4e-9 N m^2, EA 13 N: nearly inextensible, its
+    tip whips round) under the implicit step's stretch projection: without it one
+    linearised step lengthens each turning segment and the stiff spring's recoil drains
+    the swing (0.51 of L at 1/240 s, 0.45 at 1/960 s); with it the error is first order
+    and small."""
+
+    def hair(integrator: str, dt: float) -> np.ndarray:
+        return released_tip(integrator, dt, T=0.2, preset="human", segments=32)
+
+    ref = hair("explicit", 2.5e-6)
+    err = [np.linalg.norm(hair("implicit", dt) - ref, axis=1).max() / 0.2
            for dt in (1 / 240, 1 / 960)]  # fmt: skip
     assert err[0] < 0.05 and err[1] < 0.015
     assert math.log(err[0] / err[1], 4) == pytest.approx(1.0, abs=0.2)
