@@ -33,7 +33,7 @@ from sim.kernels.forces import (
     lane_bend_targets,
     lane_forces,
 )
-from sim.kernels.integrate import W_TARGET, lane_project_stretch
+from sim.kernels.integrate import W_PROJ, lane_project_stretch
 from sim.kernels.lanes import (
     Q_DAMPING,
     Q_DRAG,
@@ -74,7 +74,7 @@ __all__ = [
 W_S, W_Y, W_P2 = W_FORCE_ROWS, W_FORCE_ROWS + 6, W_FORCE_ROWS + 9
 W_AB, W_BW, W_AW = W_FORCE_ROWS + 15, W_FORCE_ROWS + 24, W_FORCE_ROWS + 27
 W_IMPLICIT_ROWS = W_FORCE_ROWS + 30
-assert W_TARGET < W_IMPLICIT_ROWS  # the projection's rows lie in the implicit work rows
+assert W_PROJ + 3 <= W_IMPLICIT_ROWS  # the projection's rows lie in the implicit work rows
 
 # rows of a vertex slot of the block scratch: the diagonal block (6, lower triangle row
 # by row; its Cholesky factor in place), the blocks to vertex i-1 and i-2 (9 each,

@@ -154,7 +154,9 @@ W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_COMPLIANCE = (
     W_COMMON, W_COMMON + 1, W_COMMON + 4, W_COMMON + 5, W_COMMON + 6, W_COMMON + 7,
 )  # fmt: skip
 W_PBD_ROWS = W_COMMON + 8
-W_TARGET = W_PBD_ROWS  # the implicit step's projection targets (its work rows reach past)
+# the implicit step's projection: targets (1 row) and float64 positions (3); the implicit
+# work rows reach past these
+W_TARGET, W_PROJ = W_PBD_ROWS, W_PBD_ROWS + 1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -252,28 +254,32 @@ def lane_project_stretch(q, inv_h, iterations, nl, n, w, x):  # outputs: x, w (s
     ``iterations`` Newton steps of the constraints |e| = t . e (at least half the rest
     length; mass-weighted, all of a strand at once: lane_solve_stretch) move the
     vertices back, and v += (x - x_stepped) / h. Motion along the tangents is left as
-    the step made it, so the stretch spring's own dynamics are untouched. Needs the
-    tangents of the step's start in w rows W_T."""
+    the step made it, so the stretch spring's own dynamics are untouched. The moves are
+    far below a float32 position's rounding step, so they are made on float64 copies
+    (w rows W_PROJ) and the velocity takes them from there. Needs the tangents of the
+    step's start in w rows W_T."""
     rest = q[Q_REST]
     target = w[W_TARGET]
-    x0 = x[X_POS]
-    x1 = x[X_POS + 1]
-    x2 = x[X_POS + 2]
+    y = w[W_PROJ - X_POS :]  # float64 positions at rows X_POS .. X_POS + 2, as in x
     tx = w[W_T]
     ty = w[W_T + 1]
     tz = w[W_T + 2]
+    for k in range(3):
+        for m in range(n * nl):
+            y[X_POS + k, m] = x[X_POS + k, m]
+    y0 = y[X_POS]
+    y1 = y[X_POS + 1]
+    y2 = y[X_POS + 2]
     for m in range((n - 1) * nl):
-        along = tx[m] * (x0[m + nl] - x0[m])
-        along += ty[m] * (x1[m + nl] - x1[m]) + tz[m] * (x2[m + nl] - x2[m])
+        along = tx[m] * (y0[m + nl] - y0[m])
+        along += ty[m] * (y1[m + nl] - y1[m]) + tz[m] * (y2[m + nl] - y2[m])
         target[m] = max(along, 0.5 * rest[m])
-    for k in range(3):
-        for m in range(n * nl):
-            x[X_PREV + k, m] = x[X_POS + k, m]
     for _ in range(iterations):
-        lane_solve_stretch(q, target, 0.0, nl, n, w, x)
+        lane_solve_stretch(q, target, 0.0, nl, n, w, y)
     for k in range(3):
         for m in range(n * nl):
-            x[X_VEL + k, m] += (x[X_POS + k, m] - x[X_PREV + k, m]) * inv_h
+            x[X_VEL + k, m] += (y[X_POS + k, m] - x[X_POS + k, m]) * inv_h
+            x[X_POS + k, m] = y[X_POS + k, m]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
