@@ -261,6 +261,49 @@ def test_unwatched_view_draws_nothing(served: Any) -> None:
         view.close()
 
 
+def test_view_yields_to_a_late_loop(served: Any) -> None:
+    """While the loop reports missed deadlines the view spaces its hair updates out to 4 a
+    second; once the loop keeps time again the updates come back to max_rate. The loop,
+    the view and its threads are real; only the count of late frames is made up (two
+    cores cannot be made reliably late from a test)."""
+    from web.app import YIELD_MAX_INTERVAL_S, View
+
+    class LateSource:
+        sinks = served.loop.sinks
+        behind = True
+        late = 0
+
+        def info(self) -> dict[str, Any]:
+            return served.loop.info()
+
+        def stats(self) -> dict[str, Any]:
+            out = dict(served.loop.stats())
+            self.late += 5 if self.behind else 0  # five frames missed per half second
+            out["late_frames"], out["skipped_periods"] = self.late, 0
+            return out
+
+        def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+            return served.loop.submit_command(obj)
+
+    def rate(seconds: float) -> float:
+        n0, t0 = view.updates, time.monotonic()
+        time.sleep(seconds)
+        return (view.updates - n0) / (time.monotonic() - t0)
+
+    source = LateSource()
+    view = View(source, port=0, idle_when_unwatched=False)
+    try:
+        _wait(lambda: view.updates > 10, 10, "hair updates")
+        assert rate(1.0) > 8  # the tiny scene draws far faster than 4 a second
+        _wait(lambda: view.yield_interval == YIELD_MAX_INTERVAL_S, 10, "yielding")
+        assert rate(2.0) <= 1.0 / YIELD_MAX_INTERVAL_S + 0.6
+        source.behind = False
+        _wait(lambda: view.yield_interval == 0.0, 20, "back to max_rate")
+        assert rate(1.0) > 8
+    finally:
+        view.close()
+
+
 def test_view_binds_loopback_on_a_free_port_and_draws(served: Any) -> None:
     view = served.view
     assert view.url == f"http://127.0.0.1:{view.port}" and view.port > 0

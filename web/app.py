@@ -57,6 +57,9 @@ log = logging.getLogger("hairsim.web")
 # [s] longest wait for a page to take the previous hair update before the next (a safety
 # valve: the pages' send cursors are read from a private structure of viser's).
 CATCH_UP_TIMEOUT_S = 5.0
+# [s] the widest spacing of hair updates while the loop misses its deadlines: the view
+# yields to the simulation down to 4 updates a second
+YIELD_MAX_INTERVAL_S = 0.25
 DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the camera
 
 
@@ -161,7 +164,8 @@ class View:
         shade_interval: seconds between colour updates while the hair moves.
         thickness: hair line thickness [pixels] (screen units: a strand never thins below
             its colour's full strength, which thin world-unit lines do against the background).
-        max_rate: hair updates per second at most (the newest frame is drawn).
+        max_rate: hair updates per second at most (the newest frame is drawn); fewer,
+            down to 4 a second, while the loop misses its deadlines (`_yield_to_loop`).
         idle_when_unwatched: draw nothing while no page is connected.
 
     Attributes:
@@ -195,6 +199,9 @@ class View:
         if not max_rate > 0:
             raise ValueError(f"max_rate must be > 0, got {max_rate}")
         self.min_interval = 1.0 / float(max_rate)
+        self.yield_interval = 0.0  # [s] extra spacing while the loop is late (_yield_to_loop)
+        self._late_seen: int | None = None
+        self._updates_seen = 0
         self.idle_when_unwatched = bool(idle_when_unwatched)
         self._parked: Frame | None = None
         self._last_message_id: int | None = None
@@ -440,7 +447,7 @@ class View:
         """
         last = -1e9
         while not self._closed.is_set():
-            wait = last + self.min_interval - time.monotonic()
+            wait = last + max(self.min_interval, self.yield_interval) - time.monotonic()
             if wait > 0 and self._closed.wait(wait):
                 return
             self._wait_for_clients()
@@ -462,6 +469,30 @@ class View:
                         self._draw_errors,
                         exc,
                     )
+
+    def _yield_to_loop(self, stats: dict[str, Any]) -> None:
+        """Space the hair updates out while the loop misses its frame deadlines, and close
+        them up again while it keeps them (called every half second with the source's
+        stats). On shared cores the view (splines, viser's serialisation, a websocket
+        send per page) and the pages' own rendering take CPU from the loop, and the
+        simulation comes first: two or more late frames in a half second in which the
+        view drew double the spacing (up to YIELD_MAX_INTERVAL_S), a half second with none
+        shrinks it by a fifth (back to max_rate). Sources without ``late_frames`` (a
+        replay) never make it yield."""
+        late = int(stats.get("late_frames", 0)) + int(stats.get("skipped_periods", 0))
+        previous, self._late_seen = self._late_seen, late
+        drew = self.updates > self._updates_seen
+        self._updates_seen = self.updates
+        if previous is None or stats.get("paused"):
+            return
+        missed = late - previous
+        if missed >= 2 and drew:
+            widened = max(2.0 * self.yield_interval, self.min_interval, 1.0 / 30.0)
+            self.yield_interval = min(widened, YIELD_MAX_INTERVAL_S)
+        elif missed == 0:
+            self.yield_interval *= 0.8
+            if self.yield_interval < self.min_interval:
+                self.yield_interval = 0.0
 
     def _send_cursor_lag(self) -> int:
         """Messages between the last hair update and the *fastest* page's send cursor (0:
@@ -544,6 +575,7 @@ class View:
                 if seq is not None and seq != self._info_seq:
                     self._info_seq = seq
                     self._info_stale.set()  # colours or layout changed (any client)
+                self._yield_to_loop(stats)
                 stats["view_ups"] = self.updates_per_second()
                 self.controls.set_stats(stats)
                 if time.monotonic() - last_sync > 0.5:
