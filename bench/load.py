@@ -1,7 +1,7 @@
 """Load: eight browser tabs and eight Zenoh subscribers (one stalled) on the default scene.
 
     uv run python -m bench.load [--scene head] [--seconds 10] [--cycles 2] [--tabs 8]
-                                [--subscribers 8] [--nice 19] [--json]
+                                [--subscribers 8] [--clients idle|normal] [--json]
 
 SCENE runs as `hairsim serve` runs it: a `server.loop.Loop` published by a `server.bus.Bus`
 on a loopback peer session, with the browser view (`web.app.start_view`) in the same
@@ -11,11 +11,13 @@ processes reading every frame they get from a ring channel; the last one is stop
 SIGSTOP once subscribed, so it stalls with its socket full). The figure is the loop's
 median frame rate loaded against solo (target, issue 8: at least 95 %).
 
-On this 2-core machine the clients share the cores with the loop, which runs flat out
-when the scene cannot keep real time. --nice (default 19) runs the browser and the
-subscribers at that niceness, standing for clients on other machines: what is left is
-what the clients cost the server itself (view updates, websocket and Zenoh sends, a
-stalled peer). --nice 0 measures the clients competing for the same cores.
+On this 2-core machine the clients share the cores with the loop. --clients idle (the
+default) runs the browser and the subscribers under SCHED_IDLE (`chrt --idle 0`, which
+every chromium process inherits; chromium resets the niceness of its renderer and GPU
+processes, so `nice` does not hold it back), standing for clients on other machines:
+what is left is what the clients cost the server itself (view updates, websocket and
+Zenoh sends, a stalled peer). --clients normal measures the clients competing for the
+same cores at the loop's priority.
 """
 
 from __future__ import annotations
@@ -46,15 +48,22 @@ def _rate(loop: Any, seconds: float) -> float:
     return (loop.frames - f0) / (time.perf_counter() - t0)
 
 
-def _chromium_wrapper(directory: Path, nice: int) -> str:
-    """An executable that starts Debian chromium at niceness `nice` (playwright runs it)."""
+def _client_prefix(idle: bool) -> list[str]:
+    """The command prefix that runs a client process under SCHED_IDLE (or as it is)."""
+    return ["chrt", "--idle", "0"] if idle else []
+
+
+def _chromium_wrapper(directory: Path, idle: bool) -> str:
+    """An executable that starts Debian chromium (under SCHED_IDLE if `idle`; playwright
+    runs it)."""
     import shutil
 
     exe = shutil.which("chromium")
     if exe is None:
         raise SystemExit("bench.load: Debian chromium not found (apt-get install chromium)")
-    wrapper = directory / "chromium-nice"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n {int(nice)} {exe} "$@"\n')
+    wrapper = directory / "chromium-client"
+    prefix = " ".join(_client_prefix(idle))
+    wrapper.write_text(f'#!/bin/sh\nexec {prefix} {exe} "$@"\n')
     wrapper.chmod(0o755)
     return str(wrapper)
 
@@ -90,7 +99,7 @@ def run(
     cycles: int,
     tabs: int,
     subscribers: int,
-    nice: int,
+    idle: bool,
     view_process: bool = False,
 ) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
@@ -123,7 +132,7 @@ def run(
     else:  # as `hairsim serve` runs it: the view in the loop's process
         view = start_view(loop, port=0)
         url = view.url
-    command = ["nice", "-n", str(nice), sys.executable, "-c", textwrap.dedent(SUBSCRIBER)]
+    command = [*_client_prefix(idle), sys.executable, "-c", textwrap.dedent(SUBSCRIBER)]
     children = [
         subprocess.Popen(
             [*command, endpoint, bus.keys.frame],
@@ -149,7 +158,7 @@ def run(
         time.sleep(2.0)
         with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
             browser = p.chromium.launch(
-                executable_path=_chromium_wrapper(Path(tmp), nice),
+                executable_path=_chromium_wrapper(Path(tmp), idle),
                 args=CHROMIUM_ARGS,
                 headless=True,
             )
@@ -206,7 +215,7 @@ def run(
         "tabs_showing_the_scene": shown,
         "subscribers": subscribers,
         "stalled_subscribers": 1 if subscribers else 0,
-        "nice": nice,
+        "clients": "idle" if idle else "normal",
         "seconds": seconds,
         "cycles": cycles,
         "fps_solo": solo,
@@ -231,7 +240,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cycles", type=int, default=2)
     p.add_argument("--tabs", type=int, default=8)
     p.add_argument("--subscribers", type=int, default=8)
-    p.add_argument("--nice", type=int, default=19)
+    p.add_argument(
+        "--clients",
+        choices=("idle", "normal"),
+        default="idle",
+        help="the clients' scheduling: SCHED_IDLE (standing for other machines) or as the loop",
+    )
     p.add_argument(
         "--view-process",
         action="store_true",
@@ -240,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     r = run(
-        args.scene, args.seconds, args.cycles, args.tabs, args.subscribers, args.nice,
+        args.scene, args.seconds, args.cycles, args.tabs, args.subscribers,
+        args.clients == "idle",
         view_process=args.view_process,
     )  # fmt: skip
     if args.json:
