@@ -184,8 +184,11 @@ def run(
                     file=sys.stderr,
                     flush=True,
                 )
+                # the starved tabs close only once the loop leaves them CPU: pause it
+                loop.submit_command({"pause": True})
                 for page in pages:
                     page.close()
+                loop.submit_command({"resume": True})
                 time.sleep(1.0)
             browser.close()
     finally:

@@ -543,8 +543,9 @@ def step_implicit(
 ):  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel; bad
     """Linearly implicit Euler steps of every strand, in lane groups. A strand whose
     system is not positive definite keeps its explicit velocity (counted in failures).
-    ``iterations``: Newton steps of the stretch projection per step (0: none). ``steps``, ``finish``: as
-    integrate.step_explicit. Returns (failures, flagged strands)."""
+    ``iterations``: Newton steps of the stretch projection per step (0: none).
+    ``steps``, ``finish``: as integrate.step_explicit. Returns (failures, flagged
+    strands)."""
     root_dir = root_frame[:, 0]
     inv_h = 1.0 / h
     for p in prange(len(partition_group_offsets) - 1):

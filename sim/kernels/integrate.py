@@ -258,6 +258,8 @@ def lane_project_stretch(q, inv_h, iterations, nl, n, w, x):  # outputs: x, w (s
     far below a float32 position's rounding step, so they are made on float64 copies
     (w rows W_PROJ) and the velocity takes them from there. Needs the tangents of the
     step's start in w rows W_T."""
+    if iterations < 1:
+        return
     rest = q[Q_REST]
     target = w[W_TARGET]
     y = w[W_PROJ - X_POS :]  # float64 positions at rows X_POS .. X_POS + 2, as in x
