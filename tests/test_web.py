@@ -238,22 +238,27 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         session.close()
 
 
+class LoopSource:
+    """A view source that hands everything to a running loop (a second view on it)."""
+
+    def __init__(self, loop: Any) -> None:
+        self.loop = loop
+        self.sinks = loop.sinks
+
+    def info(self) -> dict[str, Any]:
+        return self.loop.info()
+
+    def stats(self) -> dict[str, Any]:
+        return self.loop.stats()
+
+    def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
+        return self.loop.submit_command(obj)
+
+
 def test_unwatched_view_draws_nothing(served: Any) -> None:
     from web.app import View
 
-    class Source:
-        sinks = served.loop.sinks
-
-        def info(self) -> dict[str, Any]:
-            return served.loop.info()
-
-        def stats(self) -> dict[str, Any]:
-            return served.loop.stats()
-
-        def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
-            return served.loop.submit_command(obj)
-
-    view = View(Source(), port=0)
+    view = View(LoopSource(served.loop), port=0)
     try:
         _wait(lambda: view._sink.offered > 10, 10, "frames offered")
         assert view.updates == 0 and view._parked is not None
@@ -268,29 +273,22 @@ def test_view_yields_to_a_late_loop(served: Any) -> None:
     cores cannot be made reliably late from a test)."""
     from web.app import YIELD_MAX_INTERVAL_S, View
 
-    class LateSource:
-        sinks = served.loop.sinks
+    class LateSource(LoopSource):
         behind = True
         late = 0
 
-        def info(self) -> dict[str, Any]:
-            return served.loop.info()
-
         def stats(self) -> dict[str, Any]:
-            out = dict(served.loop.stats())
+            out = dict(super().stats())
             self.late += 5 if self.behind else 0  # five frames missed per half second
             out["late_frames"], out["skipped_periods"] = self.late, 0
             return out
-
-        def submit_command(self, obj: dict[str, Any]) -> dict[str, Any]:
-            return served.loop.submit_command(obj)
 
     def rate(seconds: float) -> float:
         n0, t0 = view.updates, time.monotonic()
         time.sleep(seconds)
         return (view.updates - n0) / (time.monotonic() - t0)
 
-    source = LateSource()
+    source = LateSource(served.loop)
     view = View(source, port=0, idle_when_unwatched=False)
     try:
         _wait(lambda: view.updates > 10, 10, "hair updates")

@@ -57,9 +57,9 @@ log = logging.getLogger("hairsim.web")
 # [s] longest wait for a page to take the previous hair update before the next (a safety
 # valve: the pages' send cursors are read from a private structure of viser's).
 CATCH_UP_TIMEOUT_S = 5.0
-# [s] the widest spacing of hair updates while the loop misses its deadlines: the view
-# yields to the simulation down to 4 updates a second
-YIELD_MAX_INTERVAL_S = 0.25
+# [s] the spacing of hair updates while the loop misses its deadlines: the view yields to
+# the simulation from 30 updates a second (its first step) down to 4
+YIELD_MIN_INTERVAL_S, YIELD_MAX_INTERVAL_S = 1.0 / 30.0, 0.25
 DEFAULT_CAMERA_DIR = np.array([1.0, -0.45, 0.3])  # from the target towards the camera
 
 
@@ -487,7 +487,7 @@ class View:
             return
         missed = late - previous
         if missed >= 2 and drew:
-            widened = max(2.0 * self.yield_interval, self.min_interval, 1.0 / 30.0)
+            widened = max(2.0 * self.yield_interval, self.min_interval, YIELD_MIN_INTERVAL_S)
             self.yield_interval = min(widened, YIELD_MAX_INTERVAL_S)
         elif missed == 0:
             self.yield_interval *= 0.8
