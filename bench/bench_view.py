@@ -6,14 +6,16 @@
 Part 1, the view path alone: frames of an ellipsoid head with STRANDS x VERTICES
 (recorded from a short run, then offered in a cycle at 60 Hz by a feeder thread, so
 the figure does not depend on how fast the engine is on this machine) go to a `View`;
-headless Debian chromium (software WebGL, flags of DESIGN §6) opens the page. An init
-script counts, inside the page, the websocket messages and bytes that arrive and the
-animation frames drawn (requestAnimationFrame). Reported: hair updates per second
-arriving in the page (messages at least half the size of one update), bytes per update,
-the rendered frame rate, and the server-side cost of one update: the wall time of
-`View.draw` (spline sampling, segments, colours when due, viser's copies) and the
-Python process's CPU time per update (that plus viser's serialisation and socket
-writes on its event-loop thread).
+headless Debian chromium (software WebGL, flags of DESIGN §6), driven over the DevTools
+protocol by `bench.cdp` (not playwright, which copies every websocket frame the page
+gets to its driver), opens the page. An init script counts, inside the page, the
+websocket messages and bytes that arrive (in viser's websocket worker, against the
+worker's clock) and the animation frames drawn (requestAnimationFrame). Reported: hair
+updates per second arriving in the page (messages at least half the size of one
+update), bytes per update, the rendered frame rate, and the server-side cost of one
+update: the wall time of `View.draw` (spline sampling, segments, colours when due,
+viser's copies) and the Python process's CPU time per update (that plus viser's
+serialisation and socket writes on its event-loop thread).
 
 Part 2, loop slowdown: the real `server.loop.Loop` on the same scene, measured alone,
 with a view attached (no page), and with the view and one page, for SECONDS each;
@@ -24,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import threading
 import time
@@ -44,7 +45,7 @@ CHROMIUM_ARGS = [
 COUNTER_JS = """
 (() => {
   const stats = { batches: 0, hair: 0, points: 0, pointsBytes: 0, raf: 0, types: {},
-                  ws: { messages: 0, bytes: 0, big: 0 } };
+                  ws: { messages: 0, bytes: 0, big: 0, t: 0 } };
   window.__hairsim = stats;
   // Runs first inside viser's websocket worker: counts what arrives on the socket.
   const prelude = `
@@ -60,7 +61,10 @@ COUNTER_JS = """
     };
     self.WebSocket.prototype = __WS.prototype;
     Object.assign(self.WebSocket, __WS);
-    setInterval(() => self.postMessage({ type: "__hairsim_counts", counts: __c }), 200);
+    setInterval(() => {  // t: the worker's clock when it counted (the page may read it late)
+      __c.t = performance.now();
+      self.postMessage({ type: "__hairsim_counts", counts: __c });
+    }, 200);
   `;
   const Native = window.Worker;
   window.Worker = function (url, options) {
@@ -172,19 +176,27 @@ class FrameFeeder:
         self._thread.join(timeout=2)
 
 
-def _launch(playwright: Any) -> Any:
-    exe = shutil.which("chromium")
-    if exe is None:
-        raise SystemExit("bench_view: Debian chromium not found (apt-get install chromium)")
-    return playwright.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+def _launch() -> Any:
+    """Headless Debian chromium over the DevTools protocol (`bench.cdp`: playwright would
+    copy every hair update the page receives to its driver and to this process)."""
+    from bench.cdp import Browser, BrowserError
+
+    try:
+        return Browser(CHROMIUM_ARGS)
+    except BrowserError as exc:
+        raise SystemExit(f"bench_view: {exc}") from None
+
+
+COUNTS_JS = (
+    "(() => { const s = window.__hairsim; return {hair: s.hair, points: s.points, "
+    "bytes: s.pointsBytes, batches: s.batches, raf: s.raf, t: performance.now(), "
+    "types: s.types, ws: {...s.ws}}; })()"
+)
+HAIR_ARRIVED_JS = "window.__hairsim !== undefined && window.__hairsim.hair > 2"
 
 
 def _page_counts(page: Any) -> dict[str, Any]:
-    return page.evaluate(
-        "() => { const s = window.__hairsim; return {hair: s.hair, points: s.points, "
-        "bytes: s.pointsBytes, batches: s.batches, raf: s.raf, t: performance.now(), "
-        "types: s.types, ws: {...s.ws}}; }"
-    )
+    return dict(page.evaluate(COUNTS_JS))
 
 
 def measure_view(
@@ -195,8 +207,6 @@ def measure_view(
     viewport: tuple[int, int] = (1000, 700),
 ) -> dict[str, Any]:
     """Part 1: updates/s arriving in the page, bytes per update, rendered fps, server cost."""
-    from playwright.sync_api import sync_playwright
-
     from web.app import View
 
     sim = make_simulation(strands, vertices)
@@ -208,14 +218,13 @@ def measure_view(
     update_bytes = geometry.segment_count * 2 * 3 * 4
     feeder.start()
     try:
-        with sync_playwright() as p:
-            browser = _launch(p)
-            page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
-            page.add_init_script(counter_js(update_bytes // 2))
-            page.goto(view.url)
-            page.wait_for_function(
-                "() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000
-            )
+        with _launch() as browser:
+            page = browser.new_page(
+                view.url, width=viewport[0], height=viewport[1],
+                init_script=counter_js(update_bytes // 2),
+            )  # fmt: skip
+            if not page.wait_for(HAIR_ARRIVED_JS, timeout=60.0):
+                raise SystemExit("bench_view: the page got no hair updates within 60 s")
             time.sleep(2.0)  # past the initial scene
             a = _page_counts(page)
             u0, s0, w0 = view.updates, view.update_seconds, time.perf_counter()
@@ -224,11 +233,13 @@ def measure_view(
             c1 = time.process_time()
             u1, s1, w1 = view.updates, view.update_seconds, time.perf_counter()
             b = _page_counts(page)
-            browser.close()
     finally:
         view.close()
         feeder.stop()
+    # the socket counts against the worker's own clock: the page's main thread renders for
+    # seconds at a time in software WebGL, and reads them (and takes its batches) late
     span = (b["t"] - a["t"]) / 1000.0
+    ws_span = (b["ws"]["t"] - a["ws"]["t"]) / 1000.0
     hair = b["hair"] - a["hair"]
     return {
         "strands": strands,
@@ -243,12 +254,11 @@ def measure_view(
         "process_cpu_ms_per_update": 1e3 * (c1 - c0) / max(u1 - u0, 1),
         "process_cpu_cores": (c1 - c0) / (w1 - w0),
         "points_bytes_per_update": update_bytes,
-        "page_hair_updates_per_s": hair / span,
+        # arriving in the page: hair messages on the socket, counted in viser's worker
+        "page_hair_updates_per_s": (b["ws"]["big"] - a["ws"]["big"]) / ws_span,
+        "socket_messages_per_s": (b["ws"]["messages"] - a["ws"]["messages"]) / ws_span,
+        "socket_bytes_per_s": (b["ws"]["bytes"] - a["ws"]["bytes"]) / ws_span,
         "page_points_bytes_per_update": (b["bytes"] - a["bytes"]) / max(hair, 1),
-        "page_batches_per_s": (b["batches"] - a["batches"]) / span,
-        "socket_messages_per_s": (b["ws"]["messages"] - a["ws"]["messages"]) / span,
-        "socket_hair_messages_per_s": (b["ws"]["big"] - a["ws"]["big"]) / span,
-        "socket_bytes_per_s": (b["ws"]["bytes"] - a["ws"]["bytes"]) / span,
         "rendered_fps": (b["raf"] - a["raf"]) / span,
         "message_types": b["types"],
         "seconds": span,
@@ -271,8 +281,6 @@ def _loop_rate(loop: Any, seconds: float) -> dict[str, float]:
 
 def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int) -> dict[str, Any]:
     """Part 2: the loop's frame rate alone, with a view, and with a view and one page."""
-    from playwright.sync_api import sync_playwright
-
     from server.loop import Loop
     from web.app import View
 
@@ -287,14 +295,12 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
         try:
             time.sleep(1.0)
             out["with_view"] = _loop_rate(loop, seconds)
-            with sync_playwright() as p:
-                browser = _launch(p)
-                page = browser.new_page(viewport={"width": 1000, "height": 700})
-                page.add_init_script(counter_js(1_000_000))
-                page.goto(view.url)
-                page.wait_for_function(
-                    "() => window.__hairsim && window.__hairsim.hair > 2", timeout=60_000
+            with _launch() as browser:
+                page = browser.new_page(
+                    view.url, width=1000, height=700, init_script=counter_js(1_000_000)
                 )
+                if not page.wait_for(HAIR_ARRIVED_JS, timeout=60.0):
+                    raise SystemExit("bench_view: the page got no hair updates within 60 s")
                 time.sleep(1.0)
                 a = _page_counts(page)
                 out["with_page"] = _loop_rate(loop, seconds)
@@ -302,7 +308,6 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
                 span = (b["t"] - a["t"]) / 1000.0
                 out["with_page"]["page_rendered_fps"] = (b["raf"] - a["raf"]) / span
                 out["with_page"]["view_updates_per_s"] = view.updates_per_second()
-                browser.close()
         finally:
             view.close()
     finally:
@@ -317,8 +322,6 @@ def screenshot(
     scene: str, path: str, *, seconds: float = 12.0, width: int = 1200, height: int = 800
 ) -> None:
     """A picture of SCENE in the page (the panel open, the WebGL notice closed)."""
-    from playwright.sync_api import sync_playwright
-
     from server.loop import Loop
     from sim.scene import load_scene
     from sim.simulation import Simulation
@@ -330,23 +333,21 @@ def screenshot(
     loop.start()
     view = View(loop, port=0, max_rate=4.0)
     try:
-        with sync_playwright() as p:
-            browser = _launch(p)
-            page = browser.new_page(viewport={"width": width, "height": height})
-            page.goto(view.url)
-            page.get_by_role("slider").first.wait_for(timeout=60_000)
+        with _launch() as browser:
+            page = browser.new_page(view.url, width=width, height=height)
+            if not page.wait_for("document.querySelector('[role=slider]') !== null", timeout=60):
+                raise SystemExit("bench_view: the page showed no controls within 60 s")
             time.sleep(seconds)
             loop.submit_command({"pause": True})  # hold still: software WebGL catches up
             time.sleep(3.0)
             page.evaluate(
-                """() => { for (const b of document.querySelectorAll('button')) { let p = b;
+                """(() => { for (const b of document.querySelectorAll('button')) { let p = b;
                 for (let i = 0; i < 4 && p; i++) { p = p.parentElement;
                 if (p && p.textContent.includes('Software WebGL') && p.textContent.length < 400)
-                { b.click(); return; } } } }"""
+                { b.click(); return; } } } })()"""
             )
             time.sleep(2.0)
-            page.screenshot(path=path, timeout=180_000)
-            browser.close()
+            page.screenshot(path, timeout=180.0)
     finally:
         view.close()
         loop.stop()

@@ -6,10 +6,12 @@
 SCENE runs as `hairsim serve` runs it: a `server.loop.Loop` published by a `server.bus.Bus`
 on a loopback peer session, with the browser view (`web.app.start_view`) in the same
 process. Phases of --seconds alternate, --cycles times: *solo* (no page, no subscriber)
-and *loaded* (--tabs pages of one headless Chromium showing the view, and --subscribers
-processes reading every frame they get from a ring channel; the last one is stopped with
-SIGSTOP once subscribed, so it stalls with its socket full). The figure is the loop's
-median frame rate loaded against solo (target, issue 8: at least 95 %).
+and *loaded*: --tabs pages of one headless Chromium showing the view (driven over the
+DevTools protocol by `bench.cdp`; playwright, in this process, would decode every hair
+update of every tab here, see there), and --subscribers processes reading every frame
+they get from a ring channel, the last one stopped with SIGSTOP once subscribed, so it
+stalls with its socket full. The figure is the loop's median frame rate loaded against
+solo (target, issue 8: at least 95 %).
 
 On this 2-core machine the clients share the cores with the loop. --clients idle (the
 default) runs the browser and the subscribers under SCHED_IDLE (`chrt --idle 0`, which
@@ -29,7 +31,6 @@ import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -53,43 +54,15 @@ def _client_prefix(idle: bool) -> list[str]:
     return ["chrt", "--idle", "0"] if idle else []
 
 
-def _chromium_wrapper(directory: Path, idle: bool) -> str:
-    """An executable that starts Debian chromium (under SCHED_IDLE if `idle`; playwright
-    runs it)."""
-    import shutil
-
-    exe = shutil.which("chromium")
-    if exe is None:
-        raise SystemExit("bench.load: Debian chromium not found (apt-get install chromium)")
-    wrapper = directory / "chromium-client"
-    prefix = " ".join(_client_prefix(idle))
-    wrapper.write_text(f'#!/bin/sh\nexec {prefix} {exe} "$@"\n')
-    wrapper.chmod(0o755)
-    return str(wrapper)
-
-
 def _open_tabs(browser: Any, url: str, tabs: int, timeout: float) -> tuple[list[Any], int]:
-    """`tabs` pages on the view; how many show hair (a hair node drawn) within `timeout`."""
-    pages = []
+    """`tabs` pages on the view; how many show the page (its canvas) within `timeout`."""
+    pages = [browser.new_page(url, width=800, height=600) for _ in range(tabs)]
     deadline = time.monotonic() + timeout  # for all the tabs together
-    for _ in range(tabs):
-        page = browser.new_page(viewport={"width": 800, "height": 600})
-        try:
-            left = max(1.0, deadline - time.monotonic())
-            page.goto(url, wait_until="commit", timeout=left * 1000)
-        except Exception:  # a starved browser: the tab still loads while we measure
-            pass
-        pages.append(page)
     shown = 0
     for page in pages:
-        try:
-            left = max(1.0, deadline - time.monotonic())
-            page.wait_for_function(
-                "() => document.querySelector('canvas') !== null", timeout=left * 1000
-            )
-            shown += 1
-        except Exception:  # a starved tab: counted, the load still applies
-            pass
+        left = max(1.0, deadline - time.monotonic())
+        if page.wait_for("document.querySelector('canvas') !== null", timeout=left):
+            shown += 1  # a starved tab is counted out; its load still applies
     return pages, shown
 
 
@@ -102,8 +75,7 @@ def run(
     idle: bool,
     view_process: bool = False,
 ) -> dict[str, Any]:
-    from playwright.sync_api import sync_playwright
-
+    from bench.cdp import Browser, BrowserError
     from server.bus import Bus, open_session
     from server.loop import Loop
     from sim.scene import load_scene
@@ -156,12 +128,7 @@ def run(
     try:
         loop.start()
         time.sleep(2.0)
-        with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=_chromium_wrapper(Path(tmp), idle),
-                args=CHROMIUM_ARGS,
-                headless=True,
-            )
+        with Browser(CHROMIUM_ARGS, prefix=_client_prefix(idle)) as browser:
             for cycle in range(cycles):
                 print(f"load: cycle {cycle + 1}/{cycles} solo", file=sys.stderr, flush=True)
                 solo.append(_rate(loop, seconds))
@@ -187,10 +154,12 @@ def run(
                 # the starved tabs close only once the loop leaves them CPU: pause it
                 loop.submit_command({"pause": True})
                 for page in pages:
-                    page.close()
+                    try:
+                        page.close()
+                    except BrowserError:
+                        pass  # closed with the browser at the end
                 loop.submit_command({"resume": True})
                 time.sleep(1.0)
-            browser.close()
     finally:
         if view is not None:
             view.close()
