@@ -74,7 +74,10 @@ class Browser:
         self._ready = threading.Event()
         threading.Thread(target=self._drain, daemon=True).start()  # a full pipe blocks it
         if not self._ready.wait(timeout) or self._endpoint is None:
-            status = self._proc.poll()
+            try:  # its stderr closed: it exits (or, timed out, is still running)
+                status: int | None = self._proc.wait(1.0)
+            except subprocess.TimeoutExpired:
+                status = None
             self._proc.kill()
             self._profile.cleanup()
             why = f"exited with status {status}" if status is not None else f"in {timeout:g} s"

@@ -130,12 +130,15 @@ def test_lanes_and_partitions_do_not_change_results(integrator: str, dtype: str,
     assert np.all(np.isfinite(out[0][0]))
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize("integrator", ["explicit", "implicit", "pbd"])
-def test_steps_in_one_pass_equal_steps_one_at_a_time(integrator: str) -> None:
-    """A solver call of k steps (each strand's steps in one pass, in cache) gives bit for bit
-    the state of k calls of one step, guard flags included: a strand made non-finite is
-    flagged either way, and the other strands do not notice it."""
-    sim = bundle(integrator, "float32", curvature=30.0, torsion=10.0)
+def test_steps_in_one_pass_equal_steps_one_at_a_time(integrator: str, dtype: str) -> None:
+    """A solver call of k steps (each strand's steps in one pass, in cache) gives the state
+    of k calls of one step, guard flags included: a strand made non-finite is flagged
+    either way, and the other strands do not notice it. Bit for bit in float64; in
+    float32 the steps of one call run in float64 (the lane state) and k calls round the
+    state to float32 k times, so they agree to that rounding."""
+    sim = bundle(integrator, dtype, curvature=30.0, torsion=10.0)
     sim.advance(3)  # roots placed, air velocity from the gust field
     inputs = StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos, sim.root_frame)
     h, tol = sim.spec.simulation.dt, sim.spec.simulation.length_tolerance
@@ -152,8 +155,14 @@ def test_steps_in_one_pass_equal_steps_one_at_a_time(integrator: str) -> None:
         flags.append((flagged, bad.copy()))
         if steps == 25:
             pos1, vel1 = st.vertex_pos.copy(), st.vertex_vel.copy()
-    assert np.array_equal(st.vertex_pos, pos1, equal_nan=True)
-    assert np.array_equal(st.vertex_vel, vel1, equal_nan=True)
+    if dtype == "float64":
+        assert np.array_equal(st.vertex_pos, pos1, equal_nan=True)
+        assert np.array_equal(st.vertex_vel, vel1, equal_nan=True)
+    else:  # 25 roundings of the float32 state apart (measured: 6e-8 to 2.9e-7 m, and
+        # 7e-6 to 7e-4 m/s: a 1e-8 m rounding of a stiff segment's length is a force)
+        assert np.allclose(st.vertex_pos, pos1, rtol=0, atol=1e-6, equal_nan=True)
+        assert np.allclose(st.vertex_vel, vel1, rtol=0, atol=2e-3, equal_nan=True)
+        assert not np.array_equal(st.vertex_pos, pos1, equal_nan=True)
     assert flags[0][0] == flags[1][0] == 1 and np.flatnonzero(flags[0][1]).tolist() == [5]
     assert np.array_equal(flags[0][1], flags[1][1])
     good = np.ones(len(pos0), dtype=bool)

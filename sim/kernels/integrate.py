@@ -255,9 +255,8 @@ def lane_project_stretch(q, inv_h, iterations, nl, n, w, x):  # outputs: x, w (s
     length; mass-weighted, all of a strand at once: lane_solve_stretch) move the
     vertices back, and v += (x - x_stepped) / h. Motion along the tangents is left as
     the step made it, so the stretch spring's own dynamics are untouched. The moves are
-    far below a float32 position's rounding step, so they are made on float64 copies
-    (w rows W_PROJ) and the velocity takes them from there. Needs the tangents of the
-    step's start in w rows W_T."""
+    made on a copy of the positions (w rows W_PROJ), and the velocity takes them from
+    there. Needs the tangents of the step's start in w rows W_T."""
     if iterations < 1:
         return
     rest = q[Q_REST]

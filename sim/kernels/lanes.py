@@ -76,8 +76,8 @@ SWEEP_LANES = 16
 Q_MASS, Q_INV_MASS, Q_DAMPING, Q_DRAG, Q_REST, Q_STRETCH, Q_BEND = 0, 1, 2, 3, 4, 5, 6
 Q_BEND_REST = 7  # 3 rows: rest components (a, b, c) of t_i - t_{i-1}
 Q_ROWS = 10
-# rows of a group's state block (model dtype): position, velocity, air velocity, position
-# at the start of the step (3 each)
+# rows of a group's state block (float64 whatever the model dtype): position, velocity,
+# air velocity, position at the start of the step (3 each)
 X_POS, X_VEL, X_AIR, X_PREV = 0, 3, 6, 9
 X_ROWS = 12
 # rows of a group's float64 work block shared by the steppers: unit tangent (3),

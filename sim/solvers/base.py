@@ -35,8 +35,17 @@ class Solver:
     def _lanes(self, work_rows: int, state_rows: int, lanes: int = LANES) -> None:
         """Lane groups (sim.kernels.lanes), the model's per-vertex data in lane-major rows
         (mass, inv_mass, damping, drag, rest_length, stretch_k, bend_k with zeros where a
-        vertex does not bend, bend_rest x 3) and per-partition lane scratch: work_rows of
-        float64 and state_rows of the model dtype; groups of up to ``lanes`` strands."""
+        vertex does not bend, bend_rest x 3) and per-partition lane scratch: work_rows and
+        state_rows, both float64; groups of up to ``lanes`` strands.
+
+        The lane state is float64 whatever the model's dtype, which sets only what is
+        stored between calls (state, frames): a float32 position 0.2 m from the origin is
+        rounded to ~1e-8 m, 2e-6 of a hair segment, more than the stretch a hair's own
+        weight gives it (~1e-6), so lengths computed in float32 carry a tension of
+        rounding noise several times the real one, and the stiff spring's transverse
+        term, tension / length, with it (released hair: 0.068 of L off against 0.036 in
+        float64 at 1/240 s). Within a call the steps run on float64 copies; the cost is
+        the same (docs/BENCHMARKS.md)."""
         m = self.model
         so = m.strand_offsets
         self.groups, self.partition_groups = lane_groups(so, m.partition_strand_offsets, lanes)
@@ -51,7 +60,7 @@ class Solver:
         self.lane_param = lane_major(rows, so, self.groups)
         P, width = m.partition_count, (m.max_strand_vertices + 1) * lanes
         self.lane_work = np.zeros((P, work_rows, width))
-        self.lane_state = np.zeros((P, state_rows, width), dtype=m.dtype)
+        self.lane_state = np.zeros((P, state_rows, width))
         self.lane_flags = np.zeros((P, lanes), dtype=np.uint8)
 
     def step(
