@@ -400,6 +400,25 @@ def test_pause_step_reset_and_sync(served: Any) -> None:
     _wait(lambda: abs(c.turbulence.value - 0.77) < 1e-6, 10, "turbulence synced")
 
 
+def test_sync_keeps_an_edit_whose_callback_has_not_run(served: Any) -> None:
+    """viser sets a tab's new value on its event loop and runs the callbacks later on its
+    thread pool; a sync (twice a second) in between must not write the applied value over
+    the edit, or the callback, which reads the handle, queues the old value and the edit
+    is lost (the likely cause of "the last value wins" timing out once in the browser
+    test in CI)."""
+    view, sim, loop = served.view, served.sim, served.loop
+    c = view.controls
+    loop.submit_command({"wind": {"turbulence": 0.2}})
+    _wait(lambda: abs(c.turbulence.value - 0.2) < 1e-9, 10, "turbulence synced to 0.2")
+    time.sleep(1.1)  # past any hold
+    c.turbulence._impl.value = 0.9  # as viser applies a tab's edit, before its callbacks
+    c.sync({"wind": {"turbulence": 0.2}})  # the applied value, not yet the edit
+    assert c.turbulence.value == 0.9
+    fire(c.turbulence, FakeClient())  # the callbacks run: the edit reaches the simulation
+    _wait(lambda: abs(sim.control.turbulence - 0.9) < 1e-9, 10, "the edit applied")
+    _wait(lambda: c.turbulence.value == 0.9, 5, "the control still shows the edit")
+
+
 def test_base_gizmo_moves_the_base(served: Any) -> None:
     view, sim = served.view, served.sim
     c = view.controls

@@ -283,6 +283,7 @@ class Controls:
         self.sender = sender
         self.settings: dict[str, Any] = {}
         self._touched: dict[str, float] = {}
+        self._synced: dict[str, Any] = {}  # per control, the value sync() last saw or wrote
         self._lock = threading.Lock()
         self._callbacks = threading.Lock()  # viser runs callbacks on a thread pool
         gui = server.gui
@@ -720,12 +721,24 @@ class Controls:
         self.settings = merged
 
         def put(handle: Any, value: Any) -> None:
+            key, current = str(id(handle)), handle.value
+            with self._lock:
+                seen = self._synced.setdefault(key, current)
+                if not force and current != seen:
+                    # A tab's edit whose callback has not run yet: viser sets the value on
+                    # its event loop, then queues the callbacks on its thread pool, and
+                    # writing the applied value now would lose the edit. Hold it as touched.
+                    self._synced[key] = current
+                    self._touched[key] = now
+                    return
             if not (force or self._free(handle, now)):
                 return
-            if handle.value != value:
+            if current != value:
                 handle.value = value
             else:
                 self._settle(handle)
+            with self._lock:
+                self._synced[key] = value
 
         wind = merged.get("wind", {})
         if "velocity" in wind:
