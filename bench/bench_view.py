@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import threading
 import time
@@ -321,7 +322,12 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
 def screenshot(
     scene: str, path: str, *, seconds: float = 12.0, width: int = 1200, height: int = 800
 ) -> None:
-    """A picture of SCENE in the page (the panel open, the WebGL notice closed)."""
+    """A picture of SCENE in the page (the panel open, the WebGL notice closed). Taken with
+    playwright, whose screenshot waits for the page to draw: a DevTools capture
+    (`bench.cdp`) of the same page came out washed out (not traced); no figure comes
+    from here."""
+    from playwright.sync_api import sync_playwright
+
     from server.loop import Loop
     from sim.scene import load_scene
     from sim.simulation import Simulation
@@ -333,21 +339,25 @@ def screenshot(
     loop.start()
     view = View(loop, port=0, max_rate=4.0)
     try:
-        with _launch() as browser:
-            page = browser.new_page(view.url, width=width, height=height)
-            if not page.wait_for("document.querySelector('[role=slider]') !== null", timeout=60):
-                raise SystemExit("bench_view: the page showed no controls within 60 s")
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=shutil.which("chromium"), args=CHROMIUM_ARGS, headless=True
+            )
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(view.url)
+            page.get_by_role("slider").first.wait_for(timeout=60_000)
             time.sleep(seconds)
             loop.submit_command({"pause": True})  # hold still: software WebGL catches up
             time.sleep(3.0)
             page.evaluate(
-                """(() => { for (const b of document.querySelectorAll('button')) { let p = b;
+                """() => { for (const b of document.querySelectorAll('button')) { let p = b;
                 for (let i = 0; i < 4 && p; i++) { p = p.parentElement;
                 if (p && p.textContent.includes('Software WebGL') && p.textContent.length < 400)
-                { b.click(); return; } } } })()"""
+                { b.click(); return; } } } }"""
             )
             time.sleep(2.0)
-            page.screenshot(path, timeout=180.0)
+            page.screenshot(path=path, timeout=180_000)
+            browser.close()
     finally:
         view.close()
         loop.stop()

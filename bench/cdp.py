@@ -16,6 +16,8 @@ process were playwright decoding frames; a page not read by its driver piled the
 up in memory). A browser a person opens spends none of that, so the benchmarks use
 these few commands instead: Target (open and close tabs), Page (an init script,
 navigate) and Runtime (evaluate). No event domain is enabled, so nothing is copied.
+Each tab opens in a window of its own: the tabs of one window other than the front one
+are hidden, and a hidden page draws nothing.
 
 The DevTools endpoint binds 127.0.0.1 on a port chromium picks (the line it prints
 names it); every wait is bounded.
@@ -23,7 +25,6 @@ names it); every wait is bounded.
 
 from __future__ import annotations
 
-import base64
 import itertools
 import json
 import shutil
@@ -32,7 +33,6 @@ import tempfile
 import threading
 import time
 from collections import deque
-from pathlib import Path
 from typing import Any
 
 from websockets.sync.client import ClientConnection, connect
@@ -128,7 +128,9 @@ class Browser:
     ) -> Page:
         """A new tab of `width` x `height` CSS pixels showing `url`, with `init_script` run
         in every document before the page's own scripts."""
-        target = self.call("Target.createTarget", {"url": "about:blank"})["targetId"]
+        target = self.call("Target.createTarget", {"url": "about:blank", "newWindow": True})[
+            "targetId"
+        ]
         session = self.call("Target.attachToTarget", {"targetId": target, "flatten": True})[
             "sessionId"
         ]
@@ -203,13 +205,6 @@ class Page:
             except BrowserError:
                 pass  # the page is still loading, or too starved to answer in time
             time.sleep(min(interval, max(0.0, end - time.monotonic())))
-
-    def screenshot(self, path: str, *, timeout: float | None = None) -> None:
-        """Write a PNG of what the tab shows."""
-        data = self.browser.call(
-            "Page.captureScreenshot", {"format": "png"}, session=self.session, timeout=timeout
-        )["data"]
-        Path(path).write_bytes(base64.b64decode(data))
 
     def close(self) -> None:
         self.browser.call("Target.closeTarget", {"targetId": self.target})

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import pytest
 
@@ -14,7 +13,7 @@ from bench.cdp import Browser, BrowserError
 PAGE = "data:text/html,<title>t</title><body><canvas width=64 height=32></canvas></body>"
 
 
-def test_pages_run_the_init_script_evaluate_and_report_errors(tmp_path: Path) -> None:
+def test_pages_run_the_init_script_evaluate_and_report_errors() -> None:
     with Browser(CHROMIUM_ARGS, timeout=30.0) as browser:
         pid = browser._proc.pid
         page = browser.new_page(
@@ -30,15 +29,27 @@ def test_pages_run_the_init_script_evaluate_and_report_errors(tmp_path: Path) ->
         t0 = time.monotonic()
         assert not page.wait_for("false", timeout=0.5)
         assert time.monotonic() - t0 < 5.0
-        shot = tmp_path / "page.png"
-        page.screenshot(str(shot))
-        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         second = browser.new_page(PAGE)
         assert second.evaluate("window.__seen === undefined")  # scripts are per tab
         second.close()
         page.close()
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)  # chromium is gone once the browser is closed
+
+
+def test_every_page_is_visible_and_draws() -> None:
+    """Each page gets a window of its own: tabs of one window other than the front one
+    are hidden, and a hidden page draws no frames (requestAnimationFrame stops), which
+    would make a load of several tabs look lighter than it is."""
+    script = "window.__n = 0; (function tick() { window.__n++; requestAnimationFrame(tick); })();"
+    with Browser(CHROMIUM_ARGS, timeout=30.0) as browser:
+        pages = [
+            browser.new_page(PAGE, width=320, height=240, init_script=script) for _ in range(3)
+        ]
+        for page in pages:
+            assert page.wait_for("window.__n > 10", timeout=20.0)
+        for page in pages:
+            assert page.evaluate("document.visibilityState") == "visible"
 
 
 def test_a_browser_that_exits_at_once_is_named() -> None:
