@@ -45,7 +45,7 @@ CHROMIUM_ARGS = [
 # Counts websocket messages (and their sizes) and rendered frames inside the page.
 COUNTER_JS = """
 (() => {
-  const stats = { batches: 0, hair: 0, points: 0, pointsBytes: 0, raf: 0, types: {},
+  const stats = { hair: 0, points: 0, pointsBytes: 0, raf: 0, types: {},
                   ws: { messages: 0, bytes: 0, big: 0, t: 0 } };
   window.__hairsim = stats;
   // Runs first inside viser's websocket worker: counts what arrives on the socket.
@@ -79,7 +79,6 @@ COUNTER_JS = """
       if (!d) return;
       if (d.type === "__hairsim_counts") { stats.ws = d.counts; return; }
       if (d.type !== "message_batch") return;
-      stats.batches += 1;
       for (const m of d.messages) {
         const t = m.type || "?";
         stats.types[t] = (stats.types[t] || 0) + 1;
@@ -190,10 +189,18 @@ def _launch() -> Any:
 
 COUNTS_JS = (
     "(() => { const s = window.__hairsim; return {hair: s.hair, points: s.points, "
-    "bytes: s.pointsBytes, batches: s.batches, raf: s.raf, t: performance.now(), "
+    "bytes: s.pointsBytes, raf: s.raf, t: performance.now(), "
     "types: s.types, ws: {...s.ws}}; })()"
 )
 HAIR_ARRIVED_JS = "window.__hairsim !== undefined && window.__hairsim.hair > 2"
+
+
+def _counted_page(browser: Any, url: str, size: tuple[int, int], big_bytes: int) -> Any:
+    """A page on the view with the counter script, once hair updates arrive (60 s)."""
+    page = browser.new_page(url, width=size[0], height=size[1], init_script=counter_js(big_bytes))
+    if not page.wait_for(HAIR_ARRIVED_JS, timeout=60.0):
+        raise SystemExit("bench_view: the page got no hair updates within 60 s")
+    return page
 
 
 def _page_counts(page: Any) -> dict[str, Any]:
@@ -220,12 +227,7 @@ def measure_view(
     feeder.start()
     try:
         with _launch() as browser:
-            page = browser.new_page(
-                view.url, width=viewport[0], height=viewport[1],
-                init_script=counter_js(update_bytes // 2),
-            )  # fmt: skip
-            if not page.wait_for(HAIR_ARRIVED_JS, timeout=60.0):
-                raise SystemExit("bench_view: the page got no hair updates within 60 s")
+            page = _counted_page(browser, view.url, viewport, update_bytes // 2)
             time.sleep(2.0)  # past the initial scene
             a = _page_counts(page)
             u0, s0, w0 = view.updates, view.update_seconds, time.perf_counter()
@@ -297,11 +299,7 @@ def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int
             time.sleep(1.0)
             out["with_view"] = _loop_rate(loop, seconds)
             with _launch() as browser:
-                page = browser.new_page(
-                    view.url, width=1000, height=700, init_script=counter_js(1_000_000)
-                )
-                if not page.wait_for(HAIR_ARRIVED_JS, timeout=60.0):
-                    raise SystemExit("bench_view: the page got no hair updates within 60 s")
+                page = _counted_page(browser, view.url, (1000, 700), 1_000_000)
                 time.sleep(1.0)
                 a = _page_counts(page)
                 out["with_page"] = _loop_rate(loop, seconds)
@@ -339,10 +337,11 @@ def screenshot(
     loop.start()
     view = View(loop, port=0, max_rate=4.0)
     try:
+        exe = shutil.which("chromium")
+        if exe is None:
+            raise SystemExit("bench_view: Debian chromium not found (apt-get install chromium)")
         with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=shutil.which("chromium"), args=CHROMIUM_ARGS, headless=True
-            )
+            browser = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
             page = browser.new_page(viewport={"width": width, "height": height})
             page.goto(view.url)
             page.get_by_role("slider").first.wait_for(timeout=60_000)
