@@ -72,6 +72,7 @@ class SimulationSpec:
     dtype: Literal["float32", "float64"] = "float32"
     partitions: int = 8
     iterations: int = 4  # constraint iterations per step: pbd's, implicit's stretch projections
+    order: int = 1  # implicit's order in time: 1 backward Euler, 2 BDF2
     length_tolerance: float = 0.01  # post-step |l/l0 - 1| bound; 0 disables the projection
     collision_iterations: int = 3  # push-outs per vertex at most (each then a length step)
 
@@ -517,6 +518,11 @@ def parse_scene(
                 f"simulation.frame_rate: {frame_rate:g} frames/s with {substeps} substeps "
                 f"makes dt = {dt:g} s; dt must be in [{MIN_DT:g}, 1] s"
             )
+    order = st.integer("order", d.order, low=1, high=2)
+    if order != 1 and integrator != "implicit":
+        raise SceneError(
+            f"simulation.order: {order} is for the implicit integrator (BDF2), not {integrator}"
+        )
     sim = SimulationSpec(
         integrator=integrator,  # type: ignore[arg-type]
         dt=dt,
@@ -525,6 +531,7 @@ def parse_scene(
         dtype=st.choice("dtype", d.dtype, ("float32", "float64")),  # type: ignore[arg-type]
         partitions=st.integer("partitions", d.partitions, low=1, high=4096),
         iterations=st.integer("iterations", d.iterations, low=1, high=1000),
+        order=order,
         length_tolerance=st.number("length_tolerance", d.length_tolerance, low=0.0, high=1.0),
         collision_iterations=st.integer(
             "collision_iterations", d.collision_iterations, low=1, high=100

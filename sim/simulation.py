@@ -153,8 +153,9 @@ class Simulation:
     def _set_model(self, model: Model) -> None:
         self.model = model
         V, S, P = model.vertex_count, model.strand_count, model.partition_count
+        sim = self.spec.simulation
         self.solver: Solver = make_solver(
-            self.spec.simulation.integrator, model, iterations=self.spec.simulation.iterations
+            sim.integrator, model, iterations=sim.iterations, order=sim.order
         )
         self.air_vel = np.zeros((V, 3), dtype=model.dtype)
         self.root_pos = np.zeros((S, 3))
@@ -464,6 +465,7 @@ class Simulation:
         self.advance(1)
         self.measure()
         self.state, self.stats = saved, stats
+        self.solver.reset()  # its memory is of the step undone
         return time.perf_counter() - t0
 
     # -- measures -----------------------------------------------------------------------

@@ -79,13 +79,18 @@ def test_first_bending_mode_within_one_percent() -> None:
 
 
 def released_tip(
-    integrator: str, dt: float, T: float = 0.1, preset: str = "wisp", segments: int = 16
+    integrator: str,
+    dt: float,
+    T: float = 0.1,
+    preset: str = "wisp",
+    segments: int = 16,
+    order: int = 1,
 ) -> np.ndarray:
     """A strand (default: a soft wisp of 16 segments) released from horizontal, clamped,
-    undamped, after T seconds."""
+    undamped, after T seconds (order: implicit's, 2 for BDF2)."""
     doc = {
         "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
-                       "length_tolerance": 0.0},
+                       "length_tolerance": 0.0, "order": order},
         "hair": {"preset": preset, "length": 0.2, "segments": segments, "damping": 0.0,
                  "drag": 0.0},
         "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
@@ -96,12 +101,14 @@ def released_tip(
 
 
 @pytest.mark.parametrize(
-    ("integrator", "dt", "order"),
-    [("explicit", 2e-5, 1.0), ("implicit", 4e-4, 1.0), ("pbd", 4e-4, 1.0)],
-)
-def test_temporal_order(integrator: str, dt: float, order: float) -> None:
-    """Differences between successive halvings of dt shrink as dt^order."""
-    x = [released_tip(integrator, dt / 2**k) for k in range(3)]
+    ("integrator", "scheme", "dt", "order"),
+    [("explicit", 1, 2e-5, 1.0), ("implicit", 1, 4e-4, 1.0), ("implicit", 2, 4e-4, 2.0),
+     ("pbd", 1, 4e-4, 1.0)],
+)  # fmt: skip
+def test_temporal_order(integrator: str, scheme: int, dt: float, order: float) -> None:
+    """Differences between successive halvings of dt shrink as dt^order (scheme: the
+    implicit order, 2 for BDF2; measured 1.96)."""
+    x = [released_tip(integrator, dt / 2**k, order=scheme) for k in range(3)]
     d1 = np.abs(x[0] - x[1]).max()
     d2 = np.abs(x[1] - x[2]).max()
     assert math.log2(d1 / d2) == pytest.approx(order, abs=0.2)
@@ -122,6 +129,21 @@ def test_implicit_follows_released_hair() -> None:
            for dt in (1 / 240, 1 / 960)]  # fmt: skip
     assert err[0] < 0.05 and err[1] < 0.015
     assert math.log(err[0] / err[1], 4) == pytest.approx(1.0, abs=0.2)
+
+
+def test_bdf2_follows_released_hair_at_second_order() -> None:
+    """The same hair with BDF2 (order 2): the same solve a step, five times closer at
+    1/240 s (measured 0.0072 of L against backward Euler's 0.036) and converging at second
+    order (measured 1.88 from 1/240 to 1/960 s)."""
+
+    def hair(integrator: str, dt: float, order: int = 2) -> np.ndarray:
+        return released_tip(integrator, dt, T=0.2, preset="human", segments=32, order=order)
+
+    ref = hair("explicit", 2.5e-6, order=1)
+    err = [np.linalg.norm(hair("implicit", dt) - ref, axis=1).max() / 0.2
+           for dt in (1 / 240, 1 / 960)]  # fmt: skip
+    assert err[0] < 0.01 and err[1] < 1e-3
+    assert math.log(err[0] / err[1], 4) == pytest.approx(2.0, abs=0.2)
 
 
 def test_float32_runs_its_steps_in_float64() -> None:

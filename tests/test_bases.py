@@ -21,9 +21,10 @@ def quat_z(angle: float) -> list[float]:
     return [math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)]
 
 
-def small_head(**base) -> Simulation:
+def small_head(order: int = 1, **base) -> Simulation:
     doc = {
-        "simulation": {"integrator": "implicit", "frame_rate": 60, "substeps": 2},
+        "simulation": {"integrator": "implicit", "frame_rate": 60, "substeps": 2,
+                       "order": order},
         "wind": {"velocity": [0.0, -10.0, 0.0], "turbulence": 0.5},
         "hair": {"preset": "wisp", "length": 0.3, "segments": 12},
         "base": {"kind": "ellipsoid", "semi_axes": [0.08, 0.1, 0.115], "phi": [0.0, 2.0],
@@ -39,10 +40,12 @@ def assert_frame_ok(sim: Simulation) -> None:
     assert sim.stats.nonfinite_resets == 0
 
 
-def test_fast_moving_spinning_head_does_not_lose_hair_inside() -> None:
+@pytest.mark.parametrize("order", [1, 2])
+def test_fast_moving_spinning_head_does_not_lose_hair_inside(order: int) -> None:
     """The head moves at 2 m/s and turns 360 deg/s at 60 frames/s: every frame, no vertex
-    is deeper than 1 mm below the head, and every segment is within 1% of its length."""
-    sim = small_head()
+    is deeper than 1 mm below the head, and every segment is within 1% of its length
+    (order 2: BDF2, whose history carries the base's motion)."""
+    sim = small_head(order)
     sim.warm_up()
     for k in range(90):
         t = (k + 1) / 60
@@ -66,8 +69,9 @@ def test_scripted_shake_is_followed_and_collides() -> None:
     assert angle == pytest.approx(1.0 * math.sin(2 * math.pi * 1.5 * 1.0), abs=1e-6)
 
 
-def test_teleported_base_stays_finite_and_outside() -> None:
-    sim = small_head()
+@pytest.mark.parametrize("order", [1, 2])
+def test_teleported_base_stays_finite_and_outside(order: int) -> None:
+    sim = small_head(order)
     sim.step_frame()
     sim.submit({"base": {"position": [1.0, 0.0, 0.0]}})  # 1 m in one frame
     for _ in range(30):

@@ -38,26 +38,36 @@ def run_checked(sim: Simulation, frames: int, *, stretch: float = 0.02) -> None:
     assert energy(sim) - e0 < 50 * scale + 1e-12
 
 
-@pytest.mark.parametrize("integrator", ["implicit", "pbd"])
+SCHEMES = ["implicit", "bdf2", "pbd"]  # bdf2: implicit with order 2
+
+
+def scheme(name: str, **simulation: object) -> dict:
+    """A [simulation] table for a scheme of SCHEMES."""
+    if name == "bdf2":
+        return {"integrator": "implicit", "order": 2, **simulation}
+    return {"integrator": name, **simulation}
+
+
+@pytest.mark.parametrize("integrator", SCHEMES)
 def test_real_hair_stiffness_at_frame_rate(integrator: str) -> None:
-    doc = {"simulation": {"integrator": integrator, "frame_rate": 60, "substeps": 1},
+    doc = {"simulation": scheme(integrator, frame_rate=60, substeps=1),
            "wind": {"velocity": [3.0, 0, 0], "turbulence": 0.5},
            "hair": {"preset": "human", "length": 0.3, "segments": 32},
            "base": row(8)}  # fmt: skip
     run_checked(Simulation(parse_scene(doc)), 120)
 
 
-@pytest.mark.parametrize("integrator", ["implicit", "pbd"])
+@pytest.mark.parametrize("integrator", SCHEMES)
 def test_two_hundred_segment_strands(integrator: str) -> None:
-    doc = {"simulation": {"integrator": integrator, "frame_rate": 60, "substeps": 2},
+    doc = {"simulation": scheme(integrator, frame_rate=60, substeps=2),
            "hair": {"preset": "human", "length": 0.5, "segments": 200},
            "base": {**row(3), "directions": [[1.0, 0.0, 0.0]]}}  # fmt: skip
     run_checked(Simulation(parse_scene(doc)), 60)
 
 
-@pytest.mark.parametrize("integrator", ["implicit", "pbd"])
+@pytest.mark.parametrize("integrator", SCHEMES)
 def test_storm_gust_of_fifty_metres_per_second(integrator: str) -> None:
-    doc = {"simulation": {"integrator": integrator, "frame_rate": 60, "substeps": 2},
+    doc = {"simulation": scheme(integrator, frame_rate=60, substeps=2),
            "wind": {"velocity": [50.0, 0, 0], "turbulence": 1.0},
            "hair": {"preset": "wisp", "length": 0.3, "segments": 16},
            "base": {"kind": "ellipsoid", "semi_axes": [0.08, 0.1, 0.115], "strand_count": 100,
@@ -71,9 +81,9 @@ def test_storm_gust_of_fifty_metres_per_second(integrator: str) -> None:
     assert sim.stats.runaway_resets == 0
 
 
-@pytest.mark.parametrize("integrator", ["implicit", "pbd"])
+@pytest.mark.parametrize("integrator", SCHEMES)
 def test_mass_ratio_of_ten_thousand_between_neighbours(integrator: str) -> None:
-    doc = {"simulation": {"integrator": integrator, "frame_rate": 60, "substeps": 2},
+    doc = {"simulation": scheme(integrator, frame_rate=60, substeps=2),
            "hair": {"preset": "wisp", "length": 0.3, "segments": 16},
            "base": row(2)}  # fmt: skip
     sim = Simulation(parse_scene(doc))

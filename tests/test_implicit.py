@@ -11,7 +11,7 @@ from sim.kernels.lanes import SWEEP_LANES as LANES
 from sim.scene import parse_scene
 from sim.simulation import Simulation
 from tests.reference import forces_ref as ref
-from tests.reference.implicit_ref import implicit_step, project_stretch, stiffness
+from tests.reference.implicit_ref import bdf2_step, implicit_step, project_stretch, stiffness
 
 
 def block_system(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -110,3 +110,99 @@ def test_implicit_step_matches_dense_twin(root: str, seed: int, iterations: int)
                                           sim.root_frame), h)  # fmt: skip
     np.testing.assert_allclose(sim.state.vertex_vel, v_ref, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(sim.state.vertex_pos, x_ref, rtol=1e-8, atol=1e-10)
+
+
+def _bdf2_strand(root: str, seed: int, iterations: int) -> Simulation:
+    """A perturbed, moving 7-segment strand whose base moves a little during a step,
+    with order 2 (BDF2)."""
+    doc = {
+        "simulation": {"integrator": "implicit", "order": 2, "dt": 0.01, "dtype": "float64",
+                       "length_tolerance": 0.0, "gravity": [0.0, 0.0, -9.81]},
+        "hair": {"preset": "wisp", "length": 0.2, "segments": 7, "root": root, "drag": 0.0,
+                 "damping": 2.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    sim = Simulation(parse_scene(doc))
+    sim.solver.iterations = iterations
+    m = sim.model
+    rng = np.random.default_rng(seed)
+    sim.state.vertex_pos[1:] += 0.01 * rng.normal(size=(7, 3))
+    sim.state.vertex_vel[1:] += 0.1 * rng.normal(size=(7, 3))
+    place_roots(m.strand_root_local, m.strand_frame_local, np.eye(3), np.array([0.0, 0.001, 0.0]),
+                sim.root_pos, sim.root_frame)  # fmt: skip
+    return sim
+
+
+@pytest.mark.parametrize("iterations", [0, 4])
+@pytest.mark.parametrize("root", ["clamped", "spring"])
+@pytest.mark.parametrize("seed", range(2))
+def test_bdf2_step_matches_dense_twin(root: str, seed: int, iterations: int) -> None:
+    """order 2: the first step is backward Euler, the second BDF2 from the first's
+    history, in one call of two steps and in two calls alike."""
+    from sim.solvers import StepInputs
+
+    sim = _bdf2_strand(root, seed, iterations)
+    m, h = sim.model, 0.01
+    x0, v0 = sim.state.vertex_pos.copy(), sim.state.vertex_vel.copy()
+    rd = sim.root_frame[0, 0] if root == "clamped" else None
+    rest, k, c = m.segment_rest_length[:-1], m.segment_stretch_k[:-1], m.vertex_bend_k
+
+    def elastic(x: np.ndarray) -> np.ndarray:
+        f = ref.stretch_forces(x, rest, k) + ref.bend_forces(x, c, np.zeros((8, 3)), rd)
+        return f + m.vertex_mass[:, None] * sim.control.gravity
+
+    f = elastic(x0) - m.vertex_damping[:, None] * v0
+    x1, v1 = implicit_step(x0, v0, (sim.root_pos[0] - x0[0]) / h, m.vertex_mass,
+                           m.vertex_damping, f, stiffness(x0, rest, k, c, rd), h)  # fmt: skip
+    x1, v1 = project_stretch(x0, x1, v1, m.vertex_inv_mass, rest, h, iterations)
+    x2, v2, b = bdf2_step(x0, v0, x1, v1, sim.root_pos[0], m.vertex_mass, m.vertex_damping,
+                          elastic(x1), stiffness(x1, rest, k, c, rd), h)  # fmt: skip
+    x2, v2 = project_stretch(x1, x2, v2, m.vertex_inv_mass, rest, b, iterations)
+    bad = np.zeros(1, dtype=np.uint8)
+    finals = []
+    for run in (_bdf2_strand(root, seed, iterations), _bdf2_strand(root, seed, iterations)):
+        inputs = StepInputs(run.control.gravity, run.air_vel, run.root_pos, run.root_frame)
+        if not finals:
+            run.solver.step(run.state, inputs, h, bad=bad, steps=2)
+        else:
+            run.solver.step(run.state, inputs, h, bad=bad)  # backward Euler
+            np.testing.assert_allclose(run.state.vertex_pos, x1, rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(run.state.vertex_vel, v1, rtol=1e-8, atol=1e-10)
+            run.solver.step(run.state, inputs, h, bad=bad)
+        np.testing.assert_allclose(run.state.vertex_vel, v2, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(run.state.vertex_pos, x2, rtol=1e-8, atol=1e-10)
+        finals.append(run.state.vertex_pos.copy())
+    np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_bdf2_starts_with_backward_euler_after_reset_or_a_new_dt() -> None:
+    """BDF2's history is of one step at one dt: after reset(), or with another dt, its
+    first step is backward Euler's, bit for bit."""
+    from sim.solvers import StepInputs
+    from sim.solvers.implicit import SolverImplicit
+
+    doc = {
+        "simulation": {"integrator": "implicit", "dt": 0.01, "dtype": "float64",
+                       "length_tolerance": 0.0},
+        "hair": {"preset": "wisp", "length": 0.2, "segments": 7, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    sim = Simulation(parse_scene(doc))
+    sim.warm_up()
+    inputs = StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos, sim.root_frame)
+    bdf2 = SolverImplicit(sim.model, order=2)
+    euler = SolverImplicit(sim.model, order=1)
+    bdf2.step(sim.state, inputs, 0.01)  # now it has a history at 0.01 s
+    for forget in ("reset", "dt"):
+        if forget == "reset":
+            bdf2.reset()
+        a, b = sim.state.copy(), sim.state.copy()
+        h = 0.01 if forget == "reset" else 0.005
+        bdf2.step(a, inputs, h)
+        euler.step(b, inputs, h)
+        np.testing.assert_array_equal(a.vertex_pos, b.vertex_pos)
+        np.testing.assert_array_equal(a.vertex_vel, b.vertex_vel)
+        c = a.copy()  # and the next step is BDF2's, not Euler's
+        bdf2.step(a, inputs, h)
+        euler.step(c, inputs, h)
+        assert np.abs(a.vertex_pos - c.vertex_pos).max() > 1e-9

@@ -77,6 +77,15 @@ def test_frame_rate_substeps_and_dt() -> None:
         parse(simulation={"frame_rate": 60, "substeps": 2, "dt": 0.001})
 
 
+def test_implicit_order() -> None:
+    assert parse().simulation.order == 1
+    assert parse(simulation={"integrator": "implicit", "order": 2}).simulation.order == 2
+    with pytest.raises(SceneError, match=r"^simulation\.order: .*3"):
+        parse(simulation={"order": 3})
+    with pytest.raises(SceneError, match=r"^simulation\.order: 2 is for the implicit"):
+        parse(simulation={"integrator": "pbd", "order": 2})
+
+
 def test_bad_toml_and_missing_file(tmp_path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[hair\nlength = 1")

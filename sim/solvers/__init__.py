@@ -25,9 +25,12 @@ SOLVERS: dict[str, type[Solver]] = {
 }
 
 
-def make_solver(name: str, model: Model, *, iterations: int = 4) -> Solver:
+def make_solver(name: str, model: Model, *, iterations: int = 4, order: int = 1) -> Solver:
+    """The solver ``name`` for model; ``order`` (2: BDF2) applies to implicit only."""
     if name not in SOLVERS:
         raise ValueError(f"unknown integrator {name!r}; expected one of {', '.join(SOLVERS)}")
     if name == "explicit":
         return SolverExplicit(model)
+    if name == "implicit":
+        return SolverImplicit(model, iterations=iterations, order=order)
     return SOLVERS[name](model, iterations=iterations)

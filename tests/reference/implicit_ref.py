@@ -69,3 +69,24 @@ def project_stretch(x_start, x, v, inv_mass, rest, h, iterations):
         dlam = np.linalg.solve(J @ W @ J.T, -(length - target))
         y = y + (W @ J.T @ dlam).reshape(-1, 3)
     return y, v + (y - x) / h
+
+
+def bdf2_step(x_prev, v_prev, x, v, root_next, mass, damp, elastic, K, h):
+    """One linearised BDF2 step from (x, v) with the state one step before (x_prev,
+    v_prev): x+ = xh + b v+, (M + b C + b^2 K) (v+ - vh) = b f(x, vh) - b^2 K v~ over the
+    free vertices, with xh = (4 x - x_prev) / 3, vh = (4 v - v_prev) / 3, b = 2 h / 3,
+    v~ = vh + (xh - x) / b (the root's: (root_next - x) / b), f = elastic + gravity
+    - C vh (elastic: the position-dependent forces at x, gravity included; damp: C's
+    diagonal per vertex, kg/s)."""
+    n = len(x)
+    xh, vh, b = (4 * x - x_prev) / 3, (4 * v - v_prev) / 3, 2 * h / 3
+    force = elastic - damp[:, None] * vh
+    vt = vh + (xh - x) / b
+    vt[0] = (root_next - x[0]) / b
+    rhs = b * force.reshape(-1) - b * b * K @ vt.reshape(-1)
+    A = b * b * K + np.diag(np.repeat(mass + b * damp, 3))
+    free = slice(3, 3 * n)
+    v_new = vh.copy()
+    v_new[1:] += np.linalg.solve(A[free, free], rhs[free]).reshape(-1, 3)
+    v_new[0] = (root_next - xh[0]) / b
+    return xh + b * v_new, v_new, b
