@@ -175,11 +175,14 @@ def _roots(strands: int) -> list[list[float]]:
 
 class RunHairsim:
     def __init__(self, hair: Hair, integrator: str, dt: float, strands: int) -> None:
+        """integrator: a hairsim integrator, or 'bdf2' (implicit with order 2)."""
         from sim.scene import parse_scene
         from sim.simulation import Simulation
 
+        scheme = {"integrator": "implicit", "order": 2} if integrator == "bdf2" else {
+            "integrator": integrator}  # fmt: skip
         doc = {
-            "simulation": {"integrator": integrator, "dt": dt, "dtype": "float64",
+            "simulation": {**scheme, "dt": dt, "dtype": "float64",
                            "length_tolerance": 0.0, "iterations": 4,
                            "gravity": [0.0, 0.0, -hair.gravity]},
             "hair": {"length": hair.length, "segments": hair.segments,
@@ -367,8 +370,8 @@ def healthy(run: Runner, hair: Hair) -> bool:
 
 
 def make(code: str, hair: Hair, dt: float, strands: int) -> Any:
-    """code: 'hairsim-<integrator>' (with '@<segments>': that many segments instead),
-    'pyelastica' or 'mujoco'."""
+    """code: 'hairsim-<integrator>' (or 'hairsim-bdf2': implicit with order 2; with
+    '@<segments>': that many segments instead), 'pyelastica' or 'mujoco'."""
     if code.startswith("hairsim-"):
         integrator, _, segments = code.removeprefix("hairsim-").partition("@")
         hair = replace(hair, segments=int(segments)) if segments else hair
@@ -494,10 +497,14 @@ def _static_pyelastica(
 
 
 def _configs(quick: bool, stable: dict) -> list[tuple[str, float]]:
-    frames = (DT_CAP, DT_CAP / 4) if quick else (DT_CAP, DT_CAP / 4, DT_CAP / 16, DT_CAP / 64)
-    out = [(f"hairsim-{i}", dt) for i in ("implicit", "pbd") for dt in frames]
+    """Steps from DT_CAP down by factors of 2 for the implicit codes (hairsim's two orders
+    and MuJoCo), of 4 for pbd; explicit near its stable step."""
+    fine = tuple(DT_CAP / 2**k for k in range(3 if quick else 7))
+    coarse = fine[::2]
+    out = [(f"hairsim-{i}", dt) for i in ("implicit", "bdf2") for dt in fine]
+    out += [("hairsim-pbd", dt) for dt in coarse]
     out.append(("hairsim-explicit", 0.9 * stable["hairsim-explicit"]["stable_dt"]))
-    out += [("mujoco", dt) for dt in frames if dt <= stable["mujoco"]["stable_dt"]]
+    out += [("mujoco", dt) for dt in fine if dt <= stable["mujoco"]["stable_dt"]]
     return out
 
 
@@ -525,7 +532,8 @@ def study(quick: bool) -> dict[str, Any]:
     _log("warming PyElastica's kernels", t0)
     RunElastica(hair, 1e-8, 1).step(2)
     stable = {}
-    for code in ("hairsim-explicit", "hairsim-implicit", "hairsim-pbd", "pyelastica", "mujoco"):
+    codes = ("hairsim-explicit", "hairsim-implicit", "hairsim-bdf2", "hairsim-pbd")
+    for code in (*codes, "pyelastica", "mujoco"):
         _log(f"stable step: {code}", t0)
         stable[code] = stable_step(code, hair, bisections=3 if quick else 4)
         _log(f"  {stable[code]}", t0)
@@ -535,12 +543,14 @@ def study(quick: bool) -> dict[str, Any]:
     static = replace(hair, damping=STATIC_DAMPING)
     tip = np.array(cantilever_tip(gamma(static))) * hair.length
     pe_dt = 0.8 * stable["pyelastica"]["stable_dt"]
-    released = [(code, dt) for code, dt in _configs(quick, stable)] + [("pyelastica", pe_dt)]
+    # at 64 segments BDF2's error falls below the 32-segment floor (about 3.5e-3 of L)
+    deeper = [("hairsim-bdf2@64", DT_CAP / 2**k) for k in (2, 4)]
+    released = _configs(quick, stable) + deeper + [("pyelastica", pe_dt)]
     rows = [_logged_row(code, "released", hair, dt, ref["positions"], budgets, t0)
             for code, dt in released]  # fmt: skip
     # hairsim's 32-segment rows stop at 1.49e-3 on the cantilever: a 64-segment row shows
     # what equal or lower error costs it when a peer lands below that
-    finer = [("hairsim-implicit@64", DT_CAP)]
+    finer = [("hairsim-implicit@64", DT_CAP), ("hairsim-bdf2@64", DT_CAP)]
     rows += [_logged_row(code, "cantilever", static, dt, tip, budgets, t0)
              for code, dt in _configs(quick, stable) + finer]  # fmt: skip
     _log("cantilever: pyelastica (inertia-scaled equilibrium)", t0)
@@ -569,7 +579,8 @@ def _versions() -> dict[str, str]:
 
 def ratios(rows: list[dict]) -> list[dict]:
     """Per peer row: the cheapest hairsim row (100 strands) at equal or lower tip error in
-    the same case, and peer cost / hairsim cost."""
+    the same case, and peer cost / hairsim cost (MuJoCo's cheaper way; ``speedup_one_model``
+    against its 100 rods in one model, how a user would model a head of hair)."""
     out = []
     for peer in rows:
         if peer["code"].startswith("hairsim") or peer["tip_error"] is None:
@@ -587,11 +598,20 @@ def ratios(rows: list[dict]) -> list[dict]:
             "hairsim_cost": None if best is None else best["strands_100"]["wall_per_sim_s"],
             "speedup": None if best is None else cost / best["strands_100"]["wall_per_sim_s"],
         })  # fmt: skip
+        one = peer.get("strands_100_one_model")
+        if one is not None:
+            out[-1]["peer_cost_one_model"] = one["wall_per_sim_s"]
+            out[-1]["speedup_one_model"] = (
+                None
+                if best is None
+                else one["wall_per_sim_s"] / best["strands_100"]["wall_per_sim_s"]
+            )
     return out
 
 
 STYLE = {
-    "hairsim-implicit": ("tab:blue", "o"), "hairsim-pbd": ("tab:green", "o"),
+    "hairsim-implicit": ("tab:blue", "o"), "hairsim-bdf2": ("tab:orange", "o"),
+    "hairsim-pbd": ("tab:green", "o"), "hairsim-bdf2@64": ("gold", "^"),
     "hairsim-explicit": ("tab:red", "o"), "mujoco": ("tab:purple", "s"),
     "pyelastica": ("tab:brown", "D"), "hairsim-implicit@64": ("tab:cyan", "^"),
 }  # fmt: skip
@@ -645,6 +665,8 @@ def _print(results: dict) -> None:
             if q["speedup"] is None
             else (f"{q['hairsim']} dt {q['hairsim_dt']:.3g}: {q['speedup']:.3g}x")
         )
+        if q.get("speedup_one_model") is not None:
+            who += f" (one model of 100 rods: {q['speedup_one_model']:.3g}x)"
         print(f"  {q['case']:>10} {q['peer']:>10} dt {q['peer_dt']:.3g}: {who}")
 
 
