@@ -7,7 +7,10 @@ Cases (the same physical parameters for every scheme):
   5e-6 kg/m, no damping or drag) released from horizontal, clamped; error = largest vertex
   distance at T = 0.2 s to a converged reference (explicit, dt = 1e-6 s), over L.
 - ``gust``: a 300-strand ellipsoid head of wisps in a gusty wind (turbulence 0.5) with
-  collisions, T = 0.5 s; reference: implicit at 1/6000 s.
+  collisions, T = 0.5 s; reference: BDF2 at 1/6000 s; error = the largest and the median
+  vertex distance over L (the largest is of the few strands whose contacts diverge).
+
+Integrators: explicit, implicit (backward Euler), bdf2 (implicit with order 2), pbd.
 - ``cantilever``: the static elastica (Gamma = 98) against segment count (spatial order).
 
 Writes accuracy.json and work_precision.png (log error against log wall s / sim s) in DIR.
@@ -26,13 +29,20 @@ import numpy as np
 FRAME = 1.0 / 60.0
 
 
+def _scheme(integrator: str) -> dict[str, Any]:
+    """The [simulation] keys of an integrator name ('bdf2': implicit with order 2)."""
+    if integrator == "bdf2":
+        return {"integrator": "implicit", "order": 2}
+    return {"integrator": integrator}
+
+
 def _released(integrator: str, dt: float, dtype: str = "float64", strands: int = 100) -> Any:
     from sim.scene import parse_scene
     from sim.simulation import Simulation
 
     roots = [[0.0, 0.005 * i, 0.0] for i in range(strands)]
     doc = {
-        "simulation": {"integrator": integrator, "dt": dt, "dtype": dtype,
+        "simulation": {**_scheme(integrator), "dt": dt, "dtype": dtype,
                        "length_tolerance": 0.0, "iterations": 4},
         "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0, "drag": 0.0},
         "base": {"kind": "explicit", "roots": roots, "directions": [[1.0, 0.0, 0.0]]},
@@ -45,7 +55,7 @@ def _gust(integrator: str, dt: float, dtype: str = "float64") -> Any:
     from sim.simulation import Simulation
 
     doc = {
-        "simulation": {"integrator": integrator, "dt": dt, "dtype": dtype, "iterations": 4},
+        "simulation": {**_scheme(integrator), "dt": dt, "dtype": dtype, "iterations": 4},
         "wind": {"velocity": [0.0, -3.0, 0.0], "turbulence": 0.5},
         "hair": {"preset": "wisp", "length": 0.3, "segments": 16},
         "base": {"kind": "ellipsoid", "semi_axes": [0.08, 0.1, 0.115], "phi": [0.0, 2.0],
@@ -74,7 +84,9 @@ def study(quick: bool) -> dict:
     ref, _ = _run(_released("explicit", 1e-6, strands=1), T, 1e-6)
     configs = [("explicit", dt) for dt in (3.5e-6, 2e-6)]
     configs += [
-        (i, dt) for i in ("implicit", "pbd") for dt in (FRAME, FRAME / 4, FRAME / 16, FRAME / 64)
+        (i, dt)
+        for i in ("implicit", "bdf2", "pbd")
+        for dt in (FRAME, FRAME / 4, FRAME / 16, FRAME / 64)
     ]
     if quick:
         configs = [c for c in configs if c[1] >= FRAME / 16]
@@ -91,18 +103,19 @@ def study(quick: bool) -> dict:
     out["cases"]["released"] = rows
     # head in a gust
     T = 0.5
-    print("gust: reference (implicit, dt = 1/6000 s) ...", file=sys.stderr, flush=True)
-    gref, _ = _run(_gust("implicit", FRAME / 100), T, FRAME / 100)
+    print("gust: reference (bdf2, dt = 1/6000 s) ...", file=sys.stderr, flush=True)
+    gref, _ = _run(_gust("bdf2", FRAME / 100), T, FRAME / 100)
     rows = []
-    for integ in ("implicit", "pbd", "explicit"):
+    for integ in ("implicit", "bdf2", "pbd", "explicit"):
         dts = (FRAME, FRAME / 4, FRAME / 16) if integ != "explicit" else (FRAME / 512,)
         for dt in dts:
             if quick and dt < FRAME / 4:
                 continue
             print(f"gust: {integ} dt={dt:.3g}", file=sys.stderr, flush=True)
             x, cost = _run(_gust(integ, dt), T, dt)
-            err = float(np.max(np.linalg.norm(x - gref, axis=1)) / 0.3)
-            rows.append({"integrator": integ, "dt": dt, "dtype": "float64", "error": err,
+            gap = np.linalg.norm(x - gref, axis=1) / 0.3
+            rows.append({"integrator": integ, "dt": dt, "dtype": "float64",
+                         "error": float(gap.max()), "median_error": float(np.median(gap)),
                          "wall_per_sim_s": cost, "strands": 300})  # fmt: skip
     out["cases"]["gust"] = rows
     # spatial convergence of the cantilever
@@ -142,7 +155,8 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
-    colors = {"explicit": "tab:red", "implicit": "tab:blue", "pbd": "tab:green"}
+    colors = {"explicit": "tab:red", "implicit": "tab:blue", "bdf2": "tab:orange",
+              "pbd": "tab:green"}  # fmt: skip
     for ax, case in zip(axes[:2], ("released", "gust"), strict=True):
         for integ, col in colors.items():
             for dtype, marker in (("float64", "o"), ("float32", "s")):
@@ -151,6 +165,10 @@ def plot(results: dict, path: Path) -> None:
                 if rows:
                     ax.loglog([r["wall_per_sim_s"] for r in rows], [max(r["error"], 1e-9) for r in rows],
                               marker=marker, color=col, label=f"{integ} {dtype}")  # fmt: skip
+                if rows and "median_error" in rows[0]:
+                    ax.loglog([r["wall_per_sim_s"] for r in rows],
+                              [max(r["median_error"], 1e-9) for r in rows], marker=marker,
+                              color=col, linestyle=":", label=f"{integ} median")  # fmt: skip
         ax.set_xlabel("wall time per simulated second [s]")
         ax.set_ylabel("error / L")
         ax.set_title(f"{case} ({results['cases'][case][0]['strands']} strands)")
@@ -182,11 +200,13 @@ def main(*, quick: bool = False, out_dir: str = "docs/img", as_json: bool = Fals
     else:
         for case in ("released", "gust"):
             print(
-                f"\n{case}: {'integrator':>9} {'dt [s]':>10} {'dtype':>8} {'error/L':>10} {'wall/sim s':>11}"
+                f"\n{case}: {'integrator':>9} {'dt [s]':>10} {'dtype':>8} {'error/L':>10} "
+                f"{'median':>9} {'wall/sim s':>11}"
             )
             for r in results["cases"][case]:
+                med = f"{r['median_error']:.2e}" if "median_error" in r else "-"
                 print(f"{'':>{len(case) + 1}} {r['integrator']:>9} {r['dt']:>10.3g} {r['dtype']:>8} "
-                      f"{r['error']:>10.2e} {r['wall_per_sim_s']:>11.3g}")  # fmt: skip
+                      f"{r['error']:>10.2e} {med:>9} {r['wall_per_sim_s']:>11.3g}")  # fmt: skip
         print("\ncantilever: segments, tip error / L")
         for r in results["cases"]["cantilever"]:
             print(f"  {r['segments']:>4} {r['error']:.3e}")

@@ -23,8 +23,9 @@ edge constraints are made as stiff as it allows, and its 100 strands are timed i
 model and as 100 one-rod models (the cheaper counts). Every code runs on one thread.
 
 Per row: tip error / L, wall time per simulated second for 1 and for 100 strands (the
-100-strand runs are bounded in wall time; where a run is stopped early the cost is the
-measured wall time over the simulated time reached, an extrapolation the JSON marks), and
+100-strand runs step for COST_S simulated seconds or a bounded wall time, whichever comes
+first, and the cost is the wall time over the simulated time reached; where that is less
+than the case's own time the JSON marks it extrapolated), and
 per code the stable step (largest dt of a bounded search that stays finite and bounded on
 the released case). Writes peers.json and peers.png in DIR.
 """
@@ -48,6 +49,7 @@ INSTALL = "uv sync --extra peers  (or: pip install 'hairsim[peers]')"
 REFERENCE_BUDGET_S = 600.0  # [s] of wall time for each reference run
 SETTLE_S = 6.0  # [s] simulated time to rest for the cantilever (e^-15 of the first mode)
 RELEASED_S = 0.2  # [s]
+COST_S = SETTLE_S  # [s] simulated for a 100-strand cost (or until its wall budget is spent)
 STATIC_DAMPING = 5.0  # [1/s]
 DT_CAP = 1.0 / 60.0  # [s] the stable-step search looks no further than one frame
 STRAND_SPACING = 0.005  # [m] between roots along y
@@ -444,12 +446,15 @@ def _tip_error(case: str, x: np.ndarray, ref: Any, hair: Hair) -> float:
 
 
 def _cost(
-    code: str, hair: Hair, dt: float, strands: int, t_end: float, budget: float, **kw: bool
+    code: str, hair: Hair, dt: float, strands: int, t_case: float, budget: float, **kw: bool
 ) -> dict:
+    """Wall time per simulated second of ``strands`` strands, stepped for COST_S (the
+    released hair goes on swinging past its T) or until ``budget`` [s] is spent; it counts
+    as extrapolated where the run did not reach the case's own simulated time t_case."""
     run = RunMujoco(hair, dt, strands, **kw) if kw else make(code, hair, dt, strands)
-    wall, simulated = advance(run, t_end, budget)
+    wall, simulated = advance(run, COST_S, budget)
     return {"wall_per_sim_s": wall / simulated, "simulated_s": simulated,
-            "extrapolated": simulated < t_end - 0.5 * dt}  # fmt: skip
+            "extrapolated": simulated < t_case - 0.5 * dt}  # fmt: skip
 
 
 def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -> dict:

@@ -26,8 +26,8 @@ Faults. A worker whose part is still missing after the re-send is reported missi
 (`status()["missing_partitions"]`, a log line): the coordinator stops waiting for it and
 publishes frames with those partitions' vertices held at their last assembled positions.
 Every `checkpoint_every` ticks each worker sends its state (positions, velocities, time,
-base pose, frame index, pending steps: all a step carries over; the solvers keep no
-memory between steps), and the coordinator keeps the latest one of every range, the
+base pose, frame index, pending steps, and the solver's history where it keeps one
+(BDF2's state one step back): all a step carries over), and the coordinator keeps the latest one of every range, the
 set-up edits up to it (`EditLog`) and the edits of every tick since. A worker that sees
 ticks it cannot follow (a fresh process for a killed worker's range, or one that lost
 ticks while the router was down) holds them and says ``wants_resume`` in its
@@ -157,12 +157,14 @@ class SimulationPartial(Simulation):
         offsets = self.model.partition_vertex_offsets
         return int(offsets[0]), int(offsets[-1])
 
-    def checkpoint(self) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+    def checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]]:
         """Everything a step carries over for these partitions: (scalars as JSON values,
-        positions [m] and velocities [m/s] of `vertex_range`, shape (n, 3), model dtype).
+        [positions [m], velocities [m/s]] of `vertex_range`, shape (n, 3), model dtype,
+        then the solver's history where it keeps one: BDF2's positions and velocities one
+        step back, float64, with its dt as scalar ``history_dt``).
 
-        The solvers keep no memory between steps (their arrays are scratch, rewritten each
-        step), so this and the set-up (scene + edits) decide every later frame.
+        Apart from that history the solvers' arrays are scratch, rewritten each step, so
+        this and the set-up (scene + edits) decide every later frame.
         """
         a, b = self.vertex_range
         st = self.state
@@ -177,13 +179,23 @@ class SimulationPartial(Simulation):
             "vertex_range": [a, b],
             "vertex_count": int(self.model.vertex_count),
         }
-        return scalars, st.vertex_pos[a:b].copy(), st.vertex_vel[a:b].copy()
+        arrays = [st.vertex_pos[a:b].copy(), st.vertex_vel[a:b].copy()]
+        history = self.solver.history()
+        if history is not None:
+            scalars["history_dt"] = history[0]
+            arrays += [history[1][a:b].copy(), history[2][a:b].copy()]
+        return scalars, arrays
 
     def restore(
-        self, scalars: dict[str, Any], positions: np.ndarray, velocities: np.ndarray
+        self,
+        scalars: dict[str, Any],
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        *history: np.ndarray,
     ) -> None:
-        """Take the state of a `checkpoint` (made with the same set-up); ValueError when
-        its vertex layout or dtype is not this simulation's."""
+        """Take the state of a `checkpoint` (made with the same set-up), and the solver's
+        history with it; ValueError when its vertex layout or dtype is not this
+        simulation's, or its history does not fit."""
         a, b = self.vertex_range
         st = self.state
         shape = (b - a, 3)
@@ -194,12 +206,14 @@ class SimulationPartial(Simulation):
             or velocities.shape != shape
             or positions.dtype != st.vertex_pos.dtype
             or velocities.dtype != st.vertex_vel.dtype
+            or len(history) != (2 if "history_dt" in scalars else 0)
+            or any(h.shape != shape or h.dtype != np.float64 for h in history)
         ):
             raise ValueError(
                 f"checkpoint of vertices {scalars.get('vertex_range')} of "
                 f"{scalars.get('vertex_count')} ({positions.dtype}, {positions.shape}) does "
                 f"not fit vertices [{a}, {b}) of {self.model.vertex_count} "
-                f"({st.vertex_pos.dtype}): another set-up"
+                f"({st.vertex_pos.dtype}) with {len(history)} history arrays: another set-up"
             )
         st.vertex_pos[a:b] = positions
         st.vertex_vel[a:b] = velocities
@@ -212,6 +226,8 @@ class SimulationPartial(Simulation):
         # a checkpoint carries the guard's resets of both kinds as one count
         self.stats.nonfinite_resets, self.stats.runaway_resets = int(scalars["resets"]), 0
         self.solver.reset()
+        if history:
+            self.solver.set_history(float(scalars["history_dt"]), *history, a, b)
 
 
 class EditLog:
@@ -563,11 +579,9 @@ class Worker:
         self.last_seq, self.last_part = seq, part
         self.ticks += 1
         if tick.get("checkpoint"):
-            scalars, positions, velocities = self.sim.checkpoint()
+            scalars, arrays = self.sim.checkpoint()
             header = {"session": session, "tick": seq, "first": self.first, "end": self.end}
-            self._checkpoint_pub.put(
-                pack_blob({**header, "state": scalars}, [positions, velocities])
-            )
+            self._checkpoint_pub.put(pack_blob({**header, "state": scalars}, arrays))
 
     def handle_resume(self, data: bytes) -> None:
         """Rebuild from a checkpoint, re-step the ticks since, then go on with those held."""
@@ -631,8 +645,7 @@ class _Checkpoint:
 
     tick: int
     scalars: dict[str, Any]
-    positions: np.ndarray
-    velocities: np.ndarray
+    arrays: list[np.ndarray]  # positions, velocities (and the solver's history)
 
 
 class SimulationDistributed:
@@ -916,7 +929,7 @@ class SimulationDistributed:
         return ""
 
     def _take_checkpoint(self, header: dict[str, Any], arrays: list[np.ndarray]) -> None:
-        if header.get("session") != self.session_id or len(arrays) != 2:
+        if header.get("session") != self.session_id or len(arrays) not in (2, 4):
             return
         first, end, tick = int(header["first"]), int(header["end"]), int(header["tick"])
         if (first, end) not in self.ranges or tick not in self._configs:
@@ -924,7 +937,7 @@ class SimulationDistributed:
         old = self._checkpoints.get(first)
         if old is not None and old.tick >= tick:
             return
-        self._checkpoints[first] = _Checkpoint(tick, dict(header["state"]), *arrays)
+        self._checkpoints[first] = _Checkpoint(tick, dict(header["state"]), list(arrays))
         self._prune()
 
     def _prune(self) -> None:
@@ -987,7 +1000,7 @@ class SimulationDistributed:
             "edits": {str(s): e for s, e in self._tick_edits.items() if tick < s <= self.seq},
             "state": checkpoint.scalars if checkpoint is not None else None,
         }
-        arrays = [checkpoint.positions, checkpoint.velocities] if checkpoint is not None else []
+        arrays = checkpoint.arrays if checkpoint is not None else []
         self.session.put(
             self.keys.resume(first),
             pack_blob(header, arrays),

@@ -41,6 +41,7 @@ directions = [[0.0, 0.0, -1.0]]
 NODDING = """
 [simulation]
 integrator = "implicit"
+order = 2
 frame_rate = 60
 substeps = 2
 dtype = "float64"

@@ -222,9 +222,11 @@ def test_checkpoint_and_set_up_edits_resume_exactly(
             first.submit(edit)
             log.add(edit)
         first.step_frame()
-    scalars, positions, velocities = first.checkpoint()
+    scalars, arrays = first.checkpoint()
+    # the scene's BDF2 keeps a history while the implicit integrator runs (before tick 20)
+    assert len(arrays) == (4 if tick < 20 else 2)
     header, arrays = unpack_blob(pack_blob({"state": scalars, "config": log.snapshot()},
-                                           [positions, velocities]))  # fmt: skip
+                                           arrays))  # fmt: skip
     resumed = SimulationPartial(spec, 2, 6)
     for edit in header["config"]:
         resumed.apply(parse_command(edit))
@@ -243,9 +245,14 @@ def test_checkpoint_and_set_up_edits_resume_exactly(
 
 def test_restore_refuses_another_layout(scene: Path) -> None:
     spec = load_scene(scene)
-    scalars, positions, velocities = SimulationPartial(spec, 0, 4).checkpoint()
+    sim = SimulationPartial(spec, 0, 4)
+    sim.step_frame()
+    scalars, (positions, velocities, *history) = sim.checkpoint()
+    assert len(history) == 2 and scalars["history_dt"] == spec.simulation.dt
     with pytest.raises(ValueError, match="does not fit"):
-        SimulationPartial(spec, 4, 8).restore(scalars, positions, velocities)
+        SimulationPartial(spec, 4, 8).restore(scalars, positions, velocities, *history)
+    with pytest.raises(ValueError, match="with 0 history arrays"):  # BDF2's went missing
+        SimulationPartial(spec, 0, 4).restore(scalars, positions, velocities)
     with pytest.raises(ValueError, match="checkpoint message"):
         unpack_blob(pack_blob({"a": 1}, [positions])[:-8])
 

@@ -85,6 +85,15 @@ class Solver:
     def reset(self) -> None:
         """Forget solver memory carried between steps (after a reset of the state)."""
 
+    def history(self) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """The memory the next step uses, or None: (dt, positions, velocities) of the
+        state one step back, (V, 3) float64, for the steps of dt (BDF2's)."""
+        return None
+
+    def set_history(self, dt: float, pos: np.ndarray, vel: np.ndarray, a: int, b: int) -> None:
+        """Take vertices [a, b) of a ``history`` (a checkpoint's)."""
+        raise ValueError(f"the {self.name} solver keeps no history between steps")
+
     def _lane_args(
         self,
         state: State,

@@ -64,3 +64,15 @@ class SolverImplicit(Solver):
 
     def reset(self) -> None:
         self._history_dt = 0.0
+
+    def history(self) -> tuple[float, np.ndarray, np.ndarray] | None:
+        if not self._history_dt:
+            return None
+        return self._history_dt, self.prev_pos, self.prev_vel
+
+    def set_history(self, dt: float, pos: np.ndarray, vel: np.ndarray, a: int, b: int) -> None:
+        if self.order != 2:
+            raise ValueError("implicit with order 1 keeps no history between steps")
+        self.prev_pos[a:b] = pos
+        self.prev_vel[a:b] = vel
+        self._history_dt = float(dt)
