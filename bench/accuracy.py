@@ -26,14 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from bench import scheme_keys
+
 FRAME = 1.0 / 60.0
-
-
-def _scheme(integrator: str) -> dict[str, Any]:
-    """The [simulation] keys of an integrator name ('bdf2': implicit with order 2)."""
-    if integrator == "bdf2":
-        return {"integrator": "implicit", "order": 2}
-    return {"integrator": integrator}
 
 
 def _released(integrator: str, dt: float, dtype: str = "float64", strands: int = 100) -> Any:
@@ -42,7 +37,7 @@ def _released(integrator: str, dt: float, dtype: str = "float64", strands: int =
 
     roots = [[0.0, 0.005 * i, 0.0] for i in range(strands)]
     doc = {
-        "simulation": {**_scheme(integrator), "dt": dt, "dtype": dtype,
+        "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype,
                        "length_tolerance": 0.0, "iterations": 4},
         "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0, "drag": 0.0},
         "base": {"kind": "explicit", "roots": roots, "directions": [[1.0, 0.0, 0.0]]},
@@ -55,7 +50,7 @@ def _gust(integrator: str, dt: float, dtype: str = "float64") -> Any:
     from sim.simulation import Simulation
 
     doc = {
-        "simulation": {**_scheme(integrator), "dt": dt, "dtype": dtype, "iterations": 4},
+        "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype, "iterations": 4},
         "wind": {"velocity": [0.0, -3.0, 0.0], "turbulence": 0.5},
         "hair": {"preset": "wisp", "length": 0.3, "segments": 16},
         "base": {"kind": "ellipsoid", "semi_axes": [0.08, 0.1, 0.115], "phi": [0.0, 2.0],

@@ -1,4 +1,4 @@
-"""Engine benchmark: vertex-steps per second of each integrator, and compile times.
+"""Engine benchmark: vertex-steps per second of each scheme (bench.SCHEMES), and compile times.
 
     hairsim bench engine [--quick] [--json]
 
@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 import sim.scene  # noqa: F401  (sim sets OMP_WAIT_POLICY=PASSIVE before numba starts threads)
+from bench import SCHEMES, scheme_keys
 
 STRANDS = 5000
 VERTICES = 32
@@ -29,7 +30,7 @@ _COMPILE_SNIPPET = """
 import json, time
 t0 = time.perf_counter()
 from bench.engine import make_simulation
-for name in ("explicit", "implicit", "pbd"):
+for name in ("explicit", "implicit", "bdf2", "pbd"):
     sim = make_simulation(name, "float32", strands=4)
     sim.advance(1)
 print(json.dumps({"first_call_s": time.perf_counter() - t0}))
@@ -37,6 +38,7 @@ print(json.dumps({"first_call_s": time.perf_counter() - t0}))
 
 
 def make_simulation(integrator: str, dtype: str, *, strands: int = STRANDS) -> Any:
+    """integrator: a scheme of bench.SCHEMES."""
     from sim.scene import parse_scene
     from sim.simulation import Simulation
 
@@ -44,7 +46,7 @@ def make_simulation(integrator: str, dtype: str, *, strands: int = STRANDS) -> A
     roots = [[0.0, 0.01 * (i % side), 0.01 * (i // side)] for i in range(strands)]
     dt = 3.5e-6 if integrator == "explicit" else 1.0 / 600.0
     doc = {
-        "simulation": {"integrator": integrator, "dt": dt, "dtype": dtype, "substeps": 1},
+        "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype, "substeps": 1},
         "hair": {"preset": "human", "length": 0.2, "segments": VERTICES - 1},
         "base": {"kind": "explicit", "roots": roots, "directions": [[1.0, 0.0, 0.0]]},
     }
@@ -104,7 +106,7 @@ def measure_scene(name: str, *, seconds: float) -> dict:
 
 
 def compile_times() -> dict:
-    """First-call time (import + build + first step of all three integrators) in a fresh
+    """First-call time (import + build + first step of every scheme) in a fresh
     process: with an empty Numba cache (cold compile) and again with that cache (warm)."""
     out = {}
     with tempfile.TemporaryDirectory() as cache:
@@ -127,7 +129,7 @@ def main(*, quick: bool = False, as_json: bool = False) -> int:
 
     dtypes = ("float32",) if quick else ("float32", "float64")
     threads = (1, 2) if numba.config.NUMBA_NUM_THREADS >= 2 else (1,)
-    configs = [(i, d, t) for i in ("explicit", "implicit", "pbd") for d in dtypes for t in threads]
+    configs = [(i, d, t) for i in SCHEMES for d in dtypes for t in threads]
     results: list[dict] = []
     for n, (integ, dtype, th) in enumerate(configs, 1):
         print(

@@ -178,13 +178,12 @@ def _roots(strands: int) -> list[list[float]]:
 class RunHairsim:
     def __init__(self, hair: Hair, integrator: str, dt: float, strands: int) -> None:
         """integrator: a hairsim integrator, or 'bdf2' (implicit with order 2)."""
+        from bench import scheme_keys
         from sim.scene import parse_scene
         from sim.simulation import Simulation
 
-        scheme = {"integrator": "implicit", "order": 2} if integrator == "bdf2" else {
-            "integrator": integrator}  # fmt: skip
         doc = {
-            "simulation": {**scheme, "dt": dt, "dtype": "float64",
+            "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": "float64",
                            "length_tolerance": 0.0, "iterations": 4,
                            "gravity": [0.0, 0.0, -hair.gravity]},
             "hair": {"length": hair.length, "segments": hair.segments,
