@@ -643,6 +643,12 @@ def plot(results: dict, path: Path) -> None:
                 ax.annotate(f"{r['dt']:.2g}", (r["strands_100"]["wall_per_sim_s"],
                             max(r["tip_error"], 1e-9)), fontsize=6, xytext=(3, 3),
                             textcoords="offset points")  # fmt: skip
+            one = [r for r in rows if "strands_100_one_model" in r]
+            if one:  # MuJoCo's 100 rods in one model, as a head of hair would be modelled
+                ax.loglog([r["strands_100_one_model"]["wall_per_sim_s"] for r in one],
+                          [max(r["tip_error"], 1e-9) for r in one], marker=marker,
+                          color=color, linestyle="--", fillstyle="none",
+                          label=f"{code}, 100 rods in one model")  # fmt: skip
         ax.set_xlabel("wall time per simulated second, 100 strands [s]")
         ax.set_ylabel("tip error / L")
         ax.set_title(titles[case], fontsize=10)
