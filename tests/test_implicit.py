@@ -76,48 +76,13 @@ def test_block_cholesky_reports_indefinite() -> None:
     assert ok[0] == 1 and ok[1] == 0
 
 
-@pytest.mark.parametrize("iterations", [0, 4])
-@pytest.mark.parametrize("root", ["clamped", "spring"])
-@pytest.mark.parametrize("seed", range(3))
-def test_implicit_step_matches_dense_twin(root: str, seed: int, iterations: int) -> None:
+def _perturbed_strand(root: str, seed: int, iterations: int, order: int = 1) -> Simulation:
+    """A perturbed, moving, damped 7-segment strand whose base moves a little during a
+    step (the root is kinematic); iterations 0: the linear step alone."""
     doc = {
-        "simulation": {"integrator": "implicit", "dt": 0.01, "dtype": "float64",
-                       "length_tolerance": 0.0, "gravity": [0.0, 0.0, -9.81]},
-        "hair": {"preset": "wisp", "length": 0.2, "segments": 7, "root": root, "drag": 0.0},
-        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
-    }  # fmt: skip
-    sim = Simulation(parse_scene(doc))
-    sim.solver.iterations = iterations  # 0: the linear step alone
-    m = sim.model
-    rng = np.random.default_rng(seed)
-    sim.state.vertex_pos[1:] += 0.01 * rng.normal(size=(7, 3))
-    sim.state.vertex_vel[1:] += 0.1 * rng.normal(size=(7, 3))
-    # the base moves a little during the step: the root is kinematic
-    place_roots(m.strand_root_local, m.strand_frame_local, np.eye(3), np.array([0.0, 0.001, 0.0]),
-                sim.root_pos, sim.root_frame)  # fmt: skip
-    x, v, h = sim.state.vertex_pos.copy(), sim.state.vertex_vel.copy(), 0.01
-    rd = sim.root_frame[0, 0] if root == "clamped" else None
-    rest, k, c = m.segment_rest_length[:-1], m.segment_stretch_k[:-1], m.vertex_bend_k
-    f = ref.stretch_forces(x, rest, k) + ref.bend_forces(x, c, np.zeros((8, 3)), rd)
-    f += m.vertex_mass[:, None] * sim.control.gravity - m.vertex_damping[:, None] * v
-    K = stiffness(x, rest, k, c, rd)
-    x_ref, v_ref = implicit_step(x, v, (sim.root_pos[0] - x[0]) / h, m.vertex_mass,
-                                 m.vertex_damping, f, K, h)  # fmt: skip
-    x_ref, v_ref = project_stretch(x, x_ref, v_ref, m.vertex_inv_mass, rest, h, iterations)
-    from sim.solvers import StepInputs
-
-    sim.solver.step(sim.state, StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos,
-                                          sim.root_frame), h)  # fmt: skip
-    np.testing.assert_allclose(sim.state.vertex_vel, v_ref, rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(sim.state.vertex_pos, x_ref, rtol=1e-8, atol=1e-10)
-
-
-def _bdf2_strand(root: str, seed: int, iterations: int) -> Simulation:
-    """A perturbed, moving 7-segment strand whose base moves a little during a step,
-    with order 2 (BDF2)."""
-    doc = {
-        "simulation": {"integrator": "implicit", "order": 2, "dt": 0.01, "dtype": "float64",
-                       "length_tolerance": 0.0, "gravity": [0.0, 0.0, -9.81]},
+        "simulation": {"integrator": "implicit", "order": order, "dt": 0.01,
+                       "dtype": "float64", "length_tolerance": 0.0,
+                       "gravity": [0.0, 0.0, -9.81]},
         "hair": {"preset": "wisp", "length": 0.2, "segments": 7, "root": root, "drag": 0.0,
                  "damping": 2.0},
         "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
@@ -135,13 +100,36 @@ def _bdf2_strand(root: str, seed: int, iterations: int) -> Simulation:
 
 @pytest.mark.parametrize("iterations", [0, 4])
 @pytest.mark.parametrize("root", ["clamped", "spring"])
+@pytest.mark.parametrize("seed", range(3))
+def test_implicit_step_matches_dense_twin(root: str, seed: int, iterations: int) -> None:
+    sim = _perturbed_strand(root, seed, iterations)
+    m = sim.model
+    x, v, h = sim.state.vertex_pos.copy(), sim.state.vertex_vel.copy(), 0.01
+    rd = sim.root_frame[0, 0] if root == "clamped" else None
+    rest, k, c = m.segment_rest_length[:-1], m.segment_stretch_k[:-1], m.vertex_bend_k
+    f = ref.stretch_forces(x, rest, k) + ref.bend_forces(x, c, np.zeros((8, 3)), rd)
+    f += m.vertex_mass[:, None] * sim.control.gravity - m.vertex_damping[:, None] * v
+    K = stiffness(x, rest, k, c, rd)
+    x_ref, v_ref = implicit_step(x, v, (sim.root_pos[0] - x[0]) / h, m.vertex_mass,
+                                 m.vertex_damping, f, K, h)  # fmt: skip
+    x_ref, v_ref = project_stretch(x, x_ref, v_ref, m.vertex_inv_mass, rest, h, iterations)
+    from sim.solvers import StepInputs
+
+    sim.solver.step(sim.state, StepInputs(sim.control.gravity, sim.air_vel, sim.root_pos,
+                                          sim.root_frame), h)  # fmt: skip
+    np.testing.assert_allclose(sim.state.vertex_vel, v_ref, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(sim.state.vertex_pos, x_ref, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("iterations", [0, 4])
+@pytest.mark.parametrize("root", ["clamped", "spring"])
 @pytest.mark.parametrize("seed", range(2))
 def test_bdf2_step_matches_dense_twin(root: str, seed: int, iterations: int) -> None:
     """order 2: the first step is backward Euler, the second BDF2 from the first's
     history, in one call of two steps and in two calls alike."""
     from sim.solvers import StepInputs
 
-    sim = _bdf2_strand(root, seed, iterations)
+    sim = _perturbed_strand(root, seed, iterations, order=2)
     m, h = sim.model, 0.01
     x0, v0 = sim.state.vertex_pos.copy(), sim.state.vertex_vel.copy()
     rd = sim.root_frame[0, 0] if root == "clamped" else None
@@ -160,7 +148,10 @@ def test_bdf2_step_matches_dense_twin(root: str, seed: int, iterations: int) -> 
     x2, v2 = project_stretch(x1, x2, v2, m.vertex_inv_mass, rest, b, iterations)
     bad = np.zeros(1, dtype=np.uint8)
     finals = []
-    for run in (_bdf2_strand(root, seed, iterations), _bdf2_strand(root, seed, iterations)):
+    for run in (
+        _perturbed_strand(root, seed, iterations, order=2),
+        _perturbed_strand(root, seed, iterations, order=2),
+    ):
         inputs = StepInputs(run.control.gravity, run.air_vel, run.root_pos, run.root_frame)
         if not finals:
             run.solver.step(run.state, inputs, h, bad=bad, steps=2)
