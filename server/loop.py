@@ -210,6 +210,7 @@ def info_json(
             "dtype": simulation.dtype,
             "partitions": simulation.partitions,
             "iterations": simulation.iterations,
+            "order": simulation.order,
             "length_tolerance": simulation.length_tolerance,
             "collision_iterations": simulation.collision_iterations,
         },

@@ -366,6 +366,7 @@ def build_info(
                 "dtype": s.dtype,
                 "partitions": s.partitions,
                 "iterations": s.iterations,
+                "order": s.order,
                 "length_tolerance": s.length_tolerance,
                 "collision_iterations": s.collision_iterations,
             },
