@@ -108,8 +108,9 @@ def test_zero_length_segment_in_a_groom(tmp_path) -> None:
     run_checked(sim, 30)
 
 
-def test_hundred_thousand_steps_in_a_row() -> None:
-    doc = {"simulation": {"integrator": "implicit", "dt": 1e-3, "substeps": 100},
+@pytest.mark.parametrize("integrator", ["implicit", "bdf2"])
+def test_hundred_thousand_steps_in_a_row(integrator: str) -> None:
+    doc = {"simulation": scheme(integrator, dt=1e-3, substeps=100),
            "wind": {"velocity": [2.0, 0, 0], "turbulence": 0.5},
            "hair": {"preset": "wisp", "length": 0.2, "segments": 8},
            "base": row(2)}  # fmt: skip
