@@ -30,9 +30,7 @@ def compare(scene: str, schemes: list[str], *, rounds: int, frames: int) -> dict
     base = load_scene(scene)
     sims = {}
     for name in schemes:
-        keys = scheme_keys(name)
-        spec = base.with_simulation(integrator=keys["integrator"], order=keys.get("order", 1))
-        sims[name] = Simulation(spec)
+        sims[name] = Simulation(base.with_simulation(**{"order": 1, **scheme_keys(name)}))
         sims[name].warm_up()
     times: dict[str, list[float]] = {name: [] for name in schemes}
     for r in range(rounds):

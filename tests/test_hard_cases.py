@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench import scheme_keys
 from sim.bases.groom import Groom, write_hair
 from sim.scene import parse_scene
 from sim.simulation import Simulation
@@ -38,14 +39,12 @@ def run_checked(sim: Simulation, frames: int, *, stretch: float = 0.02) -> None:
     assert energy(sim) - e0 < 50 * scale + 1e-12
 
 
-SCHEMES = ["implicit", "bdf2", "pbd"]  # bdf2: implicit with order 2
+SCHEMES = ["implicit", "bdf2", "pbd"]  # bench.SCHEMES with a stable step at 1/60 s
 
 
 def scheme(name: str, **simulation: object) -> dict:
     """A [simulation] table for a scheme of SCHEMES."""
-    if name == "bdf2":
-        return {"integrator": "implicit", "order": 2, **simulation}
-    return {"integrator": name, **simulation}
+    return {**scheme_keys(name), **simulation}
 
 
 @pytest.mark.parametrize("integrator", SCHEMES)

@@ -625,23 +625,21 @@ def step_implicit(
                 lane_bend_terms(nl, n, w, x)
                 lane_assemble(q, b, nl, n, w, ch)
                 lane_block_cholesky(nl, n, ch, ok)
+                if order == 2:  # the free vertices start from xh, vh (backward Euler's: x, v)
+                    for k in range(3):
+                        for m in range(nl, n * nl):
+                            x[X_VEL + k, m] = x[X_VHAT + k, m]
+                            x[X_POS + k, m] = x[X_HAT + k, m]
                 unl = np.uint64(nl)
-                for i in range(1, n):
+                for i in range(1, n):  # v+ = vh + dv, x+ = xh + b v+
                     sb = _slot(i + 1)
                     c0 = np.uint64(i) * unl
                     for lane in range(unl):
                         c = c0 + lane
                         for k in range(3):
-                            if order == 2:
-                                v = x[X_VHAT + k, c]
-                                if ok[lane]:
-                                    v += ch[_ci(sb, C_R + k, lane)]
-                                x[X_VEL + k, c] = v
-                                x[X_POS + k, c] = x[X_HAT + k, c] + b * v
-                            else:
-                                if ok[lane]:
-                                    x[X_VEL + k, c] += ch[_ci(sb, C_R + k, lane)]
-                                x[X_POS + k, c] += h * x[X_VEL + k, c]
+                            if ok[lane]:
+                                x[X_VEL + k, c] += ch[_ci(sb, C_R + k, lane)]
+                            x[X_POS + k, c] += b * x[X_VEL + k, c]
                 for lane in range(nl):
                     failed += 1 - ok[lane]
                     for k in range(3):
