@@ -29,17 +29,36 @@ def cantilever(gamma: float, segments: int, integrator: str = "implicit", **sim)
     return Simulation(parse_scene(doc))
 
 
-def tip_error(gamma: float, segments: int) -> float:
-    sim = cantilever(gamma, segments)
-    sim.advance(8000)  # 16 s: settled
-    assert sim.measure()["max_speed"] < 1e-6
+def tip_error(
+    gamma: float, segments: int, integrator: str = "implicit", settle: float = 16.0, **sim
+) -> float:
+    s = cantilever(gamma, segments, integrator, **sim)
+    s.advance(round(settle / s.spec.simulation.dt))  # settled: the first mode decays as e^(-2.5 t)
+    assert s.measure()["max_speed"] < 1e-6
     ref = np.array(cantilever_tip(gamma)) * L
-    return float(np.linalg.norm(sim.state.vertex_pos[-1, [0, 2]] - ref) / L)
+    return float(np.linalg.norm(s.state.vertex_pos[-1, [0, 2]] - ref) / L)
 
 
 @pytest.mark.parametrize(("gamma", "bound"), [(1, 2e-3), (10, 2e-3), (100, 2e-3), (1000, 5e-3)])
 def test_cantilever_tip_within_target_at_32_segments(gamma: float, bound: float) -> None:
     assert tip_error(gamma, 32) <= bound
+
+
+# XPBD converges to the rod's rest only with enough iterations: Gauss-Seidel passes a
+# bending moment along the strand slowly, the more so the stiffer the rod against its
+# mass over a step (Gamma = 98, 2 ms: 4 iterations 4.4 %, 20 0.35 %, 50 0.150 %), so
+# stiffer rods get smaller steps. The answer is then the implicit one's (1.49e-3 at 98).
+@pytest.mark.parametrize(
+    ("gamma", "bound", "dt", "iterations", "implicit"),
+    [(1, 2e-3, 2e-4, 50, 1.2e-4), (10, 2e-3, 2e-4, 20, 5.7e-4), (100, 2e-3, 1e-3, 20, 1.49e-3),
+     (1000, 5e-3, 1e-3, 20, 4.81e-3)],
+)  # fmt: skip
+def test_pbd_cantilever_tip_within_target_at_32_segments(
+    gamma: float, bound: float, dt: float, iterations: int, implicit: float
+) -> None:
+    err = tip_error(gamma, 32, "pbd", settle=8.0, dt=dt, iterations=iterations)
+    assert err <= bound
+    assert err == pytest.approx(implicit, rel=0.1, abs=5e-5)  # the rod's own discretisation
 
 
 def test_cantilever_converges_at_second_order() -> None:

@@ -33,9 +33,11 @@ from sim.kernels.lanes import (
     Q_STRETCH,
     SWEEP_LANES,
     W_COMMON,
+    W_INV_L,
     W_LEN,
     W_R,
     W_T,
+    W_TENSION,
     X_AIR,
     X_POS,
     X_PREV,
@@ -160,27 +162,41 @@ W_TARGET, W_PROJ = W_PBD_ROWS, W_PBD_ROWS + 1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_predict(q, gravity, air_weight, h, nl, n, x):  # outputs: x (positions, velocities)
-    """x_prev = x; v = (m v + h (m g + c_d v_air)) / (m + h (c_d + c_m)) (gravity explicit,
-    drag and damping implicit); x += h v on every vertex but the roots."""
-    mass = q[Q_MASS, nl:]
-    drag = q[Q_DRAG, nl:]
-    damping = q[Q_DAMPING, nl:]
+def lane_predict(gravity, h, nl, n, x):  # outputs: x (positions, velocities)
+    """x_prev = x; v += h g; x += h v on every vertex but the roots."""
     for k in range(3):
         xk = x[X_POS + k]
         pk = x[X_PREV + k]
         for m in range(n * nl):
             pk[m] = xk[m]
-        gk = gravity[k]
-        ac = x[X_AIR + k, nl:]
+        gk = h * gravity[k]
         xc = xk[nl:]
         vc = x[X_VEL + k, nl:]
         for m in range((n - 1) * nl):
+            vc[m] += gk
+            xc[m] += h * vc[m]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_pbd_velocities(q, h, nl, n, x):  # outputs: x (velocities)
+    """v = (x - x_prev) / h, then drag and damping, implicit on it:
+    v = (m v + h c_d v_air) / (m + h (c_d + c_m)). Damping the velocity the constraints
+    leave, not the prediction, keeps the weight whole at rest (a damped prediction takes
+    h c / (1 + h c) of it: 1 % at 5 /s and 2 ms) and free fall's terminal velocity."""
+    mass = q[Q_MASS]
+    drag = q[Q_DRAG]
+    damping = q[Q_DAMPING]
+    for k in range(3):
+        xk = x[X_POS + k]
+        pk = x[X_PREV + k]
+        vk = x[X_VEL + k]
+        ak = x[X_AIR + k]
+        for m in range(n * nl):
+            vk[m] = (xk[m] - pk[m]) / h
+        for m in range(nl, n * nl):
             ms = mass[m]
             cd = drag[m]
-            den = ms + h * (cd + damping[m])
-            vc[m] = (ms * vc[m] + h * (ms * gk + air_weight * cd * ac[m])) / den
-            xc[m] += h * vc[m]
+            vk[m] = (ms * vk[m] + h * cd * ak[m]) / (ms + h * (cd + damping[m]))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -478,6 +494,83 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
             x2[c] += t[_ti(T_NEXT + 2, lane)]
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def lane_pbd_positions(q, first, h, nl, n, w, x):  # outputs: x, w (W_T .. W_TENSION, W_DIAG ..)
+    """Move the free vertices towards x~ + W J(x)^T lam, the positions that the
+    multipliers mean with the gradients where the vertices are now (x~ = x_prev + h v,
+    the prediction). XPBD's sweeps add each multiplier's change along the gradient of its
+    own iterate, and the sum drifts from J(x)^T lam by as much as the gradients turn
+    within a step: the converged rest of a cantilever was 0.27 % of L off at 2 ms, where
+    the rod's own discretisation gives 0.15 %. The move is divided by 1 + w g (g: the
+    size of the vertex's geometric stiffness, |lam| / l per segment and |lam| / l^2 per
+    bend) so that it cannot overshoot where the gradients turn fast; it vanishes at the
+    converged answer, which is then the rod's."""
+    lane_edges(q, x, nl, n, w)
+    inv_mass = q[Q_INV_MASS]
+    lam = w[W_LAM]
+    il = w[W_INV_L]
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    l0 = w[W_LAM_BEND]
+    l1 = w[W_LAM_BEND + 1]
+    l2 = w[W_LAM_BEND + 2]
+    a0 = w[W_DIAG]  # J^T lam (3 rows), then the geometric stiffness size
+    a1 = w[W_DIAG + 1]
+    a2 = w[W_DIAG + 2]
+    r = w[W_TENSION]
+    for m in range(n * nl):
+        a0[m] = a1[m] = a2[m] = r[m] = 0.0
+    for m in range((n - 1) * nl):  # stretch: x_j -= lam t, x_{j+1} += lam t
+        f = lam[m]
+        a0[m + nl] += f * tx[m]
+        a1[m + nl] += f * ty[m]
+        a2[m + nl] += f * tz[m]
+        a0[m] -= f * tx[m]
+        a1[m] -= f * ty[m]
+        a2[m] -= f * tz[m]
+        gs = abs(f) * il[m]
+        r[m] += gs
+        r[m + nl] += gs
+    # bending at i: x_{i-1} += A lam, x_i -= (A + B) lam, x_{i+1} += B lam with
+    # B lam = (lam - (t_i . lam) t_i) / l_i and A lam the same with segment i - 1
+    for i in range(first, n - 1):
+        for lane in range(nl):
+            c = i * nl + lane
+            g0, g1, g2 = l0[c], l1[c], l2[c]
+            d = tx[c] * g0 + ty[c] * g1 + tz[c] * g2
+            b0 = (g0 - d * tx[c]) * il[c]
+            b1 = (g1 - d * ty[c]) * il[c]
+            b2 = (g2 - d * tz[c]) * il[c]
+            a0[c + nl] += b0
+            a1[c + nl] += b1
+            a2[c + nl] += b2
+            a0[c] -= b0
+            a1[c] -= b1
+            a2[c] -= b2
+            gb = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * il[c] * il[c]
+            r[c] += gb
+            r[c + nl] += gb
+            if i > 0:  # at the root A = 0: nothing before it moves
+                p = c - nl
+                d = tx[p] * g0 + ty[p] * g1 + tz[p] * g2
+                a0[p] += (g0 - d * tx[p]) * il[p]
+                a1[p] += (g1 - d * ty[p]) * il[p]
+                a2[p] += (g2 - d * tz[p]) * il[p]
+                a0[c] -= (g0 - d * tx[p]) * il[p]
+                a1[c] -= (g1 - d * ty[p]) * il[p]
+                a2[c] -= (g2 - d * tz[p]) * il[p]
+                r[p] += gb
+    for k in range(3):
+        a = w[W_DIAG + k]
+        xk = x[X_POS + k]
+        pk = x[X_PREV + k]
+        vk = x[X_VEL + k]
+        for m in range(nl, n * nl):
+            wm = inv_mass[m]
+            xk[m] += (pk[m] + h * vk[m] + wm * a[m] - xk[m]) / (1.0 + wm * r[m])
+
+
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def step_pbd(
     strand_offsets,
@@ -503,11 +596,12 @@ def step_pbd(
     vel,
     bad,
 ):  # outputs: work, lane_state, flags, bend_scratch (scratch); pos, vel (state); bad
-    """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity and (implicit) drag,
-    then per iteration a direct (tridiagonal) solve of the stretch constraints and a
-    Gauss-Seidel sweep over the bending constraints from root to tip, with compliances
-    L/EA and l_vor/EI; v = (x - x_prev) / h. Strands in lane groups (sim.kernels.lanes);
-    ``steps``, ``finish``: as step_explicit."""
+    """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity, then per iteration
+    a direct (tridiagonal) solve of the stretch constraints, a Gauss-Seidel sweep over the
+    bending constraints from root to tip (compliances L/EA and l_vor/EI) and a move to the
+    positions the multipliers mean (lane_pbd_positions); v = (x - x_prev) / h, with drag
+    and damping implicit on it (lane_pbd_velocities). Strands in lane groups
+    (sim.kernels.lanes); ``steps``, ``finish``: as step_explicit."""
     inv_h2 = 1.0 / (h * h)
     inv_h = 1.0 / h
     root_dir = root_frame[:, 0]
@@ -532,7 +626,7 @@ def step_pbd(
                     lane_bend_targets(q, w, root_frame, clamped, s0, nl, n)
                 else:
                     w[W_R : W_R + 3, : n * nl] = 0.0
-                lane_predict(q, gravity, 1.0, h, nl, n, x)
+                lane_predict(gravity, h, nl, n, x)
                 for lane in range(nl):
                     for k in range(3):
                         x[X_POS + k, lane] = root_pos[s0 + lane, k]
@@ -545,9 +639,8 @@ def step_pbd(
                 for _ in range(iterations):
                     lane_solve_stretch(q, q[Q_REST], inv_h2, nl, n, w, x)
                     lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
-                for k in range(3):
-                    for m in range(n * nl):
-                        x[X_VEL + k, m] = (x[X_POS + k, m] - x[X_PREV + k, m]) / h
+                    lane_pbd_positions(q, first, h, nl, n, w, x)
+                lane_pbd_velocities(q, h, nl, n, x)
                 if finish:
                     finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                     for lane in range(nl):
