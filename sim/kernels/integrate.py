@@ -155,10 +155,12 @@ def _solve3_sym(s00, s01, s02, s11, s12, s22, r0, r1, r2):
 W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_COMPLIANCE = (
     W_COMMON, W_COMMON + 1, W_COMMON + 4, W_COMMON + 5, W_COMMON + 6, W_COMMON + 7,
 )  # fmt: skip
-W_PBD_ROWS = W_COMMON + 8
+# lane_pbd_positions' scratch: B lam, A lam (3 each) and |lam| / l^2 of each bend
+W_BL, W_AL, W_GB = W_COMMON + 8, W_COMMON + 11, W_COMMON + 14
+W_PBD_ROWS = W_COMMON + 15
 # the implicit step's projection: targets (1 row) and float64 positions (3); the implicit
 # work rows reach past these
-W_TARGET, W_PROJ = W_PBD_ROWS, W_PBD_ROWS + 1
+W_TARGET, W_PROJ = W_COMMON + 8, W_COMMON + 9
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -495,7 +497,7 @@ def lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_pbd_positions(q, first, h, nl, n, w, x):  # outputs: x, w (W_T .. W_TENSION, W_DIAG ..)
+def lane_pbd_positions(q, h, nl, n, w, x):  # outputs: x, w (W_TENSION, W_DIAG .., W_BL ..)
     """Move the free vertices towards x~ + W J(x)^T lam, the positions that the
     multipliers mean with the gradients where the vertices are now (x~ = x_prev + h v,
     the prediction). XPBD's sweeps add each multiplier's change along the gradient of its
@@ -504,71 +506,86 @@ def lane_pbd_positions(q, first, h, nl, n, w, x):  # outputs: x, w (W_T .. W_TEN
     the rod's own discretisation gives 0.15 %. The move is divided by 1 + w g (g: the
     size of the vertex's geometric stiffness, |lam| / l per segment and |lam| / l^2 per
     bend) so that it cannot overshoot where the gradients turn fast; it vanishes at the
-    converged answer, which is then the rod's."""
-    lane_edges(q, x, nl, n, w)
+    converged answer, which is then the rod's. Bends without a constraint (the tip, an
+    unclamped root) have lam 0. The gradients are those of the iteration's start (the
+    edges lane_solve_stretch left in W_T, W_INV_L): at a converged answer they are the
+    same, and a pass over the edges is saved."""
     inv_mass = q[Q_INV_MASS]
     lam = w[W_LAM]
     il = w[W_INV_L]
-    tx = w[W_T]
-    ty = w[W_T + 1]
-    tz = w[W_T + 2]
+    r = w[W_TENSION]
+    r_next = r[nl:]
+    nseg = (n - 1) * nl
+    for m in range(nseg, n * nl):
+        r[m] = 0.0
+    for m in range(nseg):  # stretch: x_j -= lam t, x_{j+1} += lam t
+        r[m] = abs(lam[m]) * il[m]
+    for m in range(nseg):
+        r_next[m] += abs(lam[m]) * il[m]
+    gb = w[W_GB]
     l0 = w[W_LAM_BEND]
     l1 = w[W_LAM_BEND + 1]
     l2 = w[W_LAM_BEND + 2]
-    a0 = w[W_DIAG]  # J^T lam (3 rows), then the geometric stiffness size
-    a1 = w[W_DIAG + 1]
-    a2 = w[W_DIAG + 2]
-    r = w[W_TENSION]
-    for m in range(n * nl):
-        a0[m] = a1[m] = a2[m] = r[m] = 0.0
-    for m in range((n - 1) * nl):  # stretch: x_j -= lam t, x_{j+1} += lam t
-        f = lam[m]
-        a0[m + nl] += f * tx[m]
-        a1[m + nl] += f * ty[m]
-        a2[m + nl] += f * tz[m]
-        a0[m] -= f * tx[m]
-        a1[m] -= f * ty[m]
-        a2[m] -= f * tz[m]
-        gs = abs(f) * il[m]
-        r[m] += gs
-        r[m + nl] += gs
-    # bending at i: x_{i-1} += A lam, x_i -= (A + B) lam, x_{i+1} += B lam with
-    # B lam = (lam - (t_i . lam) t_i) / l_i and A lam the same with segment i - 1
-    for i in range(first, n - 1):
-        for lane in range(nl):
-            c = i * nl + lane
-            g0, g1, g2 = l0[c], l1[c], l2[c]
-            d = tx[c] * g0 + ty[c] * g1 + tz[c] * g2
-            b0 = (g0 - d * tx[c]) * il[c]
-            b1 = (g1 - d * ty[c]) * il[c]
-            b2 = (g2 - d * tz[c]) * il[c]
-            a0[c + nl] += b0
-            a1[c + nl] += b1
-            a2[c + nl] += b2
-            a0[c] -= b0
-            a1[c] -= b1
-            a2[c] -= b2
-            gb = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) * il[c] * il[c]
-            r[c] += gb
-            r[c + nl] += gb
-            if i > 0:  # at the root A = 0: nothing before it moves
-                p = c - nl
-                d = tx[p] * g0 + ty[p] * g1 + tz[p] * g2
-                a0[p] += (g0 - d * tx[p]) * il[p]
-                a1[p] += (g1 - d * ty[p]) * il[p]
-                a2[p] += (g2 - d * tz[p]) * il[p]
-                a0[c] -= (g0 - d * tx[p]) * il[p]
-                a1[c] -= (g1 - d * ty[p]) * il[p]
-                a2[c] -= (g2 - d * tz[p]) * il[p]
-                r[p] += gb
+    for m in range(nseg):  # |lam|_1 >= |lam|: a bound is enough for the division
+        gb[m] = (abs(l0[m]) + abs(l1[m]) + abs(l2[m])) * il[m] * il[m]
+    for m in range(nseg):
+        r[m] += gb[m]
+    for m in range(nseg):
+        r_next[m] += gb[m]
+    r_prev = r[: nseg - nl]
+    gb_next = gb[nl:]
+    for m in range(nseg - nl):
+        r_prev[m] += gb_next[m]
+    # B lam = (lam - (t_i . lam) t_i) / l_i at bend i, A lam the same with segment i - 1
+    # (zero at the root: nothing before it moves)
+    tx = w[W_T]
+    ty = w[W_T + 1]
+    tz = w[W_T + 2]
+    b0 = w[W_BL]
+    b1 = w[W_BL + 1]
+    b2 = w[W_BL + 2]
+    for m in range(nseg):
+        d = tx[m] * l0[m] + ty[m] * l1[m] + tz[m] * l2[m]
+        b0[m] = (l0[m] - d * tx[m]) * il[m]
+        b1[m] = (l1[m] - d * ty[m]) * il[m]
+        b2[m] = (l2[m] - d * tz[m]) * il[m]
+    for k in range(3):
+        w[W_AL + k, :nl] = 0.0
+    a0 = w[W_AL, nl:]
+    a1 = w[W_AL + 1, nl:]
+    a2 = w[W_AL + 2, nl:]
+    g0 = l0[nl:]
+    g1 = l1[nl:]
+    g2 = l2[nl:]
+    for m in range(nseg - nl):
+        d = tx[m] * g0[m] + ty[m] * g1[m] + tz[m] * g2[m]
+        a0[m] = (g0[m] - d * tx[m]) * il[m]
+        a1[m] = (g1[m] - d * ty[m]) * il[m]
+        a2[m] = (g2[m] - d * tz[m]) * il[m]
+    for m in range(n * nl):  # the share of the move taken: 1 / (1 + w g)
+        r[m] = 1.0 / (1.0 + inv_mass[m] * r[m])
+    # x_{i-1} += A lam, x_i -= (A + B) lam, x_{i+1} += B lam, with the stretch above
     for k in range(3):
         a = w[W_DIAG + k]
+        t = w[W_T + k]
+        bl = w[W_BL + k]
+        al = w[W_AL + k]
+        a_next = a[nl:]
+        a_prev = a[: nseg - nl]
+        al_next = al[nl:]
+        for m in range(nseg, n * nl):
+            a[m] = 0.0
+        for m in range(nseg):
+            a[m] = -lam[m] * t[m] - bl[m] - al[m]
+        for m in range(nseg):
+            a_next[m] += lam[m] * t[m] + bl[m]
+        for m in range(nseg - nl):
+            a_prev[m] += al_next[m]
         xk = x[X_POS + k]
         pk = x[X_PREV + k]
         vk = x[X_VEL + k]
         for m in range(nl, n * nl):
-            wm = inv_mass[m]
-            xk[m] += (pk[m] + h * vk[m] + wm * a[m] - xk[m]) / (1.0 + wm * r[m])
+            xk[m] += (pk[m] + h * vk[m] + inv_mass[m] * a[m] - xk[m]) * r[m]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
@@ -598,9 +615,12 @@ def step_pbd(
 ):  # outputs: work, lane_state, flags, bend_scratch (scratch); pos, vel (state); bad
     """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity, then per iteration
     a direct (tridiagonal) solve of the stretch constraints, a Gauss-Seidel sweep over the
-    bending constraints from root to tip (compliances L/EA and l_vor/EI) and a move to the
-    positions the multipliers mean (lane_pbd_positions); v = (x - x_prev) / h, with drag
-    and damping implicit on it (lane_pbd_velocities). Strands in lane groups
+    bending constraints from root to tip (compliances L/EA and l_vor/EI), and in the last
+    iteration and every fourth before it a move to the positions the multipliers mean
+    (lane_pbd_positions: where the iterations converge it is zero, so the answer is the
+    rod's whatever the schedule; every iteration cost pbd 1.35x, the last and every
+    fourth 1.05x); v = (x - x_prev) / h, with drag and damping implicit on it
+    (lane_pbd_velocities). Strands in lane groups
     (sim.kernels.lanes); ``steps``, ``finish``: as step_explicit."""
     inv_h2 = 1.0 / (h * h)
     inv_h = 1.0 / h
@@ -636,10 +656,11 @@ def step_pbd(
                     w[W_LAM_BEND + 1, m] = 0.0
                     w[W_LAM_BEND + 2, m] = 0.0
                     w[W_COMPLIANCE, m] = inv_h2 / q[Q_BEND, m]  # inf where no constraint
-                for _ in range(iterations):
+                for it in range(iterations):
                     lane_solve_stretch(q, q[Q_REST], inv_h2, nl, n, w, x)
                     lane_project_bend(q, inv_h2, root_dir, first, s0, nl, n, w, x, t)
-                    lane_pbd_positions(q, first, h, nl, n, w, x)
+                    if (iterations - 1 - it) % 4 == 0:  # the last and every 4th before
+                        lane_pbd_positions(q, h, nl, n, w, x)
                 lane_pbd_velocities(q, h, nl, n, x)
                 if finish:
                     finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
