@@ -20,7 +20,10 @@ Cases:
 
 Both peers clamp with a short ghost edge held behind the root (GHOST_FRACTION), MuJoCo's
 edge constraints are made as stiff as it allows, and its 100 strands are timed in one
-model and as 100 one-rod models (the cheaper counts). Every code runs on one thread.
+model and as 100 one-rod models (the cheaper counts). Every code runs on one thread;
+hairsim's 100 strands are timed on 2 threads as well (its engine is parallel over strand
+partitions, the peers step on one), reported beside, never in place of, the one-thread
+ratios. hairsim's BDF2 also runs in float32 ('/f32').
 
 Per row: tip error / L, wall time per simulated second for 1 and for 100 strands (the
 100-strand runs step for COST_S simulated seconds or a bounded wall time, whichever comes
@@ -176,14 +179,16 @@ def _roots(strands: int) -> list[list[float]]:
 
 
 class RunHairsim:
-    def __init__(self, hair: Hair, integrator: str, dt: float, strands: int) -> None:
+    def __init__(
+        self, hair: Hair, integrator: str, dt: float, strands: int, dtype: str = "float64"
+    ) -> None:
         """integrator: a hairsim integrator, or 'bdf2' (implicit with order 2)."""
         from bench import scheme_keys
         from sim.scene import parse_scene
         from sim.simulation import Simulation
 
         doc = {
-            "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": "float64",
+            "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype,
                            "length_tolerance": 0.0, "iterations": 4,
                            "gravity": [0.0, 0.0, -hair.gravity]},
             "hair": {"length": hair.length, "segments": hair.segments,
@@ -372,11 +377,13 @@ def healthy(run: Runner, hair: Hair) -> bool:
 
 def make(code: str, hair: Hair, dt: float, strands: int) -> Any:
     """code: 'hairsim-<integrator>' (or 'hairsim-bdf2': implicit with order 2; with
-    '@<segments>': that many segments instead), 'pyelastica' or 'mujoco'."""
+    '@<segments>': that many segments instead; with '/f32': float32), 'pyelastica' or
+    'mujoco'."""
     if code.startswith("hairsim-"):
-        integrator, _, segments = code.removeprefix("hairsim-").partition("@")
+        name, _, dtype = code.removeprefix("hairsim-").partition("/")
+        integrator, _, segments = name.partition("@")
         hair = replace(hair, segments=int(segments)) if segments else hair
-        return RunHairsim(hair, integrator, dt, strands)
+        return RunHairsim(hair, integrator, dt, strands, "float32" if dtype else "float64")
     if code == "pyelastica":
         return RunElastica(hair, dt, strands)
     return RunMujoco(hair, dt, strands)
@@ -471,6 +478,14 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
                       "extrapolated": not done},
         "strands_100": _cost(code, hair, dt, 100, t_end, budgets["cost"]),
     }  # fmt: skip
+    if code.startswith("hairsim"):  # the Numba engine on the machine's 2 cores
+        import numba
+
+        numba.set_num_threads(2)
+        try:
+            row["strands_100_threads_2"] = _cost(code, hair, dt, 100, t_end, budgets["cost"])
+        finally:
+            numba.set_num_threads(1)
     if code == "mujoco":  # the cheaper way counts; both are kept
         row["strands_100_one_model"] = row["strands_100"]
         row["strands_100"] = _cost(code, hair, dt, 100, t_end, budgets["cost"], one_model=False)
@@ -505,7 +520,7 @@ def _configs(quick: bool, stable: dict) -> list[tuple[str, float]]:
     and MuJoCo), of 4 for pbd; explicit near its stable step."""
     fine = tuple(DT_CAP / 2**k for k in range(3 if quick else 7))
     coarse = fine[::2]
-    out = [(f"hairsim-{i}", dt) for i in ("implicit", "bdf2") for dt in fine]
+    out = [(f"hairsim-{i}", dt) for i in ("implicit", "bdf2", "bdf2/f32") for dt in fine]
     out += [("hairsim-pbd", dt) for dt in coarse]
     out.append(("hairsim-explicit", 0.9 * stable["hairsim-explicit"]["stable_dt"]))
     out += [("mujoco", dt) for dt in fine if dt <= stable["mujoco"]["stable_dt"]]
@@ -610,12 +625,21 @@ def ratios(rows: list[dict]) -> list[dict]:
                 if best is None
                 else one["wall_per_sim_s"] / best["strands_100"]["wall_per_sim_s"]
             )
+        two = None if best is None else best.get("strands_100_threads_2")
+        if two is not None:  # the same hairsim row on 2 threads; the peer on its one
+            out[-1]["hairsim_cost_threads_2"] = two["wall_per_sim_s"]
+            out[-1]["speedup_threads_2"] = cost / two["wall_per_sim_s"]
+            if one is not None:
+                out[-1]["speedup_one_model_threads_2"] = (
+                    one["wall_per_sim_s"] / two["wall_per_sim_s"]
+                )
     return out
 
 
 STYLE = {
     "hairsim-implicit": ("tab:blue", "o"), "hairsim-bdf2": ("tab:orange", "o"),
     "hairsim-pbd": ("tab:green", "o"), "hairsim-bdf2@64": ("gold", "^"),
+    "hairsim-bdf2/f32": ("tab:olive", "v"),
     "hairsim-explicit": ("tab:red", "o"), "mujoco": ("tab:purple", "s"),
     "pyelastica": ("tab:brown", "D"), "hairsim-implicit@64": ("tab:cyan", "^"),
 }  # fmt: skip
@@ -677,6 +701,10 @@ def _print(results: dict) -> None:
         )
         if q.get("speedup_one_model") is not None:
             who += f" (one model of 100 rods: {q['speedup_one_model']:.3g}x)"
+        if q.get("speedup_threads_2") is not None:
+            who += f"; hairsim on 2 threads: {q['speedup_threads_2']:.3g}x"
+            if q.get("speedup_one_model_threads_2") is not None:
+                who += f" ({q['speedup_one_model_threads_2']:.3g}x)"
         print(f"  {q['case']:>10} {q['peer']:>10} dt {q['peer_dt']:.3g}: {who}")
 
 

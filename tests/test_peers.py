@@ -9,6 +9,7 @@ import subprocess
 import sys
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from bench import peers
@@ -96,7 +97,10 @@ def test_ratios_pick_the_cheapest_hairsim_row_at_equal_or_lower_error() -> None:
             _row("hairsim-explicit", 0.001, 50.0), _row("mujoco", 0.02, 20.0),
             _row("pyelastica", 0.0001, 900.0)]  # fmt: skip
     rows[3]["strands_100_one_model"] = {"wall_per_sim_s": 90.0}
+    rows[1]["strands_100_threads_2"] = {"wall_per_sim_s": 0.5}
     by_peer = {q["peer"]: q for q in peers.ratios(rows)}
+    assert by_peer["mujoco"]["speedup_threads_2"] == pytest.approx(40.0)  # the same row
+    assert by_peer["mujoco"]["speedup_one_model_threads_2"] == pytest.approx(180.0)
     assert by_peer["mujoco"]["speedup"] == pytest.approx(20.0)  # pbd at 0.01 <= 0.02
     assert by_peer["mujoco"]["hairsim_cost"] == 1.0
     assert by_peer["mujoco"]["speedup_one_model"] == pytest.approx(90.0)
@@ -127,3 +131,14 @@ def test_importing_the_bench_loads_no_peer() -> None:
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["False", "False"]
+
+
+@pytest.mark.parametrize(
+    ("code", "dtype", "segments", "order"),
+    [("hairsim-bdf2/f32", np.float32, 32, 2), ("hairsim-implicit@64", np.float64, 64, 1)],
+)
+def test_make_reads_the_hairsim_code(code: str, dtype: type, segments: int, order: int) -> None:
+    run = peers.make(code, HAIR, 1 / 60, 2)
+    assert run.sim.model.dtype == dtype
+    assert run.positions().shape == (2, segments + 1, 3)
+    assert run.sim.solver.order == order
