@@ -26,8 +26,8 @@ Faults. A worker whose part is still missing after the re-send is reported missi
 (`status()["missing_partitions"]`, a log line): the coordinator stops waiting for it and
 publishes frames with those partitions' vertices held at their last assembled positions.
 Every `checkpoint_every` ticks each worker sends its state (positions, velocities, time,
-base pose, frame index, pending steps, and the solver's history where it keeps one:
-BDF2's state one step back; all a step carries over), and the coordinator keeps the
+base pose, frame index, pending steps, and what the solver carries between steps: a
+float32 state's float64 positions, BDF2's state one step back; all a step carries over), and the coordinator keeps the
 latest one of every range, the set-up edits up to it (`EditLog`) and the edits of every
 tick since. A worker that sees ticks it cannot follow (a fresh process for a killed
 worker's range, or one that lost ticks while the router was down) holds them and says
@@ -161,11 +161,13 @@ class SimulationPartial(Simulation):
     def checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]]:
         """Everything a step carries over for these partitions: (scalars as JSON values,
         [positions [m], velocities [m/s]] of `vertex_range`, shape (n, 3), model dtype,
-        then the solver's history where it keeps one: BDF2's positions and velocities one
-        step back, float64, with its dt as scalar ``history_dt``).
+        then what the solver carries between steps: for a float32 state the positions'
+        float64 copy (scalar ``exact_positions``; sim.solvers.base), and BDF2's history,
+        its positions and velocities one step back, float64, with its dt as scalar
+        ``history_dt``).
 
-        Apart from that history the solvers' arrays are scratch, rewritten each step, so
-        this and the set-up (scene + edits) decide every later frame.
+        Apart from those the solvers' arrays are scratch, rewritten each step, so this
+        and the set-up (scene + edits) decide every later frame.
         """
         a, b = self.vertex_range
         st = self.state
@@ -181,6 +183,9 @@ class SimulationPartial(Simulation):
             "vertex_count": int(self.model.vertex_count),
         }
         arrays = [st.vertex_pos[a:b].copy(), st.vertex_vel[a:b].copy()]
+        if self.solver.exact_pos.size:
+            scalars["exact_positions"] = True
+            arrays.append(self.solver.exact_pos[a:b].copy())
         history = self.solver.history()
         if history is not None:
             scalars["history_dt"] = history[0]
@@ -192,14 +197,16 @@ class SimulationPartial(Simulation):
         scalars: dict[str, Any],
         positions: np.ndarray,
         velocities: np.ndarray,
-        *history: np.ndarray,
+        *carried: np.ndarray,
     ) -> None:
-        """Take the state of a `checkpoint` (made with the same set-up), and the solver's
-        history with it; ValueError when its vertex layout or dtype is not this
-        simulation's, or its history does not fit."""
+        """Take the state of a `checkpoint` (made with the same set-up), and what the
+        solver carries between steps with it; ValueError when its vertex layout or dtype
+        is not this simulation's, or the carried arrays do not fit."""
         a, b = self.vertex_range
         st = self.state
         shape = (b - a, 3)
+        exact = bool(self.solver.exact_pos.size)
+        count = exact + (2 if "history_dt" in scalars else 0)
         if (
             list(scalars.get("vertex_range", ())) != [a, b]
             or int(scalars.get("vertex_count", -1)) != self.model.vertex_count
@@ -207,14 +214,15 @@ class SimulationPartial(Simulation):
             or velocities.shape != shape
             or positions.dtype != st.vertex_pos.dtype
             or velocities.dtype != st.vertex_vel.dtype
-            or len(history) != (2 if "history_dt" in scalars else 0)
-            or any(h.shape != shape or h.dtype != np.float64 for h in history)
+            or bool(scalars.get("exact_positions")) != exact
+            or len(carried) != count
+            or any(h.shape != shape or h.dtype != np.float64 for h in carried)
         ):
             raise ValueError(
                 f"checkpoint of vertices {scalars.get('vertex_range')} of "
                 f"{scalars.get('vertex_count')} ({positions.dtype}, {positions.shape}) does "
                 f"not fit vertices [{a}, {b}) of {self.model.vertex_count} "
-                f"({st.vertex_pos.dtype}) with {len(history)} history arrays: another set-up"
+                f"({st.vertex_pos.dtype}) with {len(carried)} carried arrays: another set-up"
             )
         st.vertex_pos[a:b] = positions
         st.vertex_vel[a:b] = velocities
@@ -227,8 +235,10 @@ class SimulationPartial(Simulation):
         # a checkpoint carries the guard's resets of both kinds as one count
         self.stats.nonfinite_resets, self.stats.runaway_resets = int(scalars["resets"]), 0
         self.solver.reset()
-        if history:
-            self.solver.set_history(float(scalars["history_dt"]), *history, a, b)
+        if exact:
+            self.solver.exact_pos[a:b] = carried[0]
+        if count > exact:
+            self.solver.set_history(float(scalars["history_dt"]), *carried[exact:], a, b)
 
 
 class EditLog:
@@ -646,7 +656,7 @@ class _Checkpoint:
 
     tick: int
     scalars: dict[str, Any]
-    arrays: list[np.ndarray]  # positions, velocities (and the solver's history)
+    arrays: list[np.ndarray]  # positions, velocities (and what the solver carries)
 
 
 class SimulationDistributed:

@@ -165,27 +165,31 @@ def test_bdf2_follows_released_hair_at_second_order() -> None:
     assert math.log(err[0] / err[1], 4) == pytest.approx(2.0, abs=0.2)
 
 
-def test_float32_runs_its_steps_in_float64() -> None:
+@pytest.mark.parametrize(("order", "steps"), [(1, 16), (1, 1), (2, 1)])
+def test_float32_runs_its_steps_in_float64(order: int, steps: int) -> None:
     """float32 state, float64 lanes: a 0.2 m float32 position is rounded to ~1e-8 m, more
     than the stretch a hair's weight gives a segment, so lengths from float32 positions
     carry a tension of rounding noise and the stiff spring's transverse term with it
     (0.019 of L off at 1/960 s against 0.011 in float64 when the steps ran in float32).
-    Within a call the steps run on float64 copies: the released hair at 16 steps a 60 Hz
-    frame stays within 1e-3 of L of the float64 run (measured 1.9e-4)."""
+    Within a call the steps run on float64 copies, and between calls the solver keeps the
+    positions' float64 copy: the released hair at 16 steps or 1 step a 60 Hz frame stays
+    within 2e-3 of L of the float64 run (measured: 4.6e-8 at 16 steps; at 1, 4.7e-4 for
+    backward Euler and 1.0e-3 for BDF2, where the float32 velocities and parameters
+    remain; without the copy 1.9e-4 at 16 steps and 0.070 and 0.069 at 1)."""
 
     def hair(dtype: str) -> np.ndarray:
         doc = {
-            "simulation": {"integrator": "implicit", "dt": 1 / 960, "dtype": dtype,
-                           "length_tolerance": 0.0},
+            "simulation": {"integrator": "implicit", "order": order, "dt": 1 / (60 * steps),
+                           "dtype": dtype, "length_tolerance": 0.0},
             "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0,
                      "drag": 0.0},
             "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
         }  # fmt: skip
         sim = Simulation(parse_scene(doc))
         for _ in range(12):  # 0.2 s in 60 Hz frames, stored in `dtype` between them
-            sim.advance(16)
+            sim.advance(steps)
         assert sim.state.vertex_pos.dtype == np.dtype(dtype)
         return sim.state.vertex_pos.astype(np.float64)
 
     gap = np.linalg.norm(hair("float32") - hair("float64"), axis=1).max() / 0.2
-    assert gap < 1e-3
+    assert gap < 2e-3, gap

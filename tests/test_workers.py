@@ -243,6 +243,30 @@ def test_checkpoint_and_set_up_edits_resume_exactly(
         assert frame.positions[a:b].tobytes() == expected.positions[a:b].tobytes(), k
 
 
+def test_float32_checkpoint_carries_exact_positions_and_resumes_exactly(tmp_path: Path) -> None:
+    """A float32 state's solver keeps its positions in float64 between steps; a checkpoint
+    carries them (with BDF2's history), so a resumed run has the same bits, and one
+    without them is refused."""
+    path = tmp_path / "nodding32.toml"
+    path.write_text(processes.NODDING.replace('dtype = "float64"', 'dtype = "float32"'))
+    spec = load_scene(path)
+    first = SimulationPartial(spec, 0, 8)
+    for _ in range(5):
+        first.step_frame()
+    scalars, arrays = first.checkpoint()
+    assert scalars["exact_positions"] is True and len(arrays) == 5
+    assert arrays[0].dtype == np.float32 and arrays[2].dtype == np.float64
+    assert np.array_equal(arrays[2].astype(np.float32), arrays[0])  # it rounds to them
+    assert np.abs(arrays[2] - arrays[0]).max() > 0.0  # and holds more than they do
+    resumed = SimulationPartial(spec, 0, 8)
+    resumed.restore(scalars, *arrays)
+    for _ in range(5):
+        a, b = first.step_frame(), resumed.step_frame()
+        assert a.positions.tobytes() == b.positions.tobytes()
+    with pytest.raises(ValueError, match="with 2 carried arrays"):
+        SimulationPartial(spec, 0, 8).restore(scalars, arrays[0], arrays[1], *arrays[3:])
+
+
 def test_restore_refuses_another_layout(scene: Path) -> None:
     spec = load_scene(scene)
     sim = SimulationPartial(spec, 0, 4)
@@ -251,7 +275,7 @@ def test_restore_refuses_another_layout(scene: Path) -> None:
     assert len(history) == 2 and scalars["history_dt"] == spec.simulation.dt
     with pytest.raises(ValueError, match="does not fit"):
         SimulationPartial(spec, 4, 8).restore(scalars, positions, velocities, *history)
-    with pytest.raises(ValueError, match="with 0 history arrays"):  # BDF2's went missing
+    with pytest.raises(ValueError, match="with 0 carried arrays"):  # BDF2's went missing
         SimulationPartial(spec, 0, 4).restore(scalars, positions, velocities)
     with pytest.raises(ValueError, match="checkpoint message"):
         unpack_blob(pack_blob({"a": 1}, [positions])[:-8])

@@ -57,7 +57,9 @@ from sim.kernels.lanes import (
     group_block,
     lane_edges,
     load_lanes,
+    load_positions,
     store_lanes,
+    store_positions,
 )
 
 __all__ = [
@@ -551,12 +553,13 @@ def step_implicit(
     failures,
     pos,
     vel,
+    exact_pos,
     bad,
     order,
     history,
     prev_pos,
     prev_vel,
-):  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel; bad; prev_*
+):  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel, exact_pos; bad; prev_*
     """Linearly implicit steps of every strand, in lane groups: backward Euler
     (``order`` 1) or BDF2 (``order`` 2, from the second step on; ``history``: prev_pos,
     prev_vel hold the state one step of h before pos, vel, so the first step is BDF2 too;
@@ -582,7 +585,7 @@ def step_implicit(
         for g in range(partition_group_offsets[p], partition_group_offsets[p + 1]):
             s0, nl, n, base = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
             q = group_block(lane_param, Q_ROWS, base, n, nl)
-            load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
+            load_positions(pos, exact_pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
             if order == 2 and history:
@@ -653,7 +656,7 @@ def step_implicit(
                     finish_lanes(q, length_tolerance, inv_b, nl, n, x, fl)
                     for lane in range(nl):
                         bad[s0 + lane] |= fl[lane]
-            store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
+            store_positions(x, X_POS, strand_offsets, s0, nl, n, pos, exact_pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
             if order == 2:
                 store_lanes(x, X_PREV, strand_offsets, s0, nl, n, prev_pos)

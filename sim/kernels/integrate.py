@@ -46,7 +46,9 @@ from sim.kernels.lanes import (
     group_block,
     lane_edges,
     load_lanes,
+    load_positions,
     store_lanes,
+    store_positions,
 )
 
 __all__ = ["W_PBD_ROWS", "lane_project_stretch", "step_explicit", "step_pbd"]
@@ -86,8 +88,9 @@ def step_explicit(
     flags,
     pos,
     vel,
+    exact_pos,
     bad,
-):  # outputs: work, lane_state, flags (scratch); pos, vel (state, in place); bad
+):  # outputs: work, lane_state, flags (scratch); pos, vel, exact_pos (state, in place); bad
     """Symplectic Euler: v += h M^-1 f(x, v); x += h v (the seed's scheme), strands in lane
     groups (sim.kernels.lanes; lane_param: the static rows Q_*).
 
@@ -105,7 +108,7 @@ def step_explicit(
         for g in range(partition_group_offsets[p], partition_group_offsets[p + 1]):
             s0, nl, n, base = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
             q = group_block(lane_param, Q_ROWS, base, n, nl)
-            load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
+            load_positions(pos, exact_pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
             if finish:
@@ -126,7 +129,7 @@ def step_explicit(
                     finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                     for lane in range(nl):
                         bad[s0 + lane] |= fl[lane]
-            store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
+            store_positions(x, X_POS, strand_offsets, s0, nl, n, pos, exact_pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
     return np.count_nonzero(bad) if finish else 0
 
@@ -611,8 +614,9 @@ def step_pbd(
     bend_scratch,
     pos,
     vel,
+    exact_pos,
     bad,
-):  # outputs: work, lane_state, flags, bend_scratch (scratch); pos, vel (state); bad
+):  # outputs: work, lane_state, flags, bend_scratch (scratch); pos, vel, exact_pos (state); bad
     """XPBD (Macklin, Mueller, Chentanez 2016): predict with gravity, then per iteration
     a direct (tridiagonal) solve of the stretch constraints, a Gauss-Seidel sweep over the
     bending constraints from root to tip (compliances L/EA and l_vor/EI), and in the last
@@ -634,7 +638,7 @@ def step_pbd(
         for g in range(partition_group_offsets[p], partition_group_offsets[p + 1]):
             s0, nl, n, base = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
             q = group_block(lane_param, Q_ROWS, base, n, nl)
-            load_lanes(pos, strand_offsets, s0, nl, n, x, X_POS)
+            load_positions(pos, exact_pos, strand_offsets, s0, nl, n, x, X_POS)
             load_lanes(vel, strand_offsets, s0, nl, n, x, X_VEL)
             load_lanes(air_vel, strand_offsets, s0, nl, n, x, X_AIR)
             if finish:
@@ -666,6 +670,6 @@ def step_pbd(
                     finish_lanes(q, length_tolerance, inv_h, nl, n, x, fl)
                     for lane in range(nl):
                         bad[s0 + lane] |= fl[lane]
-            store_lanes(x, X_POS, strand_offsets, s0, nl, n, pos)
+            store_positions(x, X_POS, strand_offsets, s0, nl, n, pos, exact_pos)
             store_lanes(x, X_VEL, strand_offsets, s0, nl, n, vel)
     return np.count_nonzero(bad) if finish else 0

@@ -64,7 +64,9 @@ __all__ = [
     "lane_groups",
     "lane_major",
     "load_lanes",
+    "load_positions",
     "store_lanes",
+    "store_positions",
 ]
 
 LANES = 8  # strands per group of the flat stages: two AVX2 vectors of float64
@@ -165,6 +167,34 @@ def store_lanes(x, row, strand_offsets, s0, nl, n, dst):  # outputs: dst
             dst[a + i, 0] = d0[i * nl + lane]
             dst[a + i, 1] = d1[i * nl + lane]
             dst[a + i, 2] = d2[i * nl + lane]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def load_positions(pos, exact, strand_offsets, s0, nl, n, x, row):  # outputs: x[row ..]
+    """load_lanes of the positions, taking a vertex's float64 ``exact`` copy where it
+    rounds to the stored one (exact: (V, 3) float64 for a float32 state, else (0, 3)). A
+    stage that moved the vertex since (a collision push, a reset, a restore) leaves
+    another stored value, and that is taken; either way the value is the stored one to
+    within its rounding."""
+    if exact.shape[0] == 0:
+        load_lanes(pos, strand_offsets, s0, nl, n, x, row)
+        return
+    for k in range(3):
+        d = x[row + k]
+        for lane in range(nl):
+            a = strand_offsets[s0 + lane]
+            for i in range(n):
+                e = exact[a + i, k]
+                p = pos[a + i, k]
+                d[i * nl + lane] = e if np.float32(e) == p else p
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def store_positions(x, row, strand_offsets, s0, nl, n, pos, exact):  # outputs: pos, exact
+    """store_lanes of the positions, and their float64 copy where ``exact`` has rows."""
+    store_lanes(x, row, strand_offsets, s0, nl, n, pos)
+    if exact.shape[0] != 0:
+        store_lanes(x, row, strand_offsets, s0, nl, n, exact)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -45,7 +45,11 @@ class Solver:
         rounding noise several times the real one, and the stiff spring's transverse
         term, tension / length, with it (released hair: 0.068 of L off against 0.036 in
         float64 at 1/240 s). Within a call the steps run on float64 copies; the cost is
-        the same (docs/BENCHMARKS.md)."""
+        the same (docs/BENCHMARKS.md). Between calls a float32 state's positions keep a
+        float64 copy (``exact_pos``, kernels.lanes.load_positions), taken back wherever
+        it still rounds to the stored position: one step a call is then float64's too
+        (released hair at 1/60 s: 0.16 of L off with the rounded positions, 0.088 in
+        float64)."""
         m = self.model
         so = m.strand_offsets
         self.groups, self.partition_groups = lane_groups(so, m.partition_strand_offsets, lanes)
@@ -62,6 +66,8 @@ class Solver:
         self.lane_work = np.zeros((P, work_rows, width))
         self.lane_state = np.zeros((P, state_rows, width))
         self.lane_flags = np.zeros((P, lanes), dtype=np.uint8)
+        exact = m.vertex_count if np.dtype(m.dtype) == np.float32 else 0
+        self.exact_pos = np.full((exact, 3), np.nan)  # NaN rounds to no stored position
 
     def step(
         self,
@@ -84,6 +90,7 @@ class Solver:
 
     def reset(self) -> None:
         """Forget solver memory carried between steps (after a reset of the state)."""
+        self.exact_pos[:] = np.nan
 
     def history(self) -> tuple[float, np.ndarray, np.ndarray] | None:
         """The memory the next step uses, or None: (dt, positions, velocities) of the
@@ -128,5 +135,6 @@ class Solver:
             flags=self.lane_flags,
             pos=state.vertex_pos,
             vel=state.vertex_vel,
+            exact_pos=self.exact_pos,
             bad=self._no_flags if bad is None else bad,
         )

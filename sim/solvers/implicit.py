@@ -63,6 +63,7 @@ class SolverImplicit(Solver):
         return flagged
 
     def reset(self) -> None:
+        super().reset()
         self._history_dt = 0.0
 
     def history(self) -> tuple[float, np.ndarray, np.ndarray] | None:
