@@ -383,7 +383,7 @@ def make(code: str, hair: Hair, dt: float, strands: int) -> Any:
         name, _, dtype = code.removeprefix("hairsim-").partition("/")
         integrator, _, segments = name.partition("@")
         hair = replace(hair, segments=int(segments)) if segments else hair
-        return RunHairsim(hair, integrator, dt, strands, "float32" if dtype else "float64")
+        return RunHairsim(hair, integrator, dt, strands, {"": "float64", "f32": "float32"}[dtype])
     if code == "pyelastica":
         return RunElastica(hair, dt, strands)
     return RunMujoco(hair, dt, strands)

@@ -27,16 +27,16 @@ Faults. A worker whose part is still missing after the re-send is reported missi
 publishes frames with those partitions' vertices held at their last assembled positions.
 Every `checkpoint_every` ticks each worker sends its state (positions, velocities, time,
 base pose, frame index, pending steps, and what the solver carries between steps: a
-float32 state's float64 positions, BDF2's state one step back; all a step carries over), and the coordinator keeps the
-latest one of every range, the set-up edits up to it (`EditLog`) and the edits of every
-tick since. A worker that sees ticks it cannot follow (a fresh process for a killed
-worker's range, or one that lost ticks while the router was down) holds them and says
-``wants_resume`` in its announcement; the coordinator, which polls for workers while a
-range is missing, sends it ``resume/<k>``: the worker builds the scene, applies the
-set-up edits, restores the checkpoint, re-steps every tick since with that tick's edits
-(deterministic: the same arithmetic), then goes on with the ticks it held, and its parts
-bring the range back. A worker that was only stalled (SIGSTOP) catches up by itself from
-the ticks it queued.
+float32 state's float64 positions, BDF2's state one step back; all a step carries over),
+and the coordinator keeps the latest one of every range, the set-up edits up to it
+(`EditLog`) and the edits of every tick since. A worker that sees ticks it cannot follow
+(a fresh process for a killed worker's range, or one that lost ticks while the router
+was down) holds them and says ``wants_resume`` in its announcement; the coordinator,
+which polls for workers while a range is missing, sends it ``resume/<k>``: the worker
+builds the scene, applies the set-up edits, restores the checkpoint, re-steps every tick
+since with that tick's edits (deterministic: the same arithmetic), then goes on with the
+ticks it held, and its parts bring the range back. A worker that was only stalled
+(SIGSTOP) catches up by itself from the ticks it queued.
 After a resume the frames equal a single-process run's bit for bit; the frames published
 while the range was missing held its vertices still (docs/SERVICE.md).
 """

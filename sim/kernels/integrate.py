@@ -161,8 +161,9 @@ W_LAM, W_LAM_BEND, W_DIAG, W_UPPER, W_RHS, W_COMPLIANCE = (
 # lane_pbd_positions' scratch: B lam, A lam (3 each) and |lam| / l^2 of each bend
 W_BL, W_AL, W_GB = W_COMMON + 8, W_COMMON + 11, W_COMMON + 14
 W_PBD_ROWS = W_COMMON + 15
-# the implicit step's projection: targets (1 row) and float64 positions (3); the implicit
-# work rows reach past these
+# the implicit step's projection: targets (1 row) and float64 positions (3), past the
+# stretch solve's rows (the pbd-only rows above share these: another solver's scratch);
+# the implicit work rows reach past them
 W_TARGET, W_PROJ = W_COMMON + 8, W_COMMON + 9
 
 
