@@ -307,14 +307,19 @@ class RunMujoco:
     """MuJoCo 4 1D flexcomp rods (discrete elastic rods, edge equality constraints),
     the ``discrete`` (implicit) integrator with the Newton solver. ``one_model``: all
     strands in one model (what a scene with contacts needs); otherwise one model of one rod
-    stepped once per strand (cheaper for independent strands: MuJoCo's cost per step grows
-    faster than the strand count in one model)."""
+    stepped once per strand. ``islands``: MuJoCo's island discovery (on by default), which
+    makes a step of 100 independent rods in one model ~4.6x dearer than with it off; off,
+    one model costs what 100 one-rod models do."""
 
-    def __init__(self, hair: Hair, dt: float, strands: int, *, one_model: bool = True) -> None:
+    def __init__(
+        self, hair: Hair, dt: float, strands: int, *, one_model: bool = True, islands: bool = True
+    ) -> None:
         import mujoco
 
         self.mj = mujoco
         self.m = mujoco.MjModel.from_xml_string(_mujoco_xml(hair, dt, strands if one_model else 1))
+        if not islands:
+            self.m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
         self.datas = [mujoco.MjData(self.m) for _ in range(1 if one_model else strands)]
         self._set_masses(mujoco_params(hair))
         self.dt, self.strands, self.n = dt, strands, hair.segments + 1
@@ -486,11 +491,12 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
             row["strands_100_threads_2"] = _cost(code, hair, dt, 100, t_end, budgets["cost"])
         finally:
             numba.set_num_threads(1)
-    if code == "mujoco":  # the cheaper way counts; both are kept
-        row["strands_100_one_model"] = row["strands_100"]
-        row["strands_100"] = _cost(code, hair, dt, 100, t_end, budgets["cost"], one_model=False)
-        if row["strands_100_one_model"]["wall_per_sim_s"] < row["strands_100"]["wall_per_sim_s"]:
-            row["strands_100"] = row["strands_100_one_model"]
+    if code == "mujoco":  # its cheapest way counts; all three are kept
+        row["strands_100_default"] = row["strands_100"]  # one model, MuJoCo's defaults
+        for key, kw in (("no_islands", {"islands": False}), ("one_rod", {"one_model": False})):
+            row[f"strands_100_{key}"] = _cost(code, hair, dt, 100, t_end, budgets["cost"], **kw)
+        row["strands_100"] = min(row["strands_100_no_islands"], row["strands_100_one_rod"],
+                                 key=lambda c: c["wall_per_sim_s"])  # fmt: skip
     return row
 
 
@@ -598,8 +604,9 @@ def _versions() -> dict[str, str]:
 
 def ratios(rows: list[dict]) -> list[dict]:
     """Per peer row: the cheapest hairsim row (100 strands) at equal or lower tip error in
-    the same case, and peer cost / hairsim cost (MuJoCo's cheaper way; ``speedup_one_model``
-    against its 100 rods in one model, how a user would model a head of hair)."""
+    the same case, and peer cost / hairsim cost (MuJoCo at its cheapest: one model with
+    island discovery off, or one model of one rod per strand; ``speedup_default`` against
+    its 100 rods in one model with MuJoCo's default settings, as the issue's study ran it)."""
     out = []
     for peer in rows:
         if peer["code"].startswith("hairsim") or peer["tip_error"] is None:
@@ -617,10 +624,10 @@ def ratios(rows: list[dict]) -> list[dict]:
             "hairsim_cost": None if best is None else best["strands_100"]["wall_per_sim_s"],
             "speedup": None if best is None else cost / best["strands_100"]["wall_per_sim_s"],
         })  # fmt: skip
-        one = peer.get("strands_100_one_model")
+        one = peer.get("strands_100_default")
         if one is not None:
-            out[-1]["peer_cost_one_model"] = one["wall_per_sim_s"]
-            out[-1]["speedup_one_model"] = (
+            out[-1]["peer_cost_default"] = one["wall_per_sim_s"]
+            out[-1]["speedup_default"] = (
                 None
                 if best is None
                 else one["wall_per_sim_s"] / best["strands_100"]["wall_per_sim_s"]
@@ -630,9 +637,7 @@ def ratios(rows: list[dict]) -> list[dict]:
             out[-1]["hairsim_cost_threads_2"] = two["wall_per_sim_s"]
             out[-1]["speedup_threads_2"] = cost / two["wall_per_sim_s"]
             if one is not None:
-                out[-1]["speedup_one_model_threads_2"] = (
-                    one["wall_per_sim_s"] / two["wall_per_sim_s"]
-                )
+                out[-1]["speedup_default_threads_2"] = one["wall_per_sim_s"] / two["wall_per_sim_s"]
     return out
 
 
@@ -667,12 +672,12 @@ def plot(results: dict, path: Path) -> None:
                 ax.annotate(f"{r['dt']:.2g}", (r["strands_100"]["wall_per_sim_s"],
                             max(r["tip_error"], 1e-9)), fontsize=6, xytext=(3, 3),
                             textcoords="offset points")  # fmt: skip
-            one = [r for r in rows if "strands_100_one_model" in r]
-            if one:  # MuJoCo's 100 rods in one model, as a head of hair would be modelled
-                ax.loglog([r["strands_100_one_model"]["wall_per_sim_s"] for r in one],
+            one = [r for r in rows if "strands_100_default" in r]
+            if one:  # MuJoCo's 100 rods in one model with its defaults (island discovery)
+                ax.loglog([r["strands_100_default"]["wall_per_sim_s"] for r in one],
                           [max(r["tip_error"], 1e-9) for r in one], marker=marker,
                           color=color, linestyle="--", fillstyle="none",
-                          label=f"{code}, 100 rods in one model")  # fmt: skip
+                          label=f"{code}, one model, its defaults")  # fmt: skip
         ax.set_xlabel("wall time per simulated second, 100 strands [s]")
         ax.set_ylabel("tip error / L")
         ax.set_title(titles[case], fontsize=10)
@@ -699,12 +704,12 @@ def _print(results: dict) -> None:
             if q["speedup"] is None
             else (f"{q['hairsim']} dt {q['hairsim_dt']:.3g}: {q['speedup']:.3g}x")
         )
-        if q.get("speedup_one_model") is not None:
-            who += f" (one model of 100 rods: {q['speedup_one_model']:.3g}x)"
+        if q.get("speedup_default") is not None:
+            who += f" (one model, MuJoCo's defaults: {q['speedup_default']:.3g}x)"
         if q.get("speedup_threads_2") is not None:
             who += f"; hairsim on 2 threads: {q['speedup_threads_2']:.3g}x"
-            if q.get("speedup_one_model_threads_2") is not None:
-                who += f" ({q['speedup_one_model_threads_2']:.3g}x)"
+            if q.get("speedup_default_threads_2") is not None:
+                who += f" ({q['speedup_default_threads_2']:.3g}x)"
         print(f"  {q['case']:>10} {q['peer']:>10} dt {q['peer_dt']:.3g}: {who}")
 
 

@@ -96,16 +96,16 @@ def test_ratios_pick_the_cheapest_hairsim_row_at_equal_or_lower_error() -> None:
     rows = [_row("hairsim-pbd", 0.5, 0.1), _row("hairsim-pbd", 0.01, 1.0),
             _row("hairsim-explicit", 0.001, 50.0), _row("mujoco", 0.02, 20.0),
             _row("pyelastica", 0.0001, 900.0)]  # fmt: skip
-    rows[3]["strands_100_one_model"] = {"wall_per_sim_s": 90.0}
+    rows[3]["strands_100_default"] = {"wall_per_sim_s": 90.0}
     rows[1]["strands_100_threads_2"] = {"wall_per_sim_s": 0.5}
     by_peer = {q["peer"]: q for q in peers.ratios(rows)}
     assert by_peer["mujoco"]["speedup_threads_2"] == pytest.approx(40.0)  # the same row
-    assert by_peer["mujoco"]["speedup_one_model_threads_2"] == pytest.approx(180.0)
+    assert by_peer["mujoco"]["speedup_default_threads_2"] == pytest.approx(180.0)
     assert by_peer["mujoco"]["speedup"] == pytest.approx(20.0)  # pbd at 0.01 <= 0.02
     assert by_peer["mujoco"]["hairsim_cost"] == 1.0
-    assert by_peer["mujoco"]["speedup_one_model"] == pytest.approx(90.0)
+    assert by_peer["mujoco"]["speedup_default"] == pytest.approx(90.0)
     assert by_peer["pyelastica"]["speedup"] is None  # no hairsim row that accurate
-    assert "speedup_one_model" not in by_peer["pyelastica"]
+    assert "speedup_default" not in by_peer["pyelastica"]
 
 
 def _run_without(modules: list[str], tmp_path) -> subprocess.CompletedProcess:
