@@ -641,6 +641,64 @@ def ratios(rows: list[dict]) -> list[dict]:
     return out
 
 
+RATIO_KEYS = ("speedup", "speedup_default", "speedup_threads_2", "speedup_default_threads_2")
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """The ratios of several runs' results (each computed within its run), per case, peer
+    and peer step: median, least and most of each of RATIO_KEYS over the runs that have
+    it, and the hairsim rows matched."""
+    groups: dict[tuple, list[dict]] = {}
+    for results in runs:
+        for q in results["ratios"]:
+            groups.setdefault((q["case"], q["peer"], q["peer_dt"]), []).append(q)
+    out = []
+    for (case, peer, dt), qs in groups.items():
+        row: dict[str, Any] = {"case": case, "peer": peer, "peer_dt": dt, "runs": len(qs),
+                               "hairsim": sorted({f"{q['hairsim']} {q['hairsim_dt']:.3g}"
+                                                  for q in qs if q["hairsim"]})}  # fmt: skip
+        for key in RATIO_KEYS:
+            vals = sorted(q[key] for q in qs if q.get(key) is not None)
+            if vals:
+                row[key] = {"median": float(np.median(vals)), "min": vals[0], "max": vals[-1]}
+        out.append(row)
+    return out
+
+
+def _summary_table(summary: list[dict]) -> str:
+    """summarize's rows as a Markdown table (ratios as median (least-most))."""
+
+    def cell(r: dict, key: str) -> str:
+        v = r.get(key)
+        return "–" if v is None else f"{v['median']:.3g}× ({v['min']:.3g}–{v['max']:.3g})"
+
+    lines = ["| case | peer | peer dt [s] | runs | one thread each | MuJoCo's defaults | "
+             "hairsim on 2 threads | MuJoCo's defaults | hairsim rows matched |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in summary:
+        lines.append(f"| {r['case']} | {r['peer']} | {r['peer_dt']:.3g} | {r['runs']} | "
+                     + " | ".join(cell(r, k) for k in RATIO_KEYS)
+                     + f" | {', '.join(r['hairsim'])} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def summary_main(paths: list[str]) -> int:
+    """Print the Markdown table of summarize over the peers.json files at ``paths``."""
+    runs = []
+    for path in paths:
+        try:
+            runs.append(json.loads(Path(path).read_text()))
+        except (OSError, ValueError) as exc:
+            print(f"hairsim bench peers --summarize: cannot read {path}: {exc}", file=sys.stderr)
+            return 2
+        if "ratios" not in runs[-1]:
+            print(f"hairsim bench peers --summarize: {path} has no 'ratios': not a peers.json",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+    print(_summary_table(summarize(runs)))
+    return 0
+
+
 STYLE = {
     "hairsim-implicit": ("tab:blue", "o"), "hairsim-bdf2": ("tab:orange", "o"),
     "hairsim-pbd": ("tab:green", "o"), "hairsim-bdf2@64": ("gold", "^"),

@@ -138,6 +138,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "peers":
         from bench import peers
 
+        if args.summarize:
+            return peers.summary_main(args.summarize)
         return peers.main(quick=args.quick, out_dir=args.out, as_json=args.json)
     from bench import accuracy
 
@@ -198,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=("engine", "accuracy", "peers"), help="which benchmark")
     bench.add_argument("--out", default="docs/img", help="accuracy, peers: folder for JSON and PNG")
     bench.add_argument("--quick", action="store_true", help="reduced set (under a minute)")
+    bench.add_argument(
+        "--summarize", nargs="+", metavar="JSON",
+        help="peers: instead of a run, print the median and range of each ratio over these "
+        "runs' peers.json (a Markdown table; needs no extras)",
+    )  # fmt: skip
     bench.add_argument("--json", action="store_true", help="print a JSON list of results")
     bench.set_defaults(func=cmd_bench)
     for module in COMMAND_MODULES:

@@ -4,6 +4,7 @@ study when the peers are not installed."""
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -142,3 +143,35 @@ def test_make_reads_the_hairsim_code(code: str, dtype: type, segments: int, orde
     assert run.sim.model.dtype == dtype
     assert run.positions().shape == (2, segments + 1, 3)
     assert run.sim.solver.order == order
+
+
+def _ratios(speedup: float, default: float | None) -> dict:
+    q = {"case": "released", "peer": "mujoco", "peer_dt": 1 / 240, "hairsim": "hairsim-bdf2",
+         "hairsim_dt": 1 / 60, "speedup": speedup}  # fmt: skip
+    if default is not None:
+        q["speedup_default"] = default
+    return {"ratios": [q]}
+
+
+def test_summarize_takes_median_and_range_over_runs_of_each_ratio() -> None:
+    runs = [_ratios(120.0, 600.0), _ratios(100.0, None), _ratios(130.0, 500.0)]
+    (row,) = peers.summarize(runs)
+    assert row["runs"] == 3 and row["hairsim"] == ["hairsim-bdf2 0.0167"]
+    assert row["speedup"] == {"median": 120.0, "min": 100.0, "max": 130.0}
+    assert row["speedup_default"] == {"median": 550.0, "min": 500.0, "max": 600.0}  # 2 runs
+    assert "speedup_threads_2" not in row
+    table = peers._summary_table([row])
+    assert "| released | mujoco | 0.00417 | 3 | 120× (100–130) | 550× (500–600) | – |" in table
+
+
+def test_summarize_cli_names_a_file_that_is_not_a_peers_json(tmp_path, capsys) -> None:
+    from server.cli import main
+
+    bad = tmp_path / "accuracy.json"
+    bad.write_text(json.dumps({"rows": []}))
+    assert main(["bench", "peers", "--summarize", str(bad)]) == 2
+    assert f"{bad} has no 'ratios'" in capsys.readouterr().err
+    good = tmp_path / "peers.json"
+    good.write_text(json.dumps(_ratios(120.0, 600.0)))
+    assert main(["bench", "peers", "--summarize", str(good)]) == 0
+    assert "120× (120–120)" in capsys.readouterr().out
