@@ -682,8 +682,54 @@ def _summary_table(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _dt(dt: float) -> str:
+    """A step as 1/N where it is one, else to 3 digits."""
+    n = round(1.0 / dt)
+    return f"1/{n}" if abs(n * dt - 1.0) < 1e-9 else f"{dt:.3g}"
+
+
+def _rows_table(results: dict, case: str) -> str:
+    """One run's rows of ``case`` as a Markdown table, with each peer's ratio."""
+    ratio = {(q["peer"], q["peer_dt"]): q for q in results["ratios"] if q["case"] == case}
+
+    def cost(c: dict | None) -> str:
+        if c is None:
+            return ""
+        return f"{c['wall_per_sim_s']:.3g}" + (" (extrap.)" if c.get("extrapolated") else "")
+
+    lines = ["| code | dt [s] | tip error / L | stretch | wall / sim s, 1 strand | "
+             "wall / sim s, 100 strands | the same on 2 threads | "
+             "peer / hairsim at ≤ error (100 strands) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in results["rows"]:
+        if r["case"] != case:
+            continue
+        err = "–" if r["tip_error"] is None else f"{r['tip_error']:.2e}"
+        hundred = cost(r["strands_100"])
+        if "strands_100_default" in r:
+            hundred = (f"{hundred}: one-rod models {cost(r['strands_100_one_rod'])}, one model "
+                       f"{cost(r['strands_100_no_islands'])}; its defaults "
+                       f"{cost(r['strands_100_default'])}")  # fmt: skip
+        q = ratio.get((r["code"], r["dt"]))
+        cell = ""
+        if q is not None and q["speedup"] is not None:
+            cell = f"**{q['speedup']:.3g}×** ({q['hairsim'][8:]} at {_dt(q['hairsim_dt'])})"
+            if q.get("speedup_default") is not None:
+                cell += f"; its defaults {q['speedup_default']:.3g}×"
+            if q.get("speedup_threads_2") is not None:
+                cell += f"; hairsim on 2 threads {q['speedup_threads_2']:.3g}×"
+                if q.get("speedup_default_threads_2") is not None:
+                    cell += f" (its defaults {q['speedup_default_threads_2']:.3g}×)"
+        elif q is not None:
+            cell = "no hairsim row that accurate"
+        lines.append(f"| {r['code']} | {_dt(r['dt'])} | {err} | {r['max_stretch']:.1e} | "
+                     f"{cost(r['strands_1'])} | {hundred} | {cost(r.get('strands_100_threads_2'))}"
+                     f" | {cell} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def summary_main(paths: list[str]) -> int:
-    """Print the Markdown table of summarize over the peers.json files at ``paths``."""
+    """Print the first run's rows (per case) and summarize's table over the peers.json
+    files at ``paths``, as Markdown."""
     runs = []
     for path in paths:
         try:
@@ -691,11 +737,13 @@ def summary_main(paths: list[str]) -> int:
         except (OSError, ValueError) as exc:
             print(f"hairsim bench peers --summarize: cannot read {path}: {exc}", file=sys.stderr)
             return 2
-        if "ratios" not in runs[-1]:
-            print(f"hairsim bench peers --summarize: {path} has no 'ratios': not a peers.json",
-                  file=sys.stderr)  # fmt: skip
+        if "ratios" not in runs[-1] or "rows" not in runs[-1]:
+            print(f"hairsim bench peers --summarize: {path} has no 'rows' and 'ratios': not "
+                  "a peers.json", file=sys.stderr)  # fmt: skip
             return 2
-    print(_summary_table(summarize(runs)))
+    for case in dict.fromkeys(r["case"] for r in runs[0]["rows"]):
+        print(f"{case}, {paths[0]}:\n\n{_rows_table(runs[0], case)}\n")
+    print(f"ratios over {len(runs)} run(s):\n\n{_summary_table(summarize(runs))}")
     return 0
 
 

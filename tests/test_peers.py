@@ -150,7 +150,11 @@ def _ratios(speedup: float, default: float | None) -> dict:
          "hairsim_dt": 1 / 60, "speedup": speedup}  # fmt: skip
     if default is not None:
         q["speedup_default"] = default
-    return {"ratios": [q]}
+    row = {"code": "mujoco", "case": "released", "dt": 1 / 240, "tip_error": 0.07,
+           "max_stretch": 0.07, "strands_1": {"wall_per_sim_s": 0.02}}  # fmt: skip
+    for key, cost in (("", 2.0), ("_one_rod", 2.0), ("_no_islands", 2.1), ("_default", 11.0)):
+        row[f"strands_100{key}"] = {"wall_per_sim_s": cost, "extrapolated": key == "_default"}
+    return {"ratios": [q], "rows": [row]}
 
 
 def test_summarize_takes_median_and_range_over_runs_of_each_ratio() -> None:
@@ -170,8 +174,13 @@ def test_summarize_cli_names_a_file_that_is_not_a_peers_json(tmp_path, capsys) -
     bad = tmp_path / "accuracy.json"
     bad.write_text(json.dumps({"rows": []}))
     assert main(["bench", "peers", "--summarize", str(bad)]) == 2
-    assert f"{bad} has no 'ratios'" in capsys.readouterr().err
+    assert f"{bad} has no 'rows' and 'ratios'" in capsys.readouterr().err
     good = tmp_path / "peers.json"
     good.write_text(json.dumps(_ratios(120.0, 600.0)))
     assert main(["bench", "peers", "--summarize", str(good)]) == 0
-    assert "120× (120–120)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "120× (120–120)" in out
+    assert (
+        "| mujoco | 1/240 | 7.00e-02 | 7.0e-02 | 0.02 | 2: one-rod models 2, one model 2.1; "
+        "its defaults 11 (extrap.) |  | **120×** (bdf2 at 1/60); its defaults 600× |"
+    ) in out
