@@ -307,12 +307,12 @@ class RunMujoco:
     """MuJoCo 4 1D flexcomp rods (discrete elastic rods, edge equality constraints),
     the ``discrete`` (implicit) integrator with the Newton solver. ``one_model``: all
     strands in one model (what a scene with contacts needs); otherwise one model of one rod
-    stepped once per strand. ``islands``: MuJoCo's island discovery (on by default), which
-    makes a step of 100 independent rods in one model ~4.6x dearer than with it off; off,
-    one model costs what 100 one-rod models do."""
+    stepped once per strand. ``islands``: MuJoCo's island discovery, on in its defaults but
+    off here unless asked for: it makes a step of 100 independent rods in one model ~4.6x
+    dearer (one rod: ~7 %); off, one model costs what 100 one-rod models do."""
 
     def __init__(
-        self, hair: Hair, dt: float, strands: int, *, one_model: bool = True, islands: bool = True
+        self, hair: Hair, dt: float, strands: int, *, one_model: bool = True, islands: bool = False
     ) -> None:
         import mujoco
 
@@ -492,8 +492,8 @@ def _row(code: str, case: str, hair: Hair, dt: float, ref: Any, budgets: dict) -
         finally:
             numba.set_num_threads(1)
     if code == "mujoco":  # its cheapest way counts; all three are kept
-        row["strands_100_default"] = row["strands_100"]  # one model, MuJoCo's defaults
-        for key, kw in (("no_islands", {"islands": False}), ("one_rod", {"one_model": False})):
+        row["strands_100_no_islands"] = row["strands_100"]  # one model, island discovery off
+        for key, kw in (("one_rod", {"one_model": False}), ("default", {"islands": True})):
             row[f"strands_100_{key}"] = _cost(code, hair, dt, 100, t_end, budgets["cost"], **kw)
         row["strands_100"] = min(row["strands_100_no_islands"], row["strands_100_one_rod"],
                                  key=lambda c: c["wall_per_sim_s"])  # fmt: skip
@@ -655,7 +655,7 @@ def summarize(runs: list[dict]) -> list[dict]:
     out = []
     for (case, peer, dt), qs in groups.items():
         row: dict[str, Any] = {"case": case, "peer": peer, "peer_dt": dt, "runs": len(qs),
-                               "hairsim": sorted({f"{q['hairsim']} {q['hairsim_dt']:.3g}"
+                               "hairsim": sorted({f"{q['hairsim']} {_dt(q['hairsim_dt'])}"
                                                   for q in qs if q["hairsim"]})}  # fmt: skip
         for key in RATIO_KEYS:
             vals = sorted(q[key] for q in qs if q.get(key) is not None)
@@ -676,7 +676,7 @@ def _summary_table(summary: list[dict]) -> str:
              "hairsim on 2 threads | MuJoCo's defaults | hairsim rows matched |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in summary:
-        lines.append(f"| {r['case']} | {r['peer']} | {r['peer_dt']:.3g} | {r['runs']} | "
+        lines.append(f"| {r['case']} | {r['peer']} | {_dt(r['peer_dt'])} | {r['runs']} | "
                      + " | ".join(cell(r, k) for k in RATIO_KEYS)
                      + f" | {', '.join(r['hairsim'])} |")  # fmt: skip
     return "\n".join(lines)

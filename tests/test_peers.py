@@ -160,12 +160,12 @@ def _ratios(speedup: float, default: float | None) -> dict:
 def test_summarize_takes_median_and_range_over_runs_of_each_ratio() -> None:
     runs = [_ratios(120.0, 600.0), _ratios(100.0, None), _ratios(130.0, 500.0)]
     (row,) = peers.summarize(runs)
-    assert row["runs"] == 3 and row["hairsim"] == ["hairsim-bdf2 0.0167"]
+    assert row["runs"] == 3 and row["hairsim"] == ["hairsim-bdf2 1/60"]
     assert row["speedup"] == {"median": 120.0, "min": 100.0, "max": 130.0}
     assert row["speedup_default"] == {"median": 550.0, "min": 500.0, "max": 600.0}  # 2 runs
     assert "speedup_threads_2" not in row
     table = peers._summary_table([row])
-    assert "| released | mujoco | 0.00417 | 3 | 120× (100–130) | 550× (500–600) | – |" in table
+    assert "| released | mujoco | 1/240 | 3 | 120× (100–130) | 550× (500–600) | – |" in table
 
 
 def test_summarize_cli_names_a_file_that_is_not_a_peers_json(tmp_path, capsys) -> None:
