@@ -688,6 +688,22 @@ def _dt(dt: float) -> str:
     return f"1/{n}" if abs(n * dt - 1.0) < 1e-9 else f"{dt:.3g}"
 
 
+def _ratio_text(q: dict) -> str:
+    """A ratio of ``ratios`` in words: against MuJoCo at its cheapest (in bold), then its
+    defaults, then the same with hairsim on 2 threads."""
+    if q["speedup"] is None:
+        return "no hairsim row that accurate"
+    text = f"**{q['speedup']:.3g}×** ({q['hairsim'].removeprefix('hairsim-')} at "
+    text += f"{_dt(q['hairsim_dt'])})"
+    if q.get("speedup_default") is not None:
+        text += f"; its defaults {q['speedup_default']:.3g}×"
+    if q.get("speedup_threads_2") is not None:
+        text += f"; hairsim on 2 threads {q['speedup_threads_2']:.3g}×"
+        if q.get("speedup_default_threads_2") is not None:
+            text += f" (its defaults {q['speedup_default_threads_2']:.3g}×)"
+    return text
+
+
 def _rows_table(results: dict, case: str) -> str:
     """One run's rows of ``case`` as a Markdown table, with each peer's ratio."""
     ratio = {(q["peer"], q["peer_dt"]): q for q in results["ratios"] if q["case"] == case}
@@ -710,17 +726,7 @@ def _rows_table(results: dict, case: str) -> str:
                        f"{cost(r['strands_100_no_islands'])}; its defaults "
                        f"{cost(r['strands_100_default'])}")  # fmt: skip
         q = ratio.get((r["code"], r["dt"]))
-        cell = ""
-        if q is not None and q["speedup"] is not None:
-            cell = f"**{q['speedup']:.3g}×** ({q['hairsim'][8:]} at {_dt(q['hairsim_dt'])})"
-            if q.get("speedup_default") is not None:
-                cell += f"; its defaults {q['speedup_default']:.3g}×"
-            if q.get("speedup_threads_2") is not None:
-                cell += f"; hairsim on 2 threads {q['speedup_threads_2']:.3g}×"
-                if q.get("speedup_default_threads_2") is not None:
-                    cell += f" (its defaults {q['speedup_default_threads_2']:.3g}×)"
-        elif q is not None:
-            cell = "no hairsim row that accurate"
+        cell = "" if q is None else _ratio_text(q)
         lines.append(f"| {r['code']} | {_dt(r['dt'])} | {err} | {r['max_stretch']:.1e} | "
                      f"{cost(r['strands_1'])} | {hundred} | {cost(r.get('strands_100_threads_2'))}"
                      f" | {cell} |")  # fmt: skip
@@ -805,18 +811,8 @@ def _print(results: dict) -> None:
     print("\nstable step [s]:", {k: v["stable_dt"] for k, v in results["stable"].items()})
     print("\npeer / hairsim wall time at equal or lower tip error (100 strands):")
     for q in results["ratios"]:
-        who = (
-            "no hairsim row that accurate"
-            if q["speedup"] is None
-            else (f"{q['hairsim']} dt {q['hairsim_dt']:.3g}: {q['speedup']:.3g}x")
-        )
-        if q.get("speedup_default") is not None:
-            who += f" (one model, MuJoCo's defaults: {q['speedup_default']:.3g}x)"
-        if q.get("speedup_threads_2") is not None:
-            who += f"; hairsim on 2 threads: {q['speedup_threads_2']:.3g}x"
-            if q.get("speedup_default_threads_2") is not None:
-                who += f" ({q['speedup_default_threads_2']:.3g}x)"
-        print(f"  {q['case']:>10} {q['peer']:>10} dt {q['peer_dt']:.3g}: {who}")
+        who = _ratio_text(q).replace("**", "")
+        print(f"  {q['case']:>10} {q['peer']:>10} dt {_dt(q['peer_dt'])}: {who}")
 
 
 def main(*, quick: bool = False, out_dir: str = "docs/img", as_json: bool = False) -> int:
