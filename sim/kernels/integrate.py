@@ -235,24 +235,29 @@ def lane_solve_stretch(q, rest, inv_h2, nl, n, w, x):  # outputs: x, w (W_LAM, s
         rhs[m] = -(length[m] - rest[m]) - alpha * lam[m]
     for m in range((n - 2) * nl):
         upper[m] = -wn[m] * (tx[m] * txn[m] + ty[m] * tyn[m] + tz[m] * tzn[m])
-    # Thomas: forward elimination (symmetric tridiagonal), then back substitution
+    # Thomas: forward elimination (symmetric tridiagonal), each pivot replaced by its
+    # inverse once it is final (one division a row), then back substitution
     unl = np.uint64(nl)  # unsigned lane indices: no wraparound select in the inner loops
     for j in range(1, n - 1):
         c0 = np.uint64(j) * unl
         for lane in range(unl):
             c = c0 + lane
             p = c - unl
-            f = upper[p] / diag[p]
+            ip = 1.0 / diag[p]
+            diag[p] = ip
+            f = upper[p] * ip
             diag[c] -= f * upper[p]
             rhs[c] -= f * rhs[p]
     c0 = np.uint64(n - 2) * unl
     for lane in range(unl):
-        rhs[c0 + lane] /= diag[c0 + lane]
+        ip = 1.0 / diag[c0 + lane]
+        diag[c0 + lane] = ip
+        rhs[c0 + lane] *= ip
     for j in range(n - 3, -1, -1):
         c0 = np.uint64(j) * unl
         for lane in range(unl):
             c = c0 + lane
-            rhs[c] = (rhs[c] - upper[c] * rhs[c + unl]) / diag[c]
+            rhs[c] = (rhs[c] - upper[c] * rhs[c + unl]) * diag[c]
     for m in range((n - 1) * nl):
         lam[m] += rhs[m]
     # x_j -= w_j d_j t_j after x_j += w_j d_{j-1} t_{j-1} (the order of a sweep over j)
