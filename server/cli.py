@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
         "and the cantilever's spatial convergence; writes accuracy.json and "
         "work_precision.png to --out. peers: the released hair and the cantilever in hairsim, "
         "PyElastica and MuJoCo's 1D flex rod with the same physics (needs the extras: uv sync "
-        "--extra peers; about 8 minutes, --quick about 5); writes peers.json and peers.png to "
+        "--extra peers; about 11 minutes, --quick about 6); writes peers.json and peers.png to "
         "--out. --quick runs a reduced set.",
     )
     bench.add_argument("what", choices=("engine", "accuracy", "peers"), help="which benchmark")
