@@ -19,8 +19,10 @@ Cases:
   includes its own discretisation at 32 segments, not only its time stepping.
 
 Both peers clamp with a short ghost edge held behind the root (GHOST_FRACTION), MuJoCo's
-edge constraints are made as stiff as it allows, and its 100 strands are timed in one
-model and as 100 one-rod models (the cheaper counts). Every code runs on one thread;
+edge constraints are made as stiff as it allows, and it runs with island discovery off
+(its cheapest: on, as in its defaults, 100 rods in one model cost 4.6x more). Its 100
+strands are timed in one model and as 100 one-rod models (the cheaper counts), and in
+one model with its defaults, kept beside ('its defaults'). Every code runs on one thread;
 hairsim's 100 strands are timed on 2 threads as well (its engine is parallel over strand
 partitions, the peers step on one), reported beside, never in place of, the one-thread
 ratios. hairsim's BDF2 also runs in float32 ('/f32').
@@ -624,20 +626,22 @@ def ratios(rows: list[dict]) -> list[dict]:
             "hairsim_cost": None if best is None else best["strands_100"]["wall_per_sim_s"],
             "speedup": None if best is None else cost / best["strands_100"]["wall_per_sim_s"],
         })  # fmt: skip
-        one = peer.get("strands_100_default")
-        if one is not None:
-            out[-1]["peer_cost_default"] = one["wall_per_sim_s"]
+        default = peer.get("strands_100_default")
+        if default is not None:
+            out[-1]["peer_cost_default"] = default["wall_per_sim_s"]
             out[-1]["speedup_default"] = (
                 None
                 if best is None
-                else one["wall_per_sim_s"] / best["strands_100"]["wall_per_sim_s"]
+                else default["wall_per_sim_s"] / best["strands_100"]["wall_per_sim_s"]
             )
         two = None if best is None else best.get("strands_100_threads_2")
         if two is not None:  # the same hairsim row on 2 threads; the peer on its one
             out[-1]["hairsim_cost_threads_2"] = two["wall_per_sim_s"]
             out[-1]["speedup_threads_2"] = cost / two["wall_per_sim_s"]
-            if one is not None:
-                out[-1]["speedup_default_threads_2"] = one["wall_per_sim_s"] / two["wall_per_sim_s"]
+            if default is not None:
+                out[-1]["speedup_default_threads_2"] = (
+                    default["wall_per_sim_s"] / two["wall_per_sim_s"]
+                )
     return out
 
 
@@ -784,10 +788,10 @@ def plot(results: dict, path: Path) -> None:
                 ax.annotate(f"{r['dt']:.2g}", (r["strands_100"]["wall_per_sim_s"],
                             max(r["tip_error"], 1e-9)), fontsize=6, xytext=(3, 3),
                             textcoords="offset points")  # fmt: skip
-            one = [r for r in rows if "strands_100_default" in r]
-            if one:  # MuJoCo's 100 rods in one model with its defaults (island discovery)
-                ax.loglog([r["strands_100_default"]["wall_per_sim_s"] for r in one],
-                          [max(r["tip_error"], 1e-9) for r in one], marker=marker,
+            default = [r for r in rows if "strands_100_default" in r]
+            if default:  # MuJoCo's 100 rods in one model with its defaults (island discovery)
+                ax.loglog([r["strands_100_default"]["wall_per_sim_s"] for r in default],
+                          [max(r["tip_error"], 1e-9) for r in default], marker=marker,
                           color=color, linestyle="--", fillstyle="none",
                           label=f"{code}, one model, its defaults")  # fmt: skip
         ax.set_xlabel("wall time per simulated second, 100 strands [s]")

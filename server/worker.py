@@ -206,7 +206,7 @@ class SimulationPartial(Simulation):
         st = self.state
         shape = (b - a, 3)
         exact = bool(self.solver.exact_pos.size)
-        count = exact + (2 if "history_dt" in scalars else 0)
+        history = "history_dt" in scalars
         if (
             list(scalars.get("vertex_range", ())) != [a, b]
             or int(scalars.get("vertex_count", -1)) != self.model.vertex_count
@@ -215,7 +215,7 @@ class SimulationPartial(Simulation):
             or positions.dtype != st.vertex_pos.dtype
             or velocities.dtype != st.vertex_vel.dtype
             or bool(scalars.get("exact_positions")) != exact
-            or len(carried) != count
+            or len(carried) != exact + 2 * history
             or any(h.shape != shape or h.dtype != np.float64 for h in carried)
         ):
             raise ValueError(
@@ -237,7 +237,7 @@ class SimulationPartial(Simulation):
         self.solver.reset()
         if exact:
             self.solver.exact_pos[a:b] = carried[0]
-        if count > exact:
+        if history:
             self.solver.set_history(float(scalars["history_dt"]), *carried[exact:], a, b)
 
 
