@@ -160,8 +160,6 @@ class HairSpec:
     torsion: float = 0.0  # [1/m] rest torsion (with curvature: a helix, i.e. curly hair)
     color: tuple[float, float, float] = (0.35, 0.22, 0.12)  # linear RGB 0..1
     file: Path | None = None  # strands from a .tfx or .hair groom (rest shape = file shape)
-    file_scale: float = 1.0  # groom units -> m
-    file_up: Literal["y", "z"] = "z"  # groom's up axis
     poles: dict[str, dict[str, Any]] = field(default_factory=dict)  # property -> pole values
 
 
@@ -194,7 +192,10 @@ class BaseSpec:
     materials: dict[str, dict[str, Any]] = field(default_factory=dict)
     density: float | None = None  # [1/m^2]
     collision_path: Path | None = None
+    # explicit with a groom, mesh: the file units -> m and the up axis of the mesh and the
+    # groom together (a Y-up file is turned Z-up: (x, y, z) -> (x, -z, y))
     scale: float = 1.0
+    up: Literal["y", "z"] = "z"
     sdf_max_cells: int = SDF_MAX_CELLS  # nodes a collision = "sdf" grid may have at most
     # shared
     strand_count: int | None = None
@@ -419,6 +420,12 @@ def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
             )
         preset = HAIR_PRESETS[preset_name]
     d = HairSpec()
+    for old in ("file_scale", "file_up"):
+        if t.has(old):
+            raise SceneError(
+                f"{t.key(old)}: replaced by [base] scale and up (the units and up axis of "
+                "the mesh and the groom together)"
+            )
 
     def num(name: str, **kw: Any) -> float:
         return t.number(name, preset.get(name, getattr(d, name)), **kw)
@@ -452,8 +459,6 @@ def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
         torsion=t.number("torsion", d.torsion),
         color=t.vector("color", list(d.color)),  # type: ignore[arg-type]
         file=_path(t.string("file", None), t.key("file"), base_dir),
-        file_scale=t.number("file_scale", 1.0, low=0.0, low_open=True),
-        file_up=t.choice("file_up", "z", ("y", "z")),  # type: ignore[arg-type]
         poles=poles,
     )
 
@@ -474,6 +479,14 @@ def _parse_motion(t: _Table) -> MotionSpec:
     return spec
 
 
+def _units(t: _Table) -> dict[str, Any]:
+    """[base] scale and up: the units and up axis of the mesh and the groom together."""
+    return {
+        "scale": t.number("scale", 1.0, low=0.0, low_open=True),
+        "up": t.choice("up", "z", ("y", "z")),
+    }
+
+
 def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
     if not t.has("kind"):
         raise SceneError(f"{t.key('kind')}: missing; expected 'explicit', 'ellipsoid' or 'mesh'")
@@ -487,6 +500,13 @@ def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
         "motion": motion,
     }
     if kind == "explicit":
+        if not groom:
+            for key in ("scale", "up"):
+                if t.has(key):
+                    raise SceneError(
+                        f"{t.key(key)}: an explicit base takes it only with a groom "
+                        "(hair.file): its roots are in metres, Z-up"
+                    )
         if not t.has("roots") and not groom:
             raise SceneError(f"{t.key('roots')}: missing (explicit base lists root positions)")
         roots = t.vectors("roots")
@@ -506,6 +526,7 @@ def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
             roots=roots,  # type: ignore[arg-type]
             directions=directions,  # type: ignore[arg-type]
             collision=t.choice("collision", "none", ("none",)),  # type: ignore[arg-type]
+            **_units(t),
             **common,
         )
     elif kind == "ellipsoid":
@@ -552,7 +573,13 @@ def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
             mat_props[name] = props
         mat_table.finish(tuple(mat_props))
         has_count, has_density = t.has("strand_count"), t.has("density")
-        if has_count == has_density:
+        if groom:
+            for key in ("strand_count", "density", "hair_materials"):
+                if t.has(key):
+                    raise SceneError(
+                        f"{t.key(key)}: the groom (hair.file) gives the strands and their roots"
+                    )
+        elif has_count == has_density:
             raise SceneError(
                 f"{t.path}: give exactly one of 'strand_count' and 'density' for a mesh base"
             )
@@ -568,13 +595,13 @@ def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
             collision_path=_path(
                 t.string("collision_path", None), t.key("collision_path"), base_dir
             ),
-            scale=t.number("scale", 1.0, low=0.0, low_open=True),
             sdf_max_cells=t.integer(
                 "sdf_max_cells",
                 SDF_MAX_CELLS,
                 low=SDF_MAX_CELLS_RANGE[0],
                 high=SDF_MAX_CELLS_RANGE[1],
             ),
+            **_units(t),
             **common,
         )
     t.finish(("motion", "materials"))

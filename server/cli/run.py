@@ -91,8 +91,18 @@ def _run_stats(sim: Any, frame_count: int, *, wall: float, build_s: float) -> di
         "nonfinite_resets": sim.stats.nonfinite_resets,
         "runaway_resets": sim.stats.runaway_resets,
         "solver_failures": sim.stats.solver_failures,
+        **_root_shift(sim.base.root_shift),
         "warnings": sim.stats.warnings,
     }
+
+
+def _root_shift(shift: Any) -> dict[str, float]:
+    """How far a groom's roots were moved onto its mesh [m] (none without a groom there)."""
+    import numpy as np
+
+    if shift is None:
+        return {}
+    return {"root_shift_max": float(shift.max()), "root_shift_median": float(np.median(shift))}
 
 
 def cmd_check(args: argparse.Namespace) -> int:

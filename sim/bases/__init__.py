@@ -8,11 +8,14 @@ the surface to draw.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from sim.scene import BaseSpec, HairSpec, SceneError
+
+if TYPE_CHECKING:
+    from sim.bases.mesh import MeshData, MeshRoots
 
 __all__ = ["Base", "Collider", "build_base"]
 
@@ -182,6 +185,8 @@ class Base:
     surface_colors: np.ndarray | None = None  # (F, 3) per-face colour 0..1
     strands: tuple[np.ndarray, np.ndarray] | None = None  # groom: (points, offsets), base frame
     warnings: list[str] = field(default_factory=list)  # given before a run (e.g. SDF error)
+    root_binding: MeshRoots | None = None  # mesh: each root's triangle and barycentric
+    root_shift: np.ndarray | None = None  # [m] (S,) groom on a mesh: how far binding moved roots
 
 
 def _defaults(hair: HairSpec, count: int) -> dict[str, np.ndarray]:
@@ -216,7 +221,9 @@ def _ellipsoid_mesh(semi_axes: np.ndarray, rings: int = 48) -> tuple[np.ndarray,
     return verts, np.asarray(faces, dtype=np.int64)
 
 
-def _groom_strands(hair: HairSpec) -> tuple[np.ndarray, np.ndarray]:
+def _groom_strands(hair: HairSpec, base: BaseSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The groom of ``hair.file`` in metres, Z-up (``[base] scale`` and ``up``), resampled
+    to ``hair.segments``; a strand of zero length is refused with its index."""
     from sim.bases.groom import GroomError, read_hair, read_tfx, resample_strands, to_z_up
 
     path = hair.file
@@ -230,9 +237,10 @@ def _groom_strands(hair: HairSpec) -> tuple[np.ndarray, np.ndarray]:
     # a file that cannot be read or parsed is the scene's error: name the key and the path
     try:
         groom = reader(path)
-        points = groom.points * hair.file_scale
-        if hair.file_up == "y":
+        points = groom.points * base.scale
+        if base.up == "y":
             points = to_z_up(points)
+        _check_strand_lengths(points, groom.strand_offsets)
         points, offsets = resample_strands(points, groom.strand_offsets, hair.segments)[:2]
     except OSError as exc:
         raise SceneError(f"hair.file: {path}: cannot read: {exc.strerror or exc}") from exc
@@ -244,9 +252,23 @@ def _groom_strands(hair: HairSpec) -> tuple[np.ndarray, np.ndarray]:
     return points, offsets
 
 
+def _check_strand_lengths(points: np.ndarray, offsets: np.ndarray) -> None:
+    """Refuse a strand of zero length (one point, or all its points at one place): it
+    has no rest length to simulate."""
+    from sim.bases.groom import GroomError, strand_lengths
+
+    zero = np.flatnonzero(strand_lengths(points, offsets) <= 0.0)
+    if zero.size:
+        s = int(zero[0])
+        raise GroomError(
+            f"strand {s} has zero length: {offsets[s + 1] - offsets[s]} point(s), all at "
+            f"{points[offsets[s]].tolist()} ({zero.size} strand(s) of zero length in all)"
+        )
+
+
 def build_base(base: BaseSpec, hair: HairSpec) -> Base:
     """Roots, properties and collider of the scene's base (all in the base frame)."""
-    groom = _groom_strands(hair) if hair.file is not None else None
+    groom = _groom_strands(hair, base) if hair.file is not None else None
     if base.kind == "explicit":
         if groom is not None and not base.roots:
             points, offsets = groom
@@ -258,68 +280,111 @@ def build_base(base: BaseSpec, hair: HairSpec) -> Base:
         out = Base(roots, dirs, _defaults(hair, len(roots)), np.zeros(3), strands=groom)
         return out
     if base.kind == "ellipsoid":
-        from sim.bases.ellipsoid import interpolate_pole_values, sample_ellipsoid_roots
-
-        semi = np.asarray(base.semi_axes, dtype=np.float64)
         if groom is not None:
             raise SceneError("hair.file: grooms bind to explicit or mesh bases, not ellipsoids")
-        try:
-            er = sample_ellipsoid_roots(
-                semi_axes=semi,
-                phi=base.phi,
-                theta=base.theta,
-                strand_count=int(base.strand_count or 0),
-                seed=base.seed,
-                density=base.density_expr,
-            )
-        except ValueError as exc:
-            raise SceneError(f"base: {exc}") from exc
-        props = _defaults(hair, len(er.position))
-        unit_dir = er.position / np.linalg.norm(er.position, axis=1, keepdims=True)
-        for key, poles in hair.poles.items():
-            props[key] = np.asarray(interpolate_pole_values(unit_dir, poles), dtype=np.float64)
-        verts, faces = _ellipsoid_mesh(semi)
-        collider = (
-            _EllipsoidCollider(semi, float(base.margin)) if base.collision == "ellipsoid" else None
-        )
-        return Base(
-            er.position,
-            er.normal,
-            props,
-            np.asarray(base.center, dtype=np.float64),
-            collider=collider,
-            surface_vertices=verts,
-            surface_faces=faces,
-            surface_colors=np.tile([0.85, 0.7, 0.6], (len(faces), 1)),
-        )
+        return _build_ellipsoid_base(base, hair)
     return _build_mesh_base(base, hair, groom)
+
+
+def _build_ellipsoid_base(base: BaseSpec, hair: HairSpec) -> Base:
+    from sim.bases.ellipsoid import interpolate_pole_values, sample_ellipsoid_roots
+
+    semi = np.asarray(base.semi_axes, dtype=np.float64)
+    try:
+        er = sample_ellipsoid_roots(
+            semi_axes=semi,
+            phi=base.phi,
+            theta=base.theta,
+            strand_count=int(base.strand_count or 0),
+            seed=base.seed,
+            density=base.density_expr,
+        )
+    except ValueError as exc:
+        raise SceneError(f"base: {exc}") from exc
+    props = _defaults(hair, len(er.position))
+    unit_dir = er.position / np.linalg.norm(er.position, axis=1, keepdims=True)
+    for key, poles in hair.poles.items():
+        props[key] = np.asarray(interpolate_pole_values(unit_dir, poles), dtype=np.float64)
+    verts, faces = _ellipsoid_mesh(semi)
+    collider = (
+        _EllipsoidCollider(semi, float(base.margin)) if base.collision == "ellipsoid" else None
+    )
+    return Base(
+        er.position,
+        er.normal,
+        props,
+        np.asarray(base.center, dtype=np.float64),
+        collider=collider,
+        surface_vertices=verts,
+        surface_faces=faces,
+        surface_colors=np.tile([0.85, 0.7, 0.6], (len(faces), 1)),
+    )
+
+
+def _load_base_mesh(base: BaseSpec, key: str) -> MeshData:
+    from sim.bases.mesh import MeshError, load_mesh
+
+    path = base.path if key == "base.path" else base.collision_path
+    assert path is not None
+    try:
+        return load_mesh(path, scale=base.scale, up=base.up)
+    except MeshError as exc:
+        raise SceneError(f"{key}: {exc}") from exc
 
 
 def _build_mesh_base(
     base: BaseSpec, hair: HairSpec, groom: tuple[np.ndarray, np.ndarray] | None
 ) -> Base:
-    from sim.bases.mesh import (
-        MeshError,
-        check_closed,
-        load_mesh,
-        sample_mesh_roots,
+    mesh = _load_base_mesh(base, "base.path")
+    warnings: list[str] = []
+    shift = None
+    if groom is None:
+        roots = _sample_roots(base, mesh)
+        dirs = roots.normal
+    else:
+        roots, groom, shift = _bind_groom(mesh, groom)
+        points, offsets = groom
+        dirs = _unit(points[offsets[:-1] + 1] - roots.position, "hair.file first segment")
+        warnings.append(
+            f"hair.file: {len(shift)} groom roots moved onto the mesh with their strands, "
+            f"by up to {shift.max() * 1e3:.3g} mm (median {np.median(shift) * 1e3:.3g} mm)"
+        )
+    props = _defaults(hair, roots.strand_count)
+    for mi, name in enumerate(mesh.material_names):
+        sel = roots.material_index == mi
+        for key, value in base.materials.get(name, {}).items():
+            if key != "density":
+                props[key][sel] = value
+    collider = _mesh_collider(base, mesh)
+    if collider is not None and collider.fit is not None:
+        warnings.extend(w for w in [collider.fit.warning()] if w)
+    return Base(
+        roots.position,
+        dirs,
+        props,
+        np.zeros(3),
+        collider=collider,
+        surface_vertices=mesh.vertices,
+        surface_faces=mesh.faces,
+        surface_colors=mesh.material_colors[mesh.face_material],
+        strands=groom,
+        warnings=warnings,
+        root_binding=roots,
+        root_shift=shift,
     )
 
-    assert base.path is not None
-    try:
-        mesh = load_mesh(base.path, scale=base.scale)
-    except MeshError as exc:
-        raise SceneError(f"base.path: {exc}") from exc
+
+def _sample_roots(base: BaseSpec, mesh: MeshData) -> MeshRoots:
+    from sim.bases.mesh import MeshError, sample_mesh_roots
+
     weights: dict[str, float] | None = None
     if base.hair_materials is not None:
         weights = {
             name: float(base.materials.get(name, {}).get("density", 1.0))
             for name in base.hair_materials
         }
-    if groom is not None:
-        raise SceneError("hair.file on a mesh base is not supported yet")
     try:
-        roots = sample_mesh_roots(
+        return sample_mesh_roots(
             mesh,
             materials=weights,
             strand_count=base.strand_count,
@@ -328,51 +393,63 @@ def _build_mesh_base(
         )
     except MeshError as exc:
         raise SceneError(f"base.hair_materials: {exc}") from exc
-    props = _defaults(hair, len(roots.position))
-    warnings: list[str] = []
-    for mi, name in enumerate(mesh.material_names):
-        overrides = base.materials.get(name, {})
-        sel = roots.material_index == mi
-        for key, value in overrides.items():
-            if key == "density":
-                continue
-            props[key][sel] = value
-    collider: Collider | None = None
-    if base.collision != "none":
-        if base.collision_path is not None:
-            try:
-                cmesh = load_mesh(base.collision_path, scale=base.scale)
-            except MeshError as exc:
-                raise SceneError(f"base.collision_path: {exc}") from exc
-        else:
-            cmesh = mesh  # the visual surface; the scene's margin keeps hair off it
-        try:
-            check_closed(cmesh)
-        except MeshError as exc:
-            key = "base.collision_path" if base.collision_path else "base.path"
-            raise SceneError(f"{key}: {exc}") from exc
-        if base.collision == "bsp":
-            from sim.kernels.bsp import build_bsp, default_directions
-            from sim.kernels.sdf import build_mesh_surface
 
-            tree = build_bsp(cmesh)
-            collider = _BspCollider(
-                tree, default_directions(), float(base.margin), build_mesh_surface(cmesh, bsp=tree)
-            )
-        else:
-            collider = _sdf_collider(cmesh, base)
-            warnings.extend(w for w in [collider.fit.warning()] if w)
-    return Base(
-        roots.position,
-        roots.normal,
-        props,
-        np.zeros(3),
-        collider=collider,
-        surface_vertices=mesh.vertices,
-        surface_faces=mesh.faces,
-        surface_colors=mesh.material_colors[mesh.face_material],
-        warnings=warnings,
-    )
+
+def _bind_groom(
+    mesh: MeshData, groom: tuple[np.ndarray, np.ndarray]
+) -> tuple[MeshRoots, tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """Each groom root bound to its nearest triangle and its strand moved with it:
+    (the binding, the moved strands, how far each root moved [m] (S,)). A root farther
+    off the mesh than its strand is long is refused: the groom and the mesh disagree in
+    units or axes."""
+    from sim.bases.groom import strand_lengths
+    from sim.bases.mesh import bind_roots
+
+    points, offsets = groom
+    first = offsets[:-1]
+    binding = bind_roots(mesh, points[first])
+    offset = binding.position - points[first]
+    distance = np.linalg.norm(offset, axis=1)
+    length = strand_lengths(points, offsets)
+    far = np.flatnonzero(distance > length)
+    if far.size:
+        s = int(far[np.argmax(distance[far])])
+        raise SceneError(
+            f"hair.file: {far.size} of {len(first)} roots lie farther from the mesh than "
+            f"their strand is long; strand {s} is {distance[s]:.3g} m off it and "
+            f"{length[s]:.3g} m long: check [base] scale (file units -> m, for the mesh "
+            "and the groom together) and up ('y' or 'z')"
+        )
+    moved = points + np.repeat(offset, np.diff(offsets), axis=0)
+    moved[first] = binding.position  # exactly on the surface, as the binding puts it
+    return binding, (moved, offsets), distance
+
+
+def _mesh_collider(base: BaseSpec, mesh: MeshData) -> Collider | None:
+    """The collider of ``[base] collision`` against the collision mesh (the visual one
+    where ``collision_path`` is absent)."""
+    from sim.bases.mesh import MeshError, check_closed
+
+    if base.collision == "none":
+        return None
+    if base.collision_path is not None:
+        cmesh = _load_base_mesh(base, "base.collision_path")
+    else:
+        cmesh = mesh  # the visual surface; the scene's margin keeps hair off it
+    try:
+        check_closed(cmesh)
+    except MeshError as exc:
+        key = "base.collision_path" if base.collision_path else "base.path"
+        raise SceneError(f"{key}: {exc}") from exc
+    if base.collision == "bsp":
+        from sim.kernels.bsp import build_bsp, default_directions
+        from sim.kernels.sdf import build_mesh_surface
+
+        tree = build_bsp(cmesh)
+        return _BspCollider(
+            tree, default_directions(), float(base.margin), build_mesh_surface(cmesh, bsp=tree)
+        )
+    return _sdf_collider(cmesh, base)
 
 
 # the last SDF collider built, by mesh and settings: a density edit regrows the roots but

@@ -220,7 +220,8 @@ def read_hair(path: str | os.PathLike[str]) -> Groom:
     Raises:
         GroomError: wrong magic, no points array, a size that does not match the
             header (truncated or trailing bytes), segment counts that do not add
-            up to the point count, or a non-finite point (strand index given).
+            up to the point count (the first strand that disagrees named), or a
+            non-finite point (strand index given).
     """
     data = _read_bytes(path)
     name = os.fspath(path)
@@ -255,7 +256,7 @@ def read_hair(path: str | os.PathLike[str]) -> Groom:
         where = "segments array" if flags & _HAIR_SEGMENTS else "default segment count at byte 16"
         raise GroomError(
             f"{name}: the {where} gives {offsets[-1]} points but the header at byte 8 says "
-            f"{point_count}"
+            f"{point_count}: {_first_disagreeing_strand(offsets, point_count)}"
         )
     sizes = [
         ("segments", _HAIR_SEGMENTS, 2 * strand_count),
@@ -299,6 +300,20 @@ def read_hair(path: str | os.PathLike[str]) -> Groom:
             raise GroomError(f"{name}: colour of point {k} (strand {s}) is not finite")
         colors = np.add.reduceat(rgb, offsets[:-1], axis=0) / counts[:, None]
     return Groom(points=raw.astype(np.float64), strand_offsets=offsets, colors=colors)
+
+
+def _first_disagreeing_strand(offsets: np.ndarray, point_count: int) -> str:
+    """Where segment counts (as ``offsets``) and a point count part: the first strand that
+    runs past the points, or the last one where points are left over."""
+    past = np.flatnonzero(offsets[1:] > point_count)
+    if past.size:
+        s = int(past[0])
+        return (
+            f"strand {s} ({offsets[s + 1] - offsets[s] - 1} segments) needs points "
+            f"{offsets[s]}..{offsets[s + 1] - 1}, past the last point {point_count - 1}"
+        )
+    s = offsets.size - 2
+    return f"{point_count - offsets[-1]} points are left over after strand {s}, the last"
 
 
 def write_hair(

@@ -15,15 +15,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+from sim.bases.groom import to_z_up
 from sim.bases.objfile import ObjParseError, read_obj
+from sim.kernels.sdf import closest_faces
 
 __all__ = [
     "MeshData",
     "MeshError",
     "MeshRoots",
+    "bind_roots",
     "check_closed",
     "expand_mesh",
     "load_mesh",
@@ -278,12 +282,14 @@ def _load_trimesh(path: Path) -> tuple:
     )
 
 
-def load_mesh(path: str | Path, *, scale: float = 1.0) -> MeshData:
+def load_mesh(path: str | Path, *, scale: float = 1.0, up: Literal["y", "z"] = "z") -> MeshData:
     """Load a triangle mesh with its materials.
 
     Args:
         path: an .obj (with optional .mtl), .glb, .gltf or .ply file.
         scale: factor from file units to metres (e.g. 0.001 for millimetres).
+        up: the file's up axis; a Y-up file is turned Z-up (:func:`sim.bases.groom.to_z_up`,
+            a rotation: the winding stays outward).
 
     Returns:
         :class:`MeshData`; polygons fan-triangulated, scene-graph transforms applied
@@ -312,9 +318,10 @@ def load_mesh(path: str | Path, *, scale: float = 1.0) -> MeshData:
         )
     if not (np.isfinite(scale) and scale > 0):
         raise MeshError(f"{path}: scale must be a positive number, got {scale!r}")
-    return _finish_mesh(
-        np.asarray(vertices) * scale, faces, face_material, names, colors, str(path)
-    )
+    vertices = np.asarray(vertices, dtype=np.float64) * scale
+    if up == "y":
+        vertices = to_z_up(vertices)
+    return _finish_mesh(vertices, faces, face_material, names, colors, str(path))
 
 
 def mesh_from_arrays(
@@ -418,6 +425,37 @@ def sample_mesh_roots(
     s = np.sqrt(r1)
     bary = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
 
+    return _roots_at(mesh, face, bary)
+
+
+def bind_roots(mesh: MeshData, points: np.ndarray) -> MeshRoots:
+    """Bind each point to its nearest triangle: the closest point on the surface, as
+    barycentric coordinates in that triangle (a root there rides the mesh exactly).
+
+    Args:
+        mesh: the surface (open or closed).
+        points: [m], shape (n, 3), in the mesh's frame.
+
+    Returns:
+        :class:`MeshRoots` at the closest points (``position - points`` is how far each
+        point is off the surface), normals as :func:`sample_mesh_roots` gives them.
+    """
+    tri = mesh.vertices[mesh.faces]
+    face, closest = closest_faces(tri, points)
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    # Cramer's rule on the triangle's Gram matrix (Ericson 2005, section 3.4)
+    e0, e1, e2 = b - a, c - a, closest - a
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    d20, d21 = (e2 * e0).sum(1), (e2 * e1).sum(1)
+    denom = d00 * d11 - d01 * d01  # > 0: degenerate faces are dropped at load
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, 1.0)
+    return _roots_at(mesh, face, bary / bary.sum(axis=1, keepdims=True))
+
+
+def _roots_at(mesh: MeshData, face: np.ndarray, bary: np.ndarray) -> MeshRoots:
+    """Roots at barycentric ``bary`` (S, 3) in faces ``face`` (S,)."""
     corners = mesh.faces[face]  # (S, 3)
     position = np.einsum("sk,skj->sj", bary, mesh.vertices[corners])
     normal = np.einsum("sk,skj->sj", bary, mesh.vertex_normals[corners])

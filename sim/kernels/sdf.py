@@ -52,6 +52,7 @@ __all__ = [
     "build_mesh_surface",
     "build_or_load_sdf_grid",
     "build_sdf_grid",
+    "closest_faces",
     "collide_constrain_sdf",
     "collide_sdf",
     "fit_sdf_grid",
@@ -531,6 +532,46 @@ def _closest_on_mesh(
         out_closest[i, 2] = z - qz
         inside = _classify_from(node_plane, node_front, node_back, 0, x, y, z)
         out_signed[i] = -np.sqrt(d2) if inside else np.sqrt(d2)
+
+
+def closest_faces(tri: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest triangle of each point and the closest point on it; the mesh may be
+    open (no inside test).
+
+    Args:
+        tri: [m], shape (face_count, 3, 3): the triangles' corners.
+        points: [m], shape (n, 3).
+
+    Returns:
+        (face index, shape (n,) int64; closest point [m], shape (n, 3) float64).
+    """
+    tri = np.ascontiguousarray(tri, dtype=np.float64)
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    face, closest = np.empty(len(p), dtype=np.int64), np.empty_like(p)
+    _closest_faces(p, tri, *_build_bvh(tri), face, closest)
+    return face, closest
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _closest_faces(
+    points, tri, node_lo, node_hi, node_child, node_start, node_count, order, out_face,
+    out_closest,
+):  # fmt: skip
+    for i in prange(points.shape[0]):
+        stack = np.empty(_BVH_STACK, dtype=np.int64)
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        _, t = _closest_distance2(
+            x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order,
+            np.inf, stack,
+        )  # fmt: skip
+        qx, qy, qz = point_triangle_offset(
+            x, y, z, tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2], tri[t, 1, 0], tri[t, 1, 1],
+            tri[t, 1, 2], tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2],
+        )  # fmt: skip
+        out_face[i] = t  # outputs
+        out_closest[i, 0] = x - qx
+        out_closest[i, 1] = y - qy
+        out_closest[i, 2] = z - qz
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)

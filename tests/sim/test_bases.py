@@ -130,9 +130,9 @@ def test_tfx_groom_keeps_strands_lengths_and_rest_shape(tmp_path) -> None:
     scene = tmp_path / "groom.toml"
     scene.write_text(
         "[simulation]\nintegrator='implicit'\ngravity=[0,0,0]\n"
-        f"[hair]\nfile='{data_file('Ratboy_mohawk.tfx')}'\nfile_scale=0.01\nfile_up='y'\n"
+        f"[hair]\nfile='{data_file('Ratboy_mohawk.tfx')}'\n"
         "segments=16\npreset='wisp'\n"
-        "[base]\nkind='explicit'\n"
+        "[base]\nkind='explicit'\nscale=0.01\nup='y'\n"
     )
     sim = Simulation(load_scene(scene))
     assert sim.model.strand_count == 2226
