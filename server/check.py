@@ -4,8 +4,11 @@ Passes when the scene has no unknown key or table (a misspelt name that the pars
 ignores would silently change what is simulated), the run stays finite (no strand reset),
 the largest stretch |l/L - 1| is at most --max-stretch, the largest penetration (against
 the mesh itself) at most --max-penetration, a signed-distance collider's grid misplaces the
-mesh surface by less than the margin (the warning given before the run), and an explicit step is within its estimated stability limit (a run
-past it is not trusted, even when the length projection keeps it bounded). Warns when the
+mesh surface by less than the margin (the warning given before the run), an iterating
+solver converged at every step (its last iteration moved no vertex by more than
+RESIDUAL_LIMIT of a segment: the warning pbd gives before the run), and an explicit step
+is within its estimated stability limit (a run past it is not trusted, even when the
+length projection keeps it bounded). Warns when the
 scene models more than it needs. Writes a JSON report (and JUnit XML with --junit) even
 when the scene cannot be loaded; exit status 0 (pass), 1 (fail), 2 (unusable input).
 """
@@ -19,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from sim.scene import SceneError, SceneSpec, load_scene
-from sim.simulation import Simulation, stable_dt
+from sim.simulation import RESIDUAL_LIMIT, Simulation, stable_dt
 
 __all__ = ["junit_report", "run_check"]
 
@@ -38,8 +41,8 @@ def run_check(
         report["error"] = str(exc)
         report["checks"].append({"name": "load", "passed": False, "message": str(exc)})
         return report
+    sim.warm_up()  # pbd's probe adds its warning
     report["warnings"].extend(sim.stats.warnings)
-    sim.warm_up()
     frames = max(1, round(seconds / sim.frame_dt))
     t0 = time.perf_counter()
     for _ in range(frames):
@@ -98,6 +101,12 @@ def _checks(
                        f"(median {m['sdf_error_median'] * 1e3:.3g} mm, "
                        f"{m['sdf_resolution']} nodes along the longest axis); must be below "
                        f"the margin {margin * 1e3:.3g} mm"))  # fmt: skip
+    residual = sim.stats.max_solver_residual
+    if residual is not None:  # an iterating solver: did its iterations converge?
+        warning = sim.probe_warning(residual, sim.state.time)
+        checks.append(("solver_converged", warning is None, warning or (
+            f"{spec.simulation.integrator}: its last iteration moved vertices by up to "
+            f"{residual:.2g} of a segment (limit {RESIDUAL_LIMIT:g})")))  # fmt: skip
     if spec.simulation.integrator == "explicit":
         limit = stable_dt(sim.model)
         checks.append(("stable_step", spec.simulation.dt <= limit,

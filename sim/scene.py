@@ -53,6 +53,9 @@ __all__ = [
 
 Integrator = Literal["explicit", "implicit", "pbd"]
 INTEGRATORS: tuple[Integrator, ...] = ("explicit", "implicit", "pbd")
+# each integrator's default iterations: pbd's Newton iterations (docs/ACCURACY.md, "pbd's
+# direct solve": 2 meet its targets), implicit's projections (explicit has none)
+ITERATIONS: dict[Integrator, int] = {"explicit": 4, "implicit": 4, "pbd": 2}
 SCENES_DIR = Path(__file__).resolve().parent.parent / "assets" / "scenes"
 MIN_DT = 1e-7  # [s] smallest solver step, of a scene and of a "dt" edit
 MAX_DT = 1.0  # [s] largest solver step of a scene
@@ -127,7 +130,9 @@ class SimulationSpec:
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)  # [m/s^2]
     dtype: Literal["float32", "float64"] = "float32"
     partitions: int = 8
-    iterations: int = 4  # constraint iterations per step: pbd's, implicit's stretch projections
+    # iterations per step: pbd's Newton iterations, implicit's stretch projections
+    # (a scene that gives none gets its integrator's: ITERATIONS)
+    iterations: int = 4
     order: int = 1  # implicit's order in time: 1 backward Euler, 2 BDF2
     length_tolerance: float = 0.01  # post-step |l/l0 - 1| bound; 0 disables the projection
     collision_iterations: int = 3  # push-outs per vertex at most (each then a length step)
@@ -670,7 +675,7 @@ def parse_scene(
         gravity=st.vector("gravity", list(d.gravity)),  # type: ignore[arg-type]
         dtype=st.choice("dtype", d.dtype, ("float32", "float64")),  # type: ignore[arg-type]
         partitions=st.integer("partitions", d.partitions, low=1, high=4096),
-        iterations=st.integer("iterations", d.iterations, low=1, high=1000),
+        iterations=st.integer("iterations", ITERATIONS[integrator], low=1, high=1000),
         order=order,
         length_tolerance=st.number("length_tolerance", d.length_tolerance, low=0.0, high=1.0),
         collision_iterations=st.integer(

@@ -57,6 +57,10 @@ TELEPORT_ANGLE = math.pi / 3  # [rad] per frame
 # the guard resets a strand that is non-finite, or finite but blown up: a vertex faster
 # than this (hair in a storm on a fast head moves at tens of m/s), or stretched past 100 %
 RUNAWAY_SPEED = 1000.0  # [m/s]
+# a solve is converged when its last iteration moves no vertex by more than this share of
+# its segment (Solver.residual; docs/ACCURACY.md, "pbd's direct solve": what scenes reach)
+RESIDUAL_LIMIT = 0.1
+PROBE_SECONDS = 0.25  # [s] of a pbd scene's start taken (and undone) to see it converge
 PROPERTY_KEYS = ("mass_per_length", "bend_stiffness", "stretch_stiffness", "damping", "drag")
 
 
@@ -67,6 +71,10 @@ class StepStats:
     nonfinite_resets: int = 0  # strands the guard reset for a non-finite value
     runaway_resets: int = 0  # ... for a finite blow-up (see RUNAWAY_SPEED)
     solver_failures: int = 0
+    # how far the solver's iterations were from converged (Solver.residual): the largest
+    # over the last frame's steps and over the run (None: a solver that does not iterate)
+    solver_residual: float | None = None
+    max_solver_residual: float | None = None
     collisions: int = 0  # vertex push-outs, summed
     max_push: float = 0.0  # [m] largest push-out in the last frame
     step_seconds: float = 0.0  # wall time of the last frame's substeps
@@ -410,6 +418,7 @@ class Simulation:
         interaction = self.interaction
         alone = collider is None and interaction is None  # nothing between the solver's stages
         chunk = steps if alone and resting and steps > 0 else 1
+        residual: float | None = None
         for k in range(0, steps, chunk):
             u = (k + chunk) / steps
             if self.control.base_scripted:
@@ -431,6 +440,8 @@ class Simulation:
                 length_tolerance=sim.length_tolerance if finish else 0.0,
                 bad=self._bad if finish else None, steps=chunk,
             )  # fmt: skip
+            if self.solver.residual is not None:
+                residual = max(residual or 0.0, self.solver.residual)
             st.base_pos, st.base_quat = np.asarray(bp, dtype=np.float64), bq
             if interaction is not None:  # hair-hair, then (without a collider) c and d
                 ti = time.perf_counter()
@@ -458,7 +469,10 @@ class Simulation:
         ):  # fmt: skip
             self._reset_strands(np.flatnonzero(self._bad), R, bp, runaway=True)
         self.stats.frames += 1
-        self.stats.solver_failures = getattr(self.solver, "failures", 0)
+        self.stats.solver_failures = self.solver.failures
+        if residual is not None:
+            self.stats.solver_residual = residual
+            self.stats.max_solver_residual = max(self.stats.max_solver_residual or 0.0, residual)
         dt_wall = time.perf_counter() - t0
         self.stats.step_seconds = dt_wall
         self.stats.wall_seconds += dt_wall
@@ -510,13 +524,37 @@ class Simulation:
 
     def warm_up(self) -> float:
         """Compile (or load from cache) every kernel this scene uses by taking one step
-        and undoing it; returns the seconds it took."""
+        and undoing it; returns the seconds it took. pbd takes the first PROBE_SECONDS
+        instead and warns if its iterations did not converge there (probe_warning)."""
         t0 = time.perf_counter()
         saved, stats = self.state.copy(), replace(self.stats, warnings=list(self.stats.warnings))
+        probe = self.spec.simulation.integrator == "pbd"
+        frames = max(1, round(PROBE_SECONDS / self.frame_dt)) if probe else 0
         self.advance(1)
+        for _ in range(frames):
+            self.advance(self.spec.simulation.substeps)
         self.measure()
+        warning = self.probe_warning(self.stats.max_solver_residual, frames * self.frame_dt)
         self.state, self.stats = saved, stats  # a State's copy is all a step carries over
+        if warning is not None:
+            log.warning("%s", warning)
+            self.stats.warnings.append(warning)
         return time.perf_counter() - t0
+
+    def probe_warning(self, residual: float | None, seconds: float) -> str | None:
+        """The warning for a solver whose last iterations still moved vertices by more
+        than RESIDUAL_LIMIT of a segment (Solver.residual) over ``seconds``, with what to
+        change; None if it converged (or does not iterate)."""
+        if residual is None or residual <= RESIDUAL_LIMIT:
+            return None
+        sim = self.spec.simulation
+        what = "Newton iteration" if sim.integrator == "pbd" else "stretch projection"
+        return (
+            f"{sim.integrator}: the solve does not converge at {sim.iterations} iterations and "
+            f"dt = {sim.dt:.3g} s: its last {what} still moved vertices by up to "
+            f"{residual:.2g} of a segment (limit {RESIDUAL_LIMIT:g}) in {seconds:.3g} s; "
+            "raise [simulation] iterations or lower dt"
+        )
 
     # -- measures -----------------------------------------------------------------------
     def measure(self) -> dict[str, float]:
@@ -524,7 +562,9 @@ class Simulation:
         depth of a vertex below the collision surface: for a mesh, exactly against its
         triangles, whichever collider stepped the hair); with collision = "sdf" also
         sdf_error_max, sdf_error_median [m] (the grid's zero level set against the mesh,
-        measured at build) and sdf_resolution, sdf_spacing [m]; with [interaction] also
+        measured at build) and sdf_resolution, sdf_spacing [m]; with an iterating solver
+        (pbd, implicit with its projection) solver_residual, the largest over the last
+        frame's steps of what its last iteration left (Solver.residual); with [interaction] also
         max_density and target_density [kg/m^3] (the grid's largest node density in the
         last step, and the target)."""
         m, st = self.model, self.state
@@ -571,6 +611,8 @@ class Simulation:
             "max_penetration": penetration,
             **out,
         }
+        if self.stats.solver_residual is not None:
+            out["solver_residual"] = self.stats.solver_residual
         if self.interaction is not None:
             out["max_density"] = self.interaction.max_density
             out["target_density"] = self.interaction.target_density

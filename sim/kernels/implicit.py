@@ -105,8 +105,9 @@ def _slot(s):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_segment_terms(q, h, nl, n, w, x):  # outputs: w rows W_S, W_Y, W_P2 (0 .. n-1)
-    """Per segment j: S_j (g = max(0, 1 - L/l)), y_j = S_j (v~_{j+1} - v~_j) and
+def lane_segment_terms(q, h, nl, n, w, x, with_v):  # outputs: w rows W_S, W_Y, W_P2 (0 .. n-1)
+    """Per segment j: S_j (g = max(0, 1 - L/l)), y_j = S_j (v~_{j+1} - v~_j) (zero
+    unless ``with_v``: a system linearised where the vertices are, pbd's) and
     P_j / l_j^2 (lengths floored at 1e-30); row n-1 zero."""
     stretch_k = q[Q_STRETCH]
     rest = q[Q_REST]
@@ -143,6 +144,9 @@ def lane_segment_terms(q, h, nl, n, w, x):  # outputs: w rows W_S, W_Y, W_P2 (0 
         y0[m] = k * (td * t0 + g * (d0 - td * t0))
         y1[m] = k * (td * t1 + g * (d1 - td * t1))
         y2[m] = k * (td * t2 + g * (d2 - td * t2))
+    if not with_v:  # a separate pass: the loop above stays one vector loop
+        for m in range((n - 1) * nl):
+            y0[m] = y1[m] = y2[m] = 0.0
     p00, p10, p11 = w[W_P2], w[W_P2 + 1], w[W_P2 + 2]
     p20, p21, p22 = w[W_P2 + 3], w[W_P2 + 4], w[W_P2 + 5]
     for m in range((n - 1) * nl):
@@ -171,11 +175,12 @@ def _project(t0, t1, t2, inv_l, x0, x1, x2):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lane_bend_terms(nl, n, w, x):  # outputs: w rows W_AB, W_BW, W_AW (0 .. n)
+def lane_bend_terms(nl, n, w, x, with_v):  # outputs: w rows W_AB, W_BW, W_AW (0 .. n)
     """Per bending vertex i (Gauss-Newton c J^T J with J_{i-1} = A = P_{i-1} / l_{i-1},
     J_{i+1} = B = P_i / l_i, J_i = -(A + B); A A = P_{i-1} / l_{i-1}^2 as P is a
     projector, so the only product is A B): AB, and B w, A w with w = J v~ = B (v~_{i+1} -
-    v~_i) + A (v~_{i-1} - v~_i). The root (vertex 0) has A = 0: AB = 0, A w = 0."""
+    v~_i) + A (v~_{i-1} - v~_i) (zero unless ``with_v``). The root (vertex 0) has A = 0:
+    AB = 0, A w = 0."""
     length = w[W_LEN]
     tx = w[W_T]
     ty = w[W_T + 1]
@@ -190,6 +195,9 @@ def lane_bend_terms(nl, n, w, x):  # outputs: w rows W_AB, W_BW, W_AW (0 .. n)
         for m in range(nl):
             w[W_AW + r, m] = 0.0
     for lane in range(nl):  # vertex 0: w = B e only
+        if not with_v:
+            w[W_BW, lane] = w[W_BW + 1, lane] = w[W_BW + 2, lane] = 0.0
+            continue
         il = 1.0 / max(length[lane], 1e-30)
         e0 = v0[nl + lane] - v0[lane]
         e1 = v1[nl + lane] - v1[lane]
@@ -219,6 +227,12 @@ def lane_bend_terms(nl, n, w, x):  # outputs: w rows W_AB, W_BW, W_AW (0 .. n)
             for m in range((n - 2) * nl):
                 lab = max(length[m], 1e-30) * max(lc[m], 1e-30)
                 out[m] = (a0[m] * b0[m] + a1[m] * b1[m] + a2[m] * b2[m]) * lab
+    if not with_v:
+        for r in range(3):
+            for m in range(nl, (n - 1) * nl):
+                w[W_BW + r, m] = 0.0
+                w[W_AW + r, m] = 0.0
+        return
     tcx = tx[nl:]
     tcy = ty[nl:]
     tcz = tz[nl:]
@@ -527,7 +541,7 @@ def _implicit_lanes(params, p, q, w, x, s0, nl, n, step):  # outputs: w, x, chol
     """One linearly implicit step of a lane group (make_lane_stepper's step_lanes): see
     step_implicit."""
     (h, gravity, root_pos, root_frame, root_dir, clamped, curved, iterations, order,
-     history, chol, solved) = params  # fmt: skip
+     history, chol, solved, residual) = params  # fmt: skip
     ch = chol[p]
     ok = solved[p]
     bdf = order == 2 and (history or step > 0)
@@ -559,8 +573,8 @@ def _implicit_lanes(params, p, q, w, x, s0, nl, n, step):  # outputs: w, x, chol
     for lane in range(nl):  # v~: the root moves to its end-of-step pose
         for k in range(3):
             x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_POS + k, lane]) * inv_b
-    lane_segment_terms(q, b, nl, n, w, x)
-    lane_bend_terms(nl, n, w, x)
+    lane_segment_terms(q, b, nl, n, w, x, True)
+    lane_bend_terms(nl, n, w, x, True)
     lane_assemble(q, b, nl, n, w, ch)
     lane_block_cholesky(nl, n, ch, ok)
     if order == 2:  # the free vertices start from xh, vh (backward Euler's: x, v)
@@ -585,7 +599,8 @@ def _implicit_lanes(params, p, q, w, x, s0, nl, n, step):  # outputs: w, x, chol
             x[X_POS + k, lane] = root_pos[s0 + lane, k]
             if bdf:  # the root's velocity as BDF2 has it (its move / h at rest)
                 x[X_VEL + k, lane] = (root_pos[s0 + lane, k] - x[X_HAT + k, lane]) * inv_b
-    lane_project_stretch(q, inv_b, iterations, nl, n, w, x)
+    left = lane_project_stretch(q, inv_b, iterations, nl, n, w, x)
+    residual[p] = max(residual[p], left)
     return inv_b, failed
 
 
@@ -596,17 +611,18 @@ _step_implicit = make_lane_stepper(_implicit_lanes)
 def step_implicit(
     strand_offsets, groups, partition_group_offsets, lane_param, clamped, curved, gravity,
     air_vel, root_pos, root_frame, h, steps, iterations, length_tolerance, finish, work,
-    lane_state, flags, chol, solved, failures, pos, vel, exact_pos, bad, order, history,
-    prev_pos, prev_vel,
+    lane_state, flags, chol, solved, failures, residual, pos, vel, exact_pos, bad, order,
+    history, prev_pos, prev_vel,
 ):  # fmt: skip  # outputs: work .. failures (scratch, failures (P,) per partition); pos, vel, exact_pos; bad; prev_*
     """Linearly implicit steps of every strand, in lane groups: backward Euler
     (``order`` 1) or BDF2 (``order`` 2, from the second step on; ``history``: prev_pos,
     prev_vel hold the state one step of h before pos, vel, so the first step is BDF2 too;
     they are left holding the state before the last step). A strand whose system is not
     positive definite keeps vh (counted in failures).
-    ``iterations``: Newton steps of the stretch projection per step (0: none).
-    ``steps``, ``finish``: as integrate.step_explicit. Returns (failures, flagged
-    strands).
+    ``iterations``: Newton steps of the stretch projection per step (0: none);
+    residual[p] becomes the largest stretch residual they leave in partition p (at most
+    what it was: the caller zeroes it). ``steps``, ``finish``: as
+    integrate.step_explicit. Returns (failures, flagged strands).
 
     Both schemes are x+ = xh + b v+, M (v+ - vh) = b f(x+, v+), linearised at the step's
     start x: backward Euler xh = x, vh = v, b = h; BDF2 xh = (4 x - x-) / 3,
@@ -615,7 +631,7 @@ def step_implicit(
     lane_assemble builds with b for h, (M + b C + b^2 K) (v+ - vh) = b f(x, vh) - b^2 K v~."""
     params = (
         h, gravity, root_pos, root_frame, root_frame[:, 0], clamped, curved, iterations,
-        order, history, chol, solved,
+        order, history, chol, solved, residual,
     )  # fmt: skip
     flagged = _step_implicit(
         params, strand_offsets, groups, partition_group_offsets, lane_param, steps,

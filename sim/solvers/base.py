@@ -30,6 +30,10 @@ class Solver:
     """A solver is bound to one model (and owns its scratch); step() advances a State."""
 
     name = "base"
+    # how far the last step was from converged: the largest move of a vertex in its last
+    # iteration over its segment's rest length (None: a solver that does not iterate)
+    residual: float | None = None
+    failures = 0  # strands whose system was not positive definite (a direct solver's)
 
     def __init__(self, model: Model) -> None:
         self.model = model

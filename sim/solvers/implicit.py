@@ -31,7 +31,7 @@ class SolverImplicit(Solver):
         slots = model.max_strand_vertices + 3
         self.chol = np.zeros((P, slots * C_ROWS * SWEEP_LANES))
         self.solved = np.zeros((P, SWEEP_LANES), dtype=np.uint8)
-        self.failures = 0  # strands whose system was not positive definite (kept explicit)
+        self.partition_residual = np.zeros(P)
 
     def step(
         self,
@@ -47,16 +47,20 @@ class SolverImplicit(Solver):
             state.history_pos = np.zeros((len(state.vertex_pos), 3))
             state.history_vel = np.zeros((len(state.vertex_pos), 3))
             state.history_dt = 0.0
+        self.partition_residual[:] = 0.0
         failures, flagged = step_implicit(
             **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
             iterations=int(self.iterations),
             chol=self.chol,
             solved=self.solved,
+            residual=self.partition_residual,
             order=self.order,
             history=state.history_dt == dt,
             prev_pos=state.history_pos,
             prev_vel=state.history_vel,
         )
         self.failures += failures
+        if self.iterations > 0:
+            self.residual = float(self.partition_residual.max(initial=0.0))
         state.history_dt = dt if self.order == 2 else 0.0
         return flagged

@@ -1,11 +1,13 @@
-"""Position-based dynamics: XPBD with stretch and bending constraints."""
+"""Position-based dynamics: XPBD's implicit problem, each iteration a direct solve of
+every strand's stretch and bending together (sim.kernels.pbd)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from sim.kernels.integrate import T_ROWS, W_PBD_ROWS, step_pbd
+from sim.kernels.implicit import C_ROWS
 from sim.kernels.lanes import SWEEP_LANES, X_ROWS
+from sim.kernels.pbd import W_PBD_ROWS, step_pbd
 from sim.model import Model
 from sim.solvers.base import Solver, StepInputs
 from sim.state import State
@@ -16,11 +18,15 @@ __all__ = ["SolverPbd"]
 class SolverPbd(Solver):
     name = "pbd"
 
-    def __init__(self, model: Model, *, iterations: int = 4) -> None:
+    def __init__(self, model: Model, *, iterations: int = 2) -> None:
         super().__init__(model)
         self.iterations = iterations
         self._lanes(work_rows=W_PBD_ROWS, state_rows=X_ROWS, lanes=SWEEP_LANES)
-        self.bend_scratch = np.zeros((model.partition_count, T_ROWS * SWEEP_LANES))
+        P = model.partition_count
+        slots = model.max_strand_vertices + 3
+        self.chol = np.zeros((P, slots * C_ROWS * SWEEP_LANES))
+        self.solved = np.zeros((P, SWEEP_LANES), dtype=np.uint8)
+        self.partition_residual = np.zeros(P)
 
     def step(
         self,
@@ -32,8 +38,14 @@ class SolverPbd(Solver):
         bad: np.ndarray | None = None,
         steps: int = 1,
     ) -> int:
-        return step_pbd(
+        self.partition_residual[:] = 0.0
+        flagged = step_pbd(
             **self._lane_args(state, inputs, dt, length_tolerance, bad, steps),
             iterations=int(self.iterations),
-            bend_scratch=self.bend_scratch,
+            chol=self.chol,
+            solved=self.solved,
+            residual=self.partition_residual,
         )
+        self.residual = float(self.partition_residual.max(initial=0.0))
+        self.failures += int(self.partition_failures.sum())  # they keep their iterate
+        return flagged

@@ -19,10 +19,12 @@ def test_passing_scene_writes_both_reports(tmp_path) -> None:
     assert res.returncode == 0, res.stderr
     report = json.loads(rep.read_text())
     assert report["passed"] and {c["name"] for c in report["checks"]} == {
-        "known_keys", "finite", "bounded", "max_stretch", "max_penetration"}  # fmt: skip
+        "known_keys", "finite", "bounded", "max_stretch", "max_penetration",
+        "solver_converged"}  # fmt: skip
     assert report["max_stretch"] < 1e-3 and report["real_time_factor"] > 0
+    assert report["solver_residual"] < 1e-6  # the implicit step's projection converges
     suite = ET.parse(junit).getroot()
-    assert suite.get("tests") == "5" and suite.get("failures") == "0"
+    assert suite.get("tests") == "6" and suite.get("failures") == "0"
 
 
 def test_failing_limit_exits_one(tmp_path) -> None:
@@ -45,6 +47,32 @@ def test_unstable_explicit_is_warned_and_fails(tmp_path) -> None:
     report = json.loads(res.stdout)
     assert any("stability limit" in w for w in report["warnings"])
     assert not next(c for c in report["checks"] if c["name"] == "stable_step")["passed"]
+
+
+def test_pbd_that_does_not_converge_is_warned_and_fails(tmp_path) -> None:
+    """A soft wisp released from horizontal at 1/60 s: one or two Newton iterations leave
+    its vertices moving by more than a tenth of a segment (0.14, 0.16), four converge."""
+    results = {}
+    for iterations in (1, 4):
+        scene = tmp_path / f"wisp{iterations}.toml"
+        scene.write_text(
+            f"[simulation]\nintegrator='pbd'\ndt={1 / 60}\niterations={iterations}\n"
+            "[hair]\npreset='wisp'\nlength=0.3\nsegments=16\n"
+            "[base]\nkind='explicit'\nroots=[[0,0,0]]\ndirections=[[1,0,0]]\n"
+        )
+        res = check(str(scene), "--seconds", "1")
+        results[iterations] = (res.returncode, json.loads(res.stdout))
+    code, report = results[1]
+    assert code == 1
+    warning = next(w for w in report["warnings"] if w.startswith("pbd: the solve does not"))
+    assert "at 1 iterations" in warning and "raise [simulation] iterations" in warning
+    failed = [c for c in report["checks"] if not c["passed"]]
+    assert [c["name"] for c in failed] == ["solver_converged"]
+    assert "raise [simulation] iterations" in failed[0]["message"]
+    code, report = results[4]
+    assert code == 0, report["checks"]
+    assert not any("does not converge" in w for w in report["warnings"])
+    assert report["solver_residual"] < 0.1
 
 
 def test_broken_scene_still_writes_a_report(tmp_path) -> None:

@@ -44,21 +44,33 @@ def test_cantilever_tip_within_target_at_32_segments(gamma: float, bound: float)
     assert tip_error(gamma, 32) <= bound
 
 
-# XPBD converges to the rod's rest only with enough iterations: Gauss-Seidel passes a
-# bending moment along the strand slowly, the more so the stiffer the rod against its
-# mass over a step (Gamma = 98, 2 ms: 4 iterations 4.4 %, 20 0.35 %, 50 0.150 %), so
-# stiffer rods get smaller steps. The answer is then the implicit one's (1.49e-3 at 98).
+# pbd at its defaults (2 Newton iterations, each a direct solve of the whole strand) on
+# #20's cantilever: real hair's mass (6.535e-6 kg/m), EA 13 N, damping 15 /s, dt 1 ms.
+# Overdamped, its slow mode decays as e^(-omega^2 t / 15): 6 s leaves Gamma <= 10 short
+# of rest, so it settles for 60 s. Its rest is the implicit one's, the rod's own
+# discretisation (docs/ACCURACY.md, "pbd's direct solve").
 @pytest.mark.parametrize(
-    ("gamma", "bound", "dt", "iterations", "implicit"),
-    [(1, 2e-3, 2e-4, 50, 1.2e-4), (10, 2e-3, 2e-4, 20, 5.7e-4), (100, 2e-3, 1e-3, 20, 1.49e-3),
-     (1000, 5e-3, 1e-3, 20, 4.81e-3)],
+    ("gamma", "bound", "implicit"),
+    [(1, 5e-3, 1.2e-4), (10, 5e-3, 5.65e-4), (100, 5e-3, 1.508e-3), (1000, 1e-2, 4.81e-3)],
 )  # fmt: skip
-def test_pbd_cantilever_tip_within_target_at_32_segments(
-    gamma: float, bound: float, dt: float, iterations: int, implicit: float
+def test_pbd_cantilever_tip_within_target_at_its_defaults(
+    gamma: float, bound: float, implicit: float
 ) -> None:
-    err = tip_error(gamma, 32, "pbd", settle=8.0, dt=dt, iterations=iterations)
+    g = gamma * EI / (6.535e-6 * L**3)
+    doc = {
+        "simulation": {"integrator": "pbd", "dt": 1e-3, "gravity": [0.0, 0.0, -g]},
+        "hair": {"length": L, "segments": 32, "mass_per_length": 6.535e-6, "bend_stiffness": EI,
+                 "stretch_stiffness": 13.0, "damping": 15.0, "drag": 0.0},
+        "base": {"kind": "explicit", "roots": [[0, 0, 0]], "directions": [[1, 0, 0]]},
+    }  # fmt: skip
+    s = Simulation(parse_scene(doc))
+    assert s.solver.iterations == 2
+    s.advance(60_000)
+    assert s.measure()["max_speed"] < 1e-6
+    ref = np.array(cantilever_tip(gamma)) * L
+    err = float(np.linalg.norm(s.state.vertex_pos[-1, [0, 2]] - ref) / L)
     assert err <= bound
-    assert err == pytest.approx(implicit, rel=0.1, abs=5e-5)  # the rod's own discretisation
+    assert err == pytest.approx(implicit, rel=0.05, abs=2e-5)
 
 
 def test_cantilever_converges_at_second_order() -> None:
