@@ -586,7 +586,8 @@ def _parse_base(t: _Table, base_dir: Path | None, *, groom: bool) -> BaseSpec:
                     )
         elif has_count == has_density:
             raise SceneError(
-                f"{t.path}: give exactly one of 'strand_count' and 'density' for a mesh base"
+                f"{t.path}: give exactly one of 'strand_count' and 'density' for a mesh base "
+                "(or a groom, hair.file, for its strands)"
             )
         spec = BaseSpec(
             path=path,

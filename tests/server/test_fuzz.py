@@ -59,6 +59,7 @@ from server.mcap_format import build_info
 from server.record import SinkMcap
 from server.record_control import RecordControl
 from server.recording import RecordingError, read_recording
+from sim.bases.groom import Groom, write_hair
 from sim.bases.mesh import MeshError, check_closed, load_mesh
 from sim.control import Edit, EditError
 from sim.frame import Frame, FrameDecodeError
@@ -587,6 +588,7 @@ def to_toml(doc: dict[str, Any]) -> str:
 
 SHIPPED = sorted(SCENES_DIR.glob("*.toml"))
 SPHERE = "sphere.obj"  # written next to the mutated scenes: a closed two-material mesh
+SPHERE_GROOM = "sphere.hair"  # beside it: strands rooted on it, for a seed's groom on a mesh
 
 
 def _sphere_obj() -> str:
@@ -604,6 +606,18 @@ def _sphere_obj() -> str:
     return "\n".join(lines) + "\n"
 
 
+def _sphere_groom() -> Groom:
+    """Eight straight strands of 4 points, rooted on vertices of the icosphere's top half
+    and 0.5 (in its units) along its normals there."""
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    roots = ico.vertices[ico.vertices[:, 2] > 0][:8]
+    t = np.linspace(0.0, 0.5, 4)[None, :, None]
+    points = (roots[:, None, :] * (1.0 + t)).reshape(-1, 3)
+    return Groom(points=points, strand_offsets=np.arange(len(roots) + 1) * 4)
+
+
 def _seed_doc(path: Path) -> dict[str, Any]:
     doc = tomllib.loads(path.read_text())
     base = doc.get("base", {})
@@ -611,6 +625,8 @@ def _seed_doc(path: Path) -> dict[str, Any]:
         base["path"] = SPHERE
         if "collision_path" in base:
             base["collision_path"] = SPHERE
+        if "file" in doc.get("hair", {}):
+            doc["hair"]["file"] = SPHERE_GROOM
     return doc
 
 
@@ -780,6 +796,7 @@ def check_scene_error(exc: SceneError) -> str:
 def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("scenes")
     (d / SPHERE).write_text(_sphere_obj())
+    write_hair(d / SPHERE_GROOM, _sphere_groom())
     return d
 
 
