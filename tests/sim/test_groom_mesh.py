@@ -6,6 +6,7 @@ from __future__ import annotations
 import struct
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,8 +33,8 @@ CUBE_FACES = np.array(
 )  # fmt: skip
 
 
-def _write_cube(path: Path, scale: float = 1.0) -> Path:
-    lines = [f"v {x * scale} {y * scale} {z * scale}" for x, y, z in CUBE_VERTICES]
+def _write_cube(path: Path) -> Path:
+    lines = [f"v {x} {y} {z}" for x, y, z in CUBE_VERTICES]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in CUBE_FACES]
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -54,11 +55,11 @@ def _cube_groom(counts: tuple[int, ...] = (5, 5, 5), off: float = 0.002) -> Groo
     return Groom(points=pts.astype(np.float32).astype(np.float64), strand_offsets=offsets)
 
 
-def _scene(mesh: Path, groom: Path, extra: str = "", base: str = "") -> dict:
+def _scene(mesh: Path, groom: Path, extra: str = "", base: str = "") -> dict[str, Any]:
     text = (
         "[simulation]\ndtype='float64'\n"
         f"[hair]\nfile='{groom}'\nsegments=4\npreset='wisp'\n{extra}"
-        f"[base]\nkind='mesh'\npath='{mesh}'\ncollision='none'\n{base}"
+        f"[base]\nkind='mesh'\npath='{mesh}'\ncollision='bsp'\n{base}"
     )
     return tomllib.loads(text)
 
@@ -122,6 +123,8 @@ def test_root_rides_a_moving_mesh_base_by_its_binding(tmp_path: Path) -> None:
     sim = Simulation(parse_scene(doc))
     binding = sim.base.root_binding
     assert binding is not None
+    # bound on the collision surface itself: none is moved again before the run
+    assert not any("inside the collision surface" in w for w in sim.stats.warnings)
     corners = sim.base.surface_vertices[sim.base.surface_faces[binding.face_index]]
     local = np.einsum("sk,skj->sj", binding.barycentric, corners)
     first = sim.model.strand_offsets[:-1]
