@@ -1,4 +1,5 @@
-"""Mesh hair base: load a triangle mesh with materials, grow roots on chosen materials.
+"""Mesh hair base: load a triangle mesh with materials, grow roots on chosen materials, or
+bind given roots (a groom's) to their nearest triangles (:func:`bind_roots`).
 
 Hair grows where a "hair material" is applied (DESIGN.md section 1); each material may
 carry its own relative density. A separate collision mesh (usually the visual mesh
