@@ -29,6 +29,8 @@ import numpy as np
 from bench import scheme_keys
 
 FRAME = 1.0 / 60.0
+# pbd's rows as Gauss-Seidel XPBD measured them (docs/img/accuracy_xpbd.json: when)
+OLD_PBD = Path(__file__).resolve().parent.parent / "docs" / "img" / "accuracy_xpbd.json"
 
 
 def _released(integrator: str, dt: float, dtype: str = "float64", strands: int = 100) -> Any:
@@ -38,7 +40,7 @@ def _released(integrator: str, dt: float, dtype: str = "float64", strands: int =
     roots = [[0.0, 0.005 * i, 0.0] for i in range(strands)]
     doc = {
         "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype,
-                       "length_tolerance": 0.0, "iterations": 4},
+                       "length_tolerance": 0.0},
         "hair": {"preset": "human", "length": 0.2, "segments": 32, "damping": 0.0, "drag": 0.0},
         "base": {"kind": "explicit", "roots": roots, "directions": [[1.0, 0.0, 0.0]]},
     }  # fmt: skip
@@ -50,7 +52,7 @@ def _gust(integrator: str, dt: float, dtype: str = "float64") -> Any:
     from sim.simulation import Simulation
 
     doc = {
-        "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype, "iterations": 4},
+        "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype},
         "wind": {"velocity": [0.0, -3.0, 0.0], "turbulence": 0.5},
         "hair": {"preset": "wisp", "length": 0.3, "segments": 16},
         "base": {"kind": "ellipsoid", "semi_axes": [0.08, 0.1, 0.115], "phi": [0.0, 2.0],
@@ -143,7 +145,8 @@ def study(quick: bool) -> dict:
     return out
 
 
-def plot(results: dict, path: Path) -> None:
+def plot(results: dict, path: Path, old_pbd: dict | None = None) -> None:
+    """The chart; ``old_pbd``: pbd's rows before its direct solve (OLD_PBD), in grey."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,6 +167,11 @@ def plot(results: dict, path: Path) -> None:
                     ax.loglog([r["wall_per_sim_s"] for r in rows],
                               [max(r["median_error"], 1e-9) for r in rows], marker=marker,
                               color=col, linestyle=":", label=f"{integ} median")  # fmt: skip
+        rows = [r for r in (old_pbd or {}).get(case, []) if r["dtype"] == "float64"]
+        if rows:
+            ax.loglog([r["wall_per_sim_s"] for r in rows], [r["error"] for r in rows],
+                      marker="x", color="tab:gray", linestyle="--",
+                      label="pbd, Gauss-Seidel XPBD (until #20)")  # fmt: skip
         ax.set_xlabel("wall time per simulated second [s]")
         ax.set_ylabel("error / L")
         ax.set_title(f"{case} ({results['cases'][case][0]['strands']} strands)")
@@ -189,7 +197,8 @@ def main(*, quick: bool = False, out_dir: str = "docs/img", as_json: bool = Fals
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     (d / "accuracy.json").write_text(json.dumps(results, indent=1))
-    plot(results, d / "work_precision.png")
+    old_pbd = json.loads(OLD_PBD.read_text())["cases"] if OLD_PBD.is_file() else None
+    plot(results, d / "work_precision.png", old_pbd)
     if as_json:
         print(json.dumps(results))
     else:

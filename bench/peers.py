@@ -191,7 +191,7 @@ class RunHairsim:
 
         doc = {
             "simulation": {**scheme_keys(integrator), "dt": dt, "dtype": dtype,
-                           "length_tolerance": 0.0, "iterations": 4,
+                           "length_tolerance": 0.0,
                            "gravity": [0.0, 0.0, -hair.gravity]},
             "hair": {"length": hair.length, "segments": hair.segments,
                      "mass_per_length": hair.mass_per_length,
