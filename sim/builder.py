@@ -8,10 +8,13 @@ from sim.bases import Base, build_base
 from sim.control import quat_to_matrix
 from sim.kernels.forces import measure_bend_rest_all
 from sim.model import Model, partition_strands
+from sim.sagfree import MAX_HELD, MAX_STRAIN, fit_sag_free
 from sim.scene import SceneError, SceneSpec
 from sim.state import State
 
 __all__ = ["build", "build_model", "rest_state", "root_frames"]
+
+LIFT_PASSES = 4  # a groom's vertices pushed out by its collider: at most this many passes
 
 
 def root_frames(root_dir: np.ndarray) -> np.ndarray:
@@ -76,6 +79,37 @@ def _check_fits(
         )
 
 
+def _clear_of_surface(
+    base: Base, strand_offsets: np.ndarray, points: np.ndarray, dtype: np.dtype
+) -> np.ndarray:
+    """A groom's vertices (but the roots) where its collider would push them in the first
+    step (grooms are authored on the scalp and a little into it), so that the rest shape
+    is one the collider leaves alone: the collider's own push, repeated while it moves
+    something (a push out of a crease can end in another part). Says how many and how far."""
+    collider = base.collider
+    if collider is None:
+        return points
+    inv_mass = np.ones(len(points), dtype=dtype)
+    inv_mass[strand_offsets[:-1]] = 0.0
+    one = np.array([0, len(points)], dtype=np.int64)
+    depth, count = np.zeros(1), np.zeros(1, dtype=np.int64)
+    moved = points.astype(dtype)
+    for _ in range(LIFT_PASSES):
+        collider.collide(moved, inv_mass, one, np.eye(3), np.zeros(3), depth, count)
+        if count[0] == 0:
+            break
+    shift = moved.astype(np.float64) - points.astype(dtype).astype(np.float64)
+    size = np.linalg.norm(shift, axis=1)
+    if size.max() == 0.0:
+        return points
+    base.warnings.append(
+        f"hair.file: {int((size > 0).sum())} groom vertices inside the collision surface "
+        f"pushed out with the collider's margin, by up to {size.max() * 1e3:.3g} mm "
+        f"(median {np.median(size[size > 0]) * 1e3:.3g} mm)"
+    )
+    return points + shift
+
+
 def build_model(spec: SceneSpec, base: Base) -> Model:
     """Model arrays from the scene and the base's roots and per-root properties."""
     hair = spec.hair
@@ -89,7 +123,8 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
     if base.strands is not None:
         points, strand_offsets = base.strands
         strand_offsets = np.asarray(strand_offsets, dtype=np.int64)
-        rest = np.asarray(points, dtype=np.float64)
+        rest = _clear_of_surface(base, strand_offsets, np.asarray(points, dtype=np.float64),
+                                 np.dtype(sim.dtype))  # fmt: skip
         frames = root_frames(base.root_dir)
     else:
         frames = root_frames(base.root_dir)
@@ -134,9 +169,30 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
     tangent = np.zeros((V, 3))
     length = np.zeros(V)
     bend_rest = np.zeros((V, 3))
+    held = np.zeros((V, 3))
+    rest_length = seg
+    if hair.rest == "sag_free":
+        collider = base.collider
+        fit = fit_sag_free(
+            rest, strand_offsets, mass, bend_k, stretch_k, clamped,
+            np.asarray(sim.gravity, dtype=np.float64),
+            collider.surface if collider is not None else None, spec.base.margin,
+        )  # fmt: skip
+        held, rest_length = fit.delta, fit.rest_length
+        base.rest_fit = fit
+        if not fit.held.all():
+            worst = int(np.argmax(fit.residual))
+            base.warnings.append(
+                f"hair.rest: {int((~fit.held).sum())} of {len(fit.held)} strands cannot be "
+                f"held within a bounded rest (bends up to {MAX_HELD:g}, lengths within "
+                f"{MAX_STRAIN:.1%}): they sag as far as that leaves them (strand {worst} "
+                f"worst, {fit.residual[worst]:.3g} of a vertex's weight unbalanced)"
+            )
     curved = base.strands is not None or bool(np.any(props["curvature"] != 0))
     if curved:
-        measure_bend_rest_all(rest, strand_offsets, frames, clamped, tangent, length, bend_rest)
+        measure_bend_rest_all(
+            rest, strand_offsets, frames, clamped, held, tangent, length, bend_rest
+        )  # fmt: skip
     _check_fits(dtype, rest, "hair.length or base", "rest positions [m]")
     _check_fits(dtype, mass[~is_root], "hair.mass_per_length", "vertex masses [kg]", nonzero=True)
     _check_fits(dtype, inv_mass[~is_root], "hair.mass_per_length", "1/mass [1/kg]", nonzero=True)
@@ -152,7 +208,7 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
         partition_vertex_offsets=strand_offsets[parts].astype(np.int64),
         vertex_mass=mass.astype(dtype),
         vertex_inv_mass=inv_mass.astype(dtype),
-        segment_rest_length=seg.astype(dtype),
+        segment_rest_length=rest_length.astype(dtype),
         segment_stretch_k=stretch_k.astype(dtype),
         vertex_bend_k=bend_k.astype(dtype),
         vertex_bend_rest=bend_rest.astype(dtype),

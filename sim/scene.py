@@ -165,6 +165,9 @@ class HairSpec:
     torsion: float = 0.0  # [1/m] rest torsion (with curvature: a helix, i.e. curly hair)
     color: tuple[float, float, float] = (0.35, 0.22, 0.12)  # linear RGB 0..1
     file: Path | None = None  # strands from a .tfx or .hair groom (rest shape = file shape)
+    # a groom's rest: "sag_free" (its shape in equilibrium under gravity, sim.sagfree) or
+    # "as_authored" (the file's shape has zero elastic energy, so it sags); no groom: None
+    rest: Literal["sag_free", "as_authored"] | None = None
     poles: dict[str, dict[str, Any]] = field(default_factory=dict)  # property -> pole values
 
 
@@ -451,6 +454,7 @@ def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
         poles[prop] = values
     pole_table.finish(tuple(poles))
 
+    groom = _path(t.string("file", None), t.key("file"), base_dir)
     return HairSpec(
         length=num("length", low=0.0, low_open=True),
         segments=t.integer("segments", d.segments, low=1, high=MAX_SEGMENTS),
@@ -463,9 +467,21 @@ def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
         curvature=num("curvature", low=0.0),
         torsion=t.number("torsion", d.torsion),
         color=t.vector("color", list(d.color)),  # type: ignore[arg-type]
-        file=_path(t.string("file", None), t.key("file"), base_dir),
+        file=groom,
+        rest=_rest(t, groom),  # type: ignore[arg-type]
         poles=poles,
     )
+
+
+def _rest(t: _Table, groom: Path | None) -> str | None:
+    """hair.rest: a groom's, "sag_free" unless given; refused without one."""
+    if groom is None:
+        if t.has("rest"):
+            raise SceneError(
+                f"{t.key('rest')}: is a groom's (hair.file); procedural hair rests as grown"
+            )
+        return None
+    return t.choice("rest", "sag_free", ("sag_free", "as_authored"))
 
 
 def _parse_motion(t: _Table) -> MotionSpec:

@@ -92,7 +92,23 @@ def _run_stats(sim: Any, frame_count: int, *, wall: float, build_s: float) -> di
         "runaway_resets": sim.stats.runaway_resets,
         "solver_failures": sim.stats.solver_failures,
         **_root_shift(sim.base.root_shift),
+        **_rest_fit(sim.base.rest_fit),
         "warnings": sim.stats.warnings,
+    }
+
+
+def _rest_fit(fit: Any) -> dict[str, float]:
+    """A groom's sag-free solve (sim.sagfree.RestFit): its residual (force left over a
+    vertex's weight), the strands it could not hold, its seconds at load."""
+    import numpy as np
+
+    if fit is None:
+        return {}
+    return {
+        "rest_residual_median": float(np.median(fit.residual)),
+        "rest_residual_max": float(fit.residual.max()),
+        "rest_not_held": int((~fit.held).sum()),
+        "rest_solve_s": fit.seconds,
     }
 
 

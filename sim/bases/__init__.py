@@ -16,6 +16,7 @@ from sim.scene import BaseSpec, HairSpec, SceneError
 
 if TYPE_CHECKING:
     from sim.bases.mesh import MeshData, MeshRoots
+    from sim.sagfree import RestFit
 
 __all__ = ["Base", "Collider", "build_base"]
 
@@ -187,6 +188,7 @@ class Base:
     warnings: list[str] = field(default_factory=list)  # given before a run (e.g. SDF error)
     root_binding: MeshRoots | None = None  # mesh: each root's triangle and barycentric
     root_shift: np.ndarray | None = None  # [m] (S,) groom on a mesh: how far binding moved roots
+    rest_fit: RestFit | None = None  # a groom's sag-free rest (set by the builder)
 
 
 def _defaults(hair: HairSpec, count: int) -> dict[str, np.ndarray]:

@@ -146,10 +146,11 @@ def _transport(tx, ty, tz, nx, ny, nz, ux, uy, uz):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs: bend_rest
+def measure_bend_rest(tangent, root_frame, clamped, a, b, held, bend_rest):  # outputs: bend_rest
     """Inverse of transport_bend_targets on a rest shape: the components (a, b, c) of
-    t_i - t_{i-1} in the transported frame (t_{i-1}, u1, u2), so the rest shape has zero
-    bending energy."""
+    t_i - t_{i-1} - held_i in the transported frame (t_{i-1}, u1, u2), so the rest shape
+    bends by ``held`` (V, 3) from its rest (zero: it has no bending energy; sim.sagfree:
+    the bend that holds it up)."""
     tx, ty, tz = root_frame[0, 0], root_frame[0, 1], root_frame[0, 2]
     ux, uy, uz = root_frame[1, 0], root_frame[1, 1], root_frame[1, 2]
     for i in range(a, b):
@@ -165,9 +166,9 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
         vx = ty * uz - tz * uy
         vy = tz * ux - tx * uz
         vz = tx * uy - ty * ux
-        dx = tangent[i, 0] - tx
-        dy = tangent[i, 1] - ty
-        dz = tangent[i, 2] - tz
+        dx = tangent[i, 0] - tx - held[i, 0]
+        dy = tangent[i, 1] - ty - held[i, 1]
+        dz = tangent[i, 2] - tz - held[i, 2]
         bend_rest[i, 0] = dx * tx + dy * ty + dz * tz
         bend_rest[i, 1] = dx * ux + dy * uy + dz * uz
         bend_rest[i, 2] = dx * vx + dy * vy + dz * vz
@@ -175,7 +176,7 @@ def measure_bend_rest(tangent, root_frame, clamped, a, b, bend_rest):  # outputs
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def measure_bend_rest_all(
-    rest_pos, strand_offsets, root_frame, clamped, tangent, length, bend_rest
+    rest_pos, strand_offsets, root_frame, clamped, held, tangent, length, bend_rest
 ):
     # outputs: tangent, length (scratch), bend_rest
     """measure_bend_rest over every strand of a rest shape (run once by the builder)."""
@@ -183,7 +184,7 @@ def measure_bend_rest_all(
         a = strand_offsets[s]
         b = strand_offsets[s + 1]
         compute_edges(rest_pos, a, b, tangent, length)
-        measure_bend_rest(tangent, root_frame[s], clamped, a, b, bend_rest)
+        measure_bend_rest(tangent, root_frame[s], clamped, a, b, held, bend_rest)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -155,7 +155,7 @@ def test_rest_shape_has_zero_bending_force() -> None:
     length = np.zeros(n)
     compute_edges(x, 0, n, tangent, length)
     bend_rest = np.zeros((n, 3))
-    measure_bend_rest(tangent, frame, True, 0, n, bend_rest)
+    measure_bend_rest(tangent, frame, True, 0, n, np.zeros((n, 3)), bend_rest)
     R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     if np.linalg.det(R) < 0:
         R[:, 0] *= -1

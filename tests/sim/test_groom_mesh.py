@@ -84,9 +84,10 @@ def test_sintel_roots_bound_onto_the_bust(sintel: Simulation) -> None:
     bound = closest_distance_ref(mesh.vertices, mesh.faces, sintel.model.strand_root_local)
     assert bound.max() < BOUND_TOL and bound.max() < 1e-9
     # each strand moved rigidly with its root: the authored points (31 segments as in
-    # the file, so resampling keeps them) plus the root's shift
+    # the file, so resampling keeps them) plus the root's shift (the base's strands: the
+    # builder then lifts vertices within the margin, tests/sim/test_sag_free.py)
     points, offsets = resample_strands(authored, groom.strand_offsets, spec.hair.segments)
-    shift = sintel.model.vertex_rest_local - points
+    shift = sintel.base.strands[0] - points
     np.testing.assert_allclose(shift, np.repeat(shift[offsets[:-1]], 32, axis=0), atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(shift[offsets[:-1]], axis=1), off, atol=1e-9)
 
