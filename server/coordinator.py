@@ -568,6 +568,9 @@ class SimulationDistributed:
                     "max_speed": max(p.measures[1] for p in ordered),
                     "max_penetration": max(p.measures[2] for p in ordered),
                 }
+                residuals = [p.measures[3] for p in ordered if not math.isnan(p.measures[3])]
+                if residuals:  # an iterating solver's (Solver.residual)
+                    self._measures["solver_residual"] = max(residuals)
         elif not self.local.control.paused:  # no worker at all: the frame a step would be
             self._index += 1
             self._time += self.frame_dt

@@ -576,8 +576,8 @@ class Loop:
         wall second; < 1 when the loop cannot keep up), ms_per_frame (wall time of one
         frame's substeps), ms_per_step (per solver step), ms_publish (median wall time of a
         frame's encoding and hand-over to the sinks), strands, vertices, max_stretch
-        (largest |l/L - 1|), max_speed [m/s], max_penetration [m] (measured every
-        `measure_interval`), resets (non-finite strand resets), frame (index), time
+        (largest |l/L - 1|), max_speed [m/s], max_penetration [m], solver_residual (an
+        iterating solver's: Simulation.measure; all measured every `measure_interval`), resets (non-finite strand resets), frame (index), time
         (simulated [s]), paused, dropped_frames (by all sinks), frames_published,
         late_frames, skipped_periods (periods given up when too far behind), control_seq (last applied command), commands_accepted,
         commands_refused, last_refusal, sinks, errors, info_seq, uptime_s.

@@ -52,6 +52,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -402,7 +403,8 @@ class Worker:
         measures = None
         if tick.get("measure"):
             m = self.sim.measure()
-            measures = (m["max_stretch"], m["max_speed"], m["max_penetration"])
+            measures = (m["max_stretch"], m["max_speed"], m["max_penetration"],
+                        m.get("solver_residual", math.nan))  # fmt: skip
         part = encode_part(self.sim, frame, seq=seq, measures=measures, session=session)
         self._part_pub.put(part)
         self.last_seq, self.last_part = seq, part

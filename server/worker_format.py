@@ -27,12 +27,12 @@ __all__ = [
     "unpack_blob",
 ]
 
-PART_MAGIC = b"HSP2"
+PART_MAGIC = b"HSP3"
 # magic, header length, coordinator session (16 ASCII bytes), seq, frame index, time, first
 # partition, end partition (exclusive), partition count, itemsize, vertex start, vertex count,
 # model vertex count, resets, steps, base position (3), base quaternion (4), max_stretch,
-# max_speed, max_penetration
-_PART = struct.Struct("<4sI16sQQdHHHHIIIIQ3d4d3d")
+# max_speed, max_penetration, solver_residual
+_PART = struct.Struct("<4sI16sQQdHHHHIIIIQ3d4d4d")
 _ITEM_DTYPES = {4: np.dtype("<f4"), 8: np.dtype("<f8")}
 BLOB_MAGIC = b"HSK1"  # checkpoint and resume messages: magic, u32 n, n bytes JSON, arrays
 
@@ -104,7 +104,9 @@ class Part:
     steps: int
     base_pos: np.ndarray  # [m] (3,)
     base_quat: np.ndarray  # (4,) w, x, y, z
-    measures: tuple[float, float, float]  # max_stretch, max_speed, max_penetration (NaN: none)
+    # max_stretch, max_speed, max_penetration, solver_residual (NaN: not measured, or a
+    # solver that does not iterate)
+    measures: tuple[float, float, float, float]
     positions: np.ndarray  # [m] (vertex_count, 3), model dtype
     session: str = ""  # the coordinator session whose tick this answers
 
@@ -114,7 +116,7 @@ def encode_part(
     frame: Frame,
     *,
     seq: int,
-    measures: tuple[float, float, float] | None = None,
+    measures: tuple[float, float, float, float] | None = None,
     session: str = "",
 ) -> bytes:
     """The part message of `frame` (a frame of `sim`) for tick `seq` of coordinator
@@ -125,7 +127,7 @@ def encode_part(
     itemsize = positions.dtype.itemsize
     if itemsize not in _ITEM_DTYPES:
         raise ValueError(f"positions dtype {positions.dtype} not float32 or float64")
-    stretch, speed, depth = measures if measures is not None else (math.nan,) * 3
+    stretch, speed, depth, residual = measures if measures is not None else (math.nan,) * 4
     header = _PART.pack(
         PART_MAGIC,
         _PART.size,
@@ -147,6 +149,7 @@ def encode_part(
         stretch,
         speed,
         depth,
+        residual,
     )
     return header + positions.astype(positions.dtype.newbyteorder("<"), copy=False).tobytes()
 
@@ -161,7 +164,7 @@ def decode_part(data: bytes) -> Part:
     resets, steps = fields[13], fields[14]
     base_pos = np.array(fields[15:18])
     base_quat = np.array(fields[18:22])
-    measures = (float(fields[22]), float(fields[23]), float(fields[24]))
+    measures = (float(fields[22]), float(fields[23]), float(fields[24]), float(fields[25]))
     session = raw_session.rstrip(b"\0").decode("ascii", "replace")
     dtype = _ITEM_DTYPES.get(itemsize)
     if dtype is None or header_len < _PART.size:

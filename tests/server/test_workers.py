@@ -140,7 +140,7 @@ def test_partial_simulations_together_equal_the_whole(scene: Path, reference: Co
 def test_part_message_round_trip(scene: Path) -> None:
     sim = SimulationPartial(load_scene(scene), 2, 5)
     frame = sim.step_frame()
-    part = decode_part(encode_part(sim, frame, seq=7, measures=(0.1, 2.0, 0.003)))
+    part = decode_part(encode_part(sim, frame, seq=7, measures=(0.1, 2.0, 0.003, 1e-9)))
     a, b = sim.vertex_range
     assert (part.seq, part.index, part.first, part.end, part.vertex_start) == (7, 1, 2, 5, a)
     assert part.positions.tobytes() == frame.positions[a:b].tobytes()
@@ -163,7 +163,7 @@ def test_part_layout_is_the_one_in_wire_md(scene: Path) -> None:
     rows = re.findall(r"^\| (\d+) +\| (\d+) +\| ([\w ]+?) +\| ([\w ]+?) +\|", table, re.M)
     sim = SimulationPartial(load_scene(scene), 2, 5)
     frame = sim.step_frame()
-    data = encode_part(sim, frame, seq=7, measures=(0.1, 2.0, 0.003), session="abc")
+    data = encode_part(sim, frame, seq=7, measures=(0.1, 2.0, 0.003, 1e-9), session="abc")
     part = decode_part(data)
     expected = {
         "header length H": len(data) - part.positions.nbytes,
@@ -180,7 +180,7 @@ def test_part_layout_is_the_one_in_wire_md(scene: Path) -> None:
         assert offset == end, (name, offset, end)  # no gap, no overlap
         end = offset + size
         if kind == "bytes":
-            assert data[offset : offset + size] == b"HSP2"
+            assert data[offset : offset + size] == b"HSP3"
         elif kind == "ASCII":
             assert data[offset : offset + size].rstrip(b"\0") == b"abc"
         else:
@@ -335,6 +335,9 @@ def test_router_and_two_workers_equal_one_process(
     _assert_same(reference, assembled)
     assert assembled.frames[-1].vertex_count == 40 * 8  # the segments rebuild reached all
     assert sim.retried_ticks == 0
+    # the workers' solver residual reaches the coordinator's measures (BDF2's projection:
+    # converged to rounding)
+    assert 0.0 <= sim.measure()["solver_residual"] < 1e-9
 
 
 def test_serve_with_workers_publishes_single_process_frames(scene: Path, cluster: str) -> None:
