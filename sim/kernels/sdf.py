@@ -511,6 +511,23 @@ def _classify_from(node_plane, node_front, node_back, node, x, y, z):
     return node == BSP_SOLID
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _nearest_point(
+    x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order, stack
+):  # fmt: skip  # outputs: stack (scratch)
+    """(squared distance, triangle, closest point) of the mesh to (x, y, z), through its
+    hierarchy."""
+    d2, t = _closest_distance2(
+        x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order, np.inf,
+        stack,
+    )  # fmt: skip
+    qx, qy, qz = point_triangle_offset(
+        x, y, z, tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2], tri[t, 1, 0], tri[t, 1, 1],
+        tri[t, 1, 2], tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2],
+    )  # fmt: skip
+    return d2, t, x - qx, y - qy, z - qz
+
+
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _closest_on_mesh(
     points, tri, node_lo, node_hi, node_child, node_start, node_count, order,
@@ -519,17 +536,12 @@ def _closest_on_mesh(
     for i in prange(points.shape[0]):
         stack = np.empty(_BVH_STACK, dtype=np.int64)
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        d2, t = _closest_distance2(
-            x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order,
-            np.inf, stack,
-        )  # fmt: skip
-        qx, qy, qz = point_triangle_offset(
-            x, y, z, tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2], tri[t, 1, 0], tri[t, 1, 1],
-            tri[t, 1, 2], tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2],
-        )  # fmt: skip
-        out_closest[i, 0] = x - qx  # outputs
-        out_closest[i, 1] = y - qy
-        out_closest[i, 2] = z - qz
+        d2, _, cx, cy, cz = _nearest_point(
+            x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order, stack
+        )
+        out_closest[i, 0] = cx  # outputs
+        out_closest[i, 1] = cy
+        out_closest[i, 2] = cz
         inside = _classify_from(node_plane, node_front, node_back, 0, x, y, z)
         out_signed[i] = -np.sqrt(d2) if inside else np.sqrt(d2)
 
@@ -559,19 +571,14 @@ def _closest_faces(
 ):  # fmt: skip
     for i in prange(points.shape[0]):
         stack = np.empty(_BVH_STACK, dtype=np.int64)
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        _, t = _closest_distance2(
-            x, y, z, tri, node_lo, node_hi, node_child, node_start, node_count, order,
-            np.inf, stack,
-        )  # fmt: skip
-        qx, qy, qz = point_triangle_offset(
-            x, y, z, tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2], tri[t, 1, 0], tri[t, 1, 1],
-            tri[t, 1, 2], tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2],
+        _, t, cx, cy, cz = _nearest_point(
+            points[i, 0], points[i, 1], points[i, 2], tri, node_lo, node_hi, node_child,
+            node_start, node_count, order, stack,
         )  # fmt: skip
         out_face[i] = t  # outputs
-        out_closest[i, 0] = x - qx
-        out_closest[i, 1] = y - qy
-        out_closest[i, 2] = z - qz
+        out_closest[i, 0] = cx
+        out_closest[i, 1] = cy
+        out_closest[i, 2] = cz
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
