@@ -15,7 +15,10 @@ that collider would be, with the same floating-point operations in the same orde
 
 The drivers cannot be cached themselves (Numba keys a closure's cache entry by its cells,
 and a dispatcher's pickle carries a per-process id): each collider module calls them
-from its own cached kernels, whose cache entries hold the specialised code.
+from its own cached kernels, whose cache entries hold the specialised code. So an edit
+to this module is not seen through a warm cache, not even after touching the collider
+modules (found on 2026-12-22): delete their entries (sim/kernels/__pycache__/bsp.*,
+sdf.*, collide_ellipsoid.*) or run with a fresh NUMBA_CACHE_DIR.
 """
 
 from __future__ import annotations
