@@ -60,8 +60,8 @@ def _geometry(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _system(X: np.ndarray, c: np.ndarray, normal: np.ndarray, clamped: bool) -> np.ndarray:
-    """The force each unknown puts on each free vertex: (S, 3 (n-1), 5 (n-1) ... ) with
-    columns delta (3 a bend vertex 0 .. n-2), T (a segment), lambda (a free vertex)."""
+    """The force each unknown puts on each free vertex, (S, 3 (n-1), 5 (n-1)): columns
+    delta (3 a bend vertex 0 .. n-2), T (one a segment), lambda (one a free vertex)."""
     S, n, _ = X.shape
     t, _, Pl = _geometry(X)
     nb = n - 1  # bend vertices 0 .. n-2 (vertex 0 only when clamped)
