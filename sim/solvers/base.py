@@ -30,8 +30,9 @@ class Solver:
     """A solver is bound to one model (and owns its scratch); step() advances a State."""
 
     name = "base"
-    # how far the last step was from converged: the largest move of a vertex in its last
-    # iteration over its segment's rest length (None: a solver that does not iterate)
+    # how far the last step was from converged, over a segment's rest length: pbd's
+    # largest move of a vertex in its last Newton iteration, implicit's largest stretch
+    # residual left by its projection (None: a solver that does not iterate)
     residual: float | None = None
     failures = 0  # strands whose system was not positive definite (a direct solver's)
 
