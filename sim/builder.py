@@ -102,11 +102,13 @@ def _clear_of_surface(
     size = np.linalg.norm(shift, axis=1)
     if size.max() == 0.0:
         return points
-    base.warnings.append(
+    warning = (
         f"hair.file: {int((size > 0).sum())} groom vertices inside the collision surface "
         f"pushed out with the collider's margin, by up to {size.max() * 1e3:.3g} mm "
         f"(median {np.median(size[size > 0]) * 1e3:.3g} mm)"
     )
+    if warning not in base.warnings:  # a hair edit rebuilds the model from the same groom
+        base.warnings.append(warning)
     return points + shift
 
 
@@ -177,10 +179,10 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
             rest, strand_offsets, mass, bend_k, stretch_k, clamped,
             np.asarray(sim.gravity, dtype=np.float64),
             collider.surface if collider is not None else None, spec.base.margin,
+            previous=base.rest_fit,
         )  # fmt: skip
         held, rest_length = fit.delta, fit.rest_length
-        base.rest_fit = fit
-        if not fit.held.all():
+        if fit is not base.rest_fit and not fit.held.all():
             worst = int(np.argmax(fit.residual))
             base.warnings.append(
                 f"hair.rest: {int((~fit.held).sum())} of {len(fit.held)} strands cannot be "
@@ -188,6 +190,7 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
                 f"{MAX_STRAIN:.1%}): they sag as far as that leaves them (strand {worst} "
                 f"worst, {fit.residual[worst]:.3g} of a vertex's weight unbalanced)"
             )
+        base.rest_fit = fit
     curved = base.strands is not None or bool(np.any(props["curvature"] != 0))
     if curved:
         measure_bend_rest_all(

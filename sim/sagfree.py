@@ -22,6 +22,7 @@ to the bound and they sag as far as that leaves them.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass
 
@@ -48,6 +49,7 @@ class RestFit:
     held: np.ndarray  # (S,) bool
     contacts: int  # vertices leaning on the surface
     seconds: float
+    inputs: bytes = b""  # a digest of what the solve read (fit_sag_free's ``previous``)
 
 
 def _geometry(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -183,12 +185,24 @@ def fit_sag_free(
     gravity: np.ndarray,
     surface: object | None = None,
     margin: float = 0.0,
+    previous: RestFit | None = None,
 ) -> RestFit:
     """The sag-free rest of a groom at ``points`` (V, 3) [m], base frame: per-vertex mass
     [kg], bend_k [N m] (zero where nothing bends), stretch_k [N/m] (segment j at vertex
     j), the scene's gravity [m/s^2] (base frame at its initial pose); ``surface`` (a
-    MeshSurface, or None: no contacts) and the collider's margin [m]."""
+    MeshSurface, or None: no contacts) and the collider's margin [m]. ``previous`` is
+    returned as it is if it was solved from the same inputs (a hair edit of colour, damping
+    or drag rebuilds the model but not the rest: the view's slider does not stall on it)."""
     t0 = time.perf_counter()
+    digest = hashlib.blake2b(digest_size=16)
+    for a in (points, strand_offsets, mass, bend_k, stretch_k, gravity):
+        digest.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    if surface is not None:
+        digest.update(np.ascontiguousarray(surface.tri).tobytes())  # type: ignore[attr-defined]
+    digest.update(repr((clamped, float(margin), surface is None)).encode())
+    inputs = digest.digest()
+    if previous is not None and previous.inputs == inputs:
+        return previous
     V = len(points)
     S = len(strand_offsets) - 1
     counts = np.diff(strand_offsets)
@@ -232,4 +246,5 @@ def fit_sag_free(
         held=residual <= HELD,
         contacts=contacts,
         seconds=time.perf_counter() - t0,
+        inputs=inputs,
     )

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from sim.bases.groom import Groom, write_hair
+from sim.control import Edit
 from sim.scene import SceneError, load_scene, parse_scene
 from sim.simulation import Simulation
 from tests.data import data_file
@@ -122,6 +123,31 @@ def test_groom_vertices_start_where_the_collider_leaves_them() -> None:
     moved = np.linalg.norm(m.vertex_rest_local - sim.base.strands[0], axis=1)
     pushed = next(w for w in sim.stats.warnings if "groom vertices inside the collision" in w)
     assert pushed.startswith(f"hair.file: {int((moved > 0).sum())} groom vertices")
+
+
+def test_a_hair_edit_solves_the_rest_again_only_when_it_changes_it() -> None:
+    """Colour, damping and drag do not enter the solve: a rebuild for them keeps the fit
+    (the view's slider does not stall on a re-solve); a stiffness edit solves it again,
+    and the groom still rests as groomed."""
+    spec = load_scene("sintel")
+    calm = dataclasses.replace(spec.wind, velocity=(0.0, 0.0, 0.0), turbulence=0.0)
+    sim = Simulation(dataclasses.replace(spec, wind=calm))
+    fit = sim.base.rest_fit
+    warnings = list(sim.base.warnings)
+    for hair in ({"color": [0.2, 0.2, 0.2]}, {"damping": 1.0}, {"drag": 0.003}):
+        sim.submit(Edit.from_json({"hair": hair}))
+        sim.step_frame()
+        assert sim.base.rest_fit is fit, hair
+    sim.submit(Edit.from_json({"hair": {"bend_stiffness": 8e-7}}))
+    sim.step_frame()
+    stiffer = sim.base.rest_fit
+    assert stiffer is not fit
+    # twice the stiffness holds the same weight with half the bend
+    held = np.linalg.norm(fit.delta, axis=1) > 1e-3
+    ratio = np.linalg.norm(stiffer.delta[held], axis=1) / np.linalg.norm(fit.delta[held], axis=1)
+    assert np.median(ratio) == pytest.approx(0.5, abs=0.05)
+    assert sim.base.warnings[: len(warnings)] == warnings
+    assert np.median(_tip_displacement(sim, 2.0)) <= 0.01
 
 
 def test_rest_is_a_grooms_key(tmp_path) -> None:
