@@ -107,9 +107,14 @@ def _clear_of_surface(
         f"pushed out with the collider's margin, by up to {size.max() * 1e3:.3g} mm "
         f"(median {np.median(size[size > 0]) * 1e3:.3g} mm)"
     )
-    if warning not in base.warnings:  # a hair edit rebuilds the model from the same groom
-        base.warnings.append(warning)
+    _warn_once(base, warning)
     return points + shift
+
+
+def _warn_once(base: Base, warning: str) -> None:
+    """A warning of the build, once: a hair edit rebuilds the model from the same base."""
+    if warning not in base.warnings:
+        base.warnings.append(warning)
 
 
 def build_model(spec: SceneSpec, base: Base) -> Model:
@@ -182,15 +187,16 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
             previous=base.rest_fit,
         )  # fmt: skip
         held, rest_length = fit.delta, fit.rest_length
-        if fit is not base.rest_fit and not fit.held.all():
+        base.rest_fit = fit
+        if not fit.held.all():
             worst = int(np.argmax(fit.residual))
-            base.warnings.append(
+            _warn_once(
+                base,
                 f"hair.rest: {int((~fit.held).sum())} of {len(fit.held)} strands cannot be "
                 f"held within a bounded rest (bends up to {MAX_HELD:g}, lengths within "
                 f"{MAX_STRAIN:.1%}): they sag as far as that leaves them (strand {worst} "
-                f"worst, {fit.residual[worst]:.3g} of a vertex's weight unbalanced)"
+                f"worst, {fit.residual[worst]:.3g} of a vertex's weight unbalanced)",
             )
-        base.rest_fit = fit
     curved = base.strands is not None or bool(np.any(props["curvature"] != 0))
     if curved:
         measure_bend_rest_all(
