@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from sim.bases import Base, build_base
 from sim.control import quat_to_matrix
+from sim.followers import FollowerBinding, bind_followers, check_follower_budget
 from sim.kernels.forces import measure_bend_rest_all
 from sim.model import Model, partition_strands
 from sim.sagfree import MAX_HELD, MAX_STRAIN, fit_sag_free
 from sim.scene import SceneError, SceneSpec
 from sim.state import State
 
-__all__ = ["build", "build_model", "rest_state", "root_frames"]
+__all__ = ["build", "build_followers", "build_model", "rest_state", "root_frames"]
 
 LIFT_PASSES = 4  # a groom's vertices pushed out by its collider: at most this many passes
 
@@ -231,6 +234,49 @@ def build_model(spec: SceneSpec, base: Base) -> Model:
         has_rest_curvature=curved,
         clamped=clamped,
     )
+
+
+def build_followers(spec: SceneSpec, base: Base, model: Model) -> FollowerBinding | None:
+    """The follower binding of ``[hair] followers`` around the model's guide roots, on
+    the base's surface (sim/followers.py); None without followers. An explicit base
+    without a groom has no surface to grow them on, and a count over the vertex budget
+    is refused with the numbers."""
+    hair = spec.hair
+    if hair.followers == 0:
+        return None
+    if spec.base.kind == "explicit" and base.strands is None:
+        raise SceneError(
+            f"hair.followers: {hair.followers} asked for on an explicit base without a groom: "
+            "it lists its roots and has no surface to grow followers on (use an ellipsoid or "
+            "mesh base, or a groom in hair.file)"
+        )
+    check_follower_budget(hair.followers, model.strand_offsets)
+    return bind_followers(
+        per_guide=hair.followers, clump=hair.follower_clump, noise=hair.follower_noise,
+        seed=spec.base.seed, strand_offsets=model.strand_offsets,
+        partition_strand_offsets=model.partition_strand_offsets,
+        root_local=model.strand_root_local.astype(np.float64),
+        root_frame=model.strand_frame_local, strand_length=model.strand_length,
+        snap=_surface_snap(spec, base), dtype=model.dtype,
+    )  # fmt: skip
+
+
+def _surface_snap(spec: SceneSpec, base: Base) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Base-frame points -> points on the base's surface: radially onto the ellipsoid, to
+    the closest point of a mesh; None for an explicit base (a groom's tangent planes)."""
+    if spec.base.kind == "ellipsoid":
+        semi = np.asarray(spec.base.semi_axes, dtype=np.float64)
+
+        def onto_ellipsoid(points: np.ndarray) -> np.ndarray:
+            return points / np.sqrt(np.sum((points / semi) ** 2, axis=1, keepdims=True))
+
+        return onto_ellipsoid
+    if spec.base.kind == "mesh" and base.surface_vertices is not None:
+        from sim.bases.mesh import bind_roots, mesh_from_arrays
+
+        mesh = mesh_from_arrays(base.surface_vertices, base.surface_faces)
+        return lambda points: bind_roots(mesh, points).position
+    return None
 
 
 def rest_state(model: Model, base_pos: np.ndarray, base_quat: np.ndarray) -> State:

@@ -61,6 +61,7 @@ MIN_DT = 1e-7  # [s] smallest solver step, of a scene and of a "dt" edit
 MAX_DT = 1.0  # [s] largest solver step of a scene
 MAX_SUBSTEPS = 100_000  # solver steps per frame at most
 MAX_SEGMENTS = 4096  # segments per strand of a scene at most
+MAX_FOLLOWERS = 256  # hair.followers at most (the vertex budget, sim/followers.py, binds first)
 # [base] sdf_max_cells: the most nodes a signed-distance grid may have (8 bytes each; the
 # build's time grows with them: docs/BENCHMARKS.md, "Collision"), default and range
 SDF_MAX_CELLS = 8_000_000
@@ -169,6 +170,11 @@ class HairSpec:
     # "as_authored" (the file's shape has zero elastic energy, so it sags); no groom: None
     rest: Literal["sag_free", "as_authored"] | None = None
     poles: dict[str, dict[str, Any]] = field(default_factory=dict)  # property -> pole values
+    # drawn follower strands per simulated guide (sim/followers.py; 0: none), how far their
+    # tips draw toward the guide [0, 1] and their largest sideways tip noise [m]
+    followers: int = 0
+    follower_clump: float = 0.0
+    follower_noise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -470,6 +476,9 @@ def _parse_hair(t: _Table, base_dir: Path | None) -> HairSpec:
         file=groom,
         rest=_rest(t, groom),  # type: ignore[arg-type]
         poles=poles,
+        followers=t.integer("followers", d.followers, low=0, high=MAX_FOLLOWERS),
+        follower_clump=t.number("follower_clump", d.follower_clump, low=0.0, high=1.0),
+        follower_noise=t.number("follower_noise", d.follower_noise, low=0.0),
     )
 
 

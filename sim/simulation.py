@@ -19,7 +19,9 @@ Stage order of a frame (written down once):
        each of the ellipsoid, the BSP and the SDF): again the same stages. Without a
        collider and with the base at rest, the solver runs every substep of a strand
        (b, c, d each time) in one pass while the strand is in cache.
-    4. Frame(index, time, positions)
+    4. with [hair] followers: the follower strands from the guides (sim/followers.py;
+       drawn, never simulated: the frame carries the guides alone)
+    5. Frame(index, time, positions)
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from sim.bases import build_base
-from sim.builder import build, build_model, rest_state
+from sim.builder import build, build_followers, build_model, rest_state
 from sim.control import AppliedEdit, Control, Edit, HairEdit, quat_slerp, quat_to_matrix
+from sim.followers import Followers
 from sim.frame import Frame
 from sim.interaction import HairInteraction
 from sim.kernels.constraints import find_runaway_strands, measure_strands, place_roots
@@ -81,6 +84,8 @@ class StepStats:
     wall_seconds: float = 0.0  # wall time of all frames
     collide_seconds: float = 0.0  # of which collision and length projection
     interaction_seconds: float = 0.0  # of which the hair-hair stage (sim/interaction.py)
+    follower_seconds: float = 0.0  # wall time of the last frame's follower stage
+    follower_wall_seconds: float = 0.0  # ... of all frames' follower stages
     warnings: list[str] = field(default_factory=list)
 
 
@@ -162,6 +167,7 @@ class Simulation:
         self.stats.warnings.extend(spec.warnings)
         self.stats.warnings.extend(self.base.warnings)
         self.stats.warnings.extend(self._push_roots_out())
+        self._bind_followers()
         self.stats.warnings.extend(self.check_stability())
         for w in self.stats.warnings:
             log.warning("%s", w)
@@ -188,6 +194,29 @@ class Simulation:
         self.interaction = None if ia is None else HairInteraction(
             model, ia, length_tolerance=sim.length_tolerance
         )  # fmt: skip
+
+    def _bind_followers(self) -> None:
+        """The follower stage of the current model (None without [hair] followers)."""
+        m = self.model
+        binding = build_followers(self.spec, self.base, m)
+        self.followers = None if binding is None else Followers(
+            binding, m.strand_offsets, m.partition_strand_offsets, self.base.collider, m.dtype
+        )  # fmt: skip
+
+    @property
+    def follower_pos(self) -> np.ndarray | None:
+        """[m] (V_f, 3) the followers of the last frame, world frame (None: no followers)."""
+        return None if self.followers is None else self.followers.positions
+
+    def _follow(self) -> None:
+        """Stage 4: the followers from the current guides."""
+        if self.followers is None:
+            return
+        t0 = time.perf_counter()
+        st = self.state
+        self.followers.compute(st.vertex_pos, st.base_pos, st.base_quat)
+        self.stats.follower_seconds = time.perf_counter() - t0
+        self.stats.follower_wall_seconds += self.stats.follower_seconds
 
     def _push_roots_out(self) -> list[str]:
         """Roots that start inside the collision surface are moved out (with their
@@ -340,6 +369,7 @@ class Simulation:
             )
         model = build_model(self.spec, self.base)
         self._set_model(model)
+        self._bind_followers()
         if any(k in hair for k in TOPOLOGY_KEYS):
             self.reset()  # new vertices: the strands restart at rest, the clock goes on
 
@@ -353,6 +383,7 @@ class Simulation:
         self.spec = replace(self.spec, base=replace(self.spec.base, strand_count=count))
         self.base = build_base(self.spec.base, self.spec.hair)
         self._set_model(build_model(self.spec, self.base))
+        self._bind_followers()
         self.reset()
 
     def reset(self) -> None:
@@ -378,6 +409,7 @@ class Simulation:
                 self._pending_frames -= 1
             self.advance(self.spec.simulation.substeps)
             self.frame_index += 1
+        self._follow()
         return self.frame(edits=applied)
 
     def frame(self, *, edits: tuple[AppliedEdit, ...] = ()) -> Frame:
@@ -533,6 +565,7 @@ class Simulation:
         self.advance(1)
         for _ in range(frames):
             self.advance(self.spec.simulation.substeps)
+        self._follow()
         self.measure()
         warning = self.probe_warning(self.stats.max_solver_residual, frames * self.frame_dt)
         self.state, self.stats = saved, stats  # a State's copy is all a step carries over
@@ -557,6 +590,38 @@ class Simulation:
         )
 
     # -- measures -----------------------------------------------------------------------
+    def _penetration(
+        self, vertex_pos: np.ndarray, inv_mass: np.ndarray, partition_vertex_offsets: np.ndarray
+    ) -> float:
+        """[m] the largest depth of a free vertex below the collision surface: for a mesh,
+        exactly against its triangles, whichever collider stepped the hair; 0 without a
+        collider."""
+        st = self.state
+        collider = self.base.collider
+        if collider is None:
+            return 0.0
+        R = quat_to_matrix(st.base_quat)
+        depth = np.zeros(len(partition_vertex_offsets) - 1)
+        surface = collider.surface
+        if surface is not None:
+            b = surface.bsp
+            measure_mesh_penetration(
+                vertex_pos, inv_mass, partition_vertex_offsets, R,
+                np.asarray(st.base_pos, dtype=np.float64), b.node_plane, b.node_front,
+                b.node_back, b.cell_origin, b.cell_inv_size, b.cell_node, surface.tri,
+                surface.node_lo, surface.node_hi, surface.node_child, surface.node_start,
+                surface.node_count, surface.order, depth,
+            )  # fmt: skip
+            return float(depth.max())
+        probe = vertex_pos.copy()
+        count = np.zeros(len(depth), dtype=np.int64)
+        collider.collide(
+            probe, inv_mass, partition_vertex_offsets, R, st.base_pos, depth, count
+        )  # fmt: skip
+        # the collider moves points to `margin` outside its surface: depth below the
+        # surface itself is what it moved beyond that margin
+        return max(0.0, float(depth.max()) - self.spec.base.margin)
+
     def measure(self) -> dict[str, float]:
         """max_stretch (largest |l/L - 1|), max_speed [m/s], max_penetration [m] (largest
         depth of a vertex below the collision surface: for a mesh, exactly against its
@@ -566,45 +631,31 @@ class Simulation:
         (pbd, implicit with its projection) solver_residual, the largest over the last
         frame's steps of what its last iteration left (Solver.residual); with [interaction] also
         max_density and target_density [kg/m^3] (the grid's largest node density in the
-        last step, and the target)."""
+        last step, and the target); with [hair] followers follower_max_penetration [m],
+        measured alike on the last frame's followers."""
         m, st = self.model, self.state
         measure_strands(
             m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
             st.vertex_pos, st.vertex_vel, self._stretch, self._speed,
         )  # fmt: skip
-        penetration = 0.0
         collider = self.base.collider
-        surface = collider.surface if collider is not None else None
+        penetration = self._penetration(
+            st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets
+        )
         out: dict[str, float] = {}
-        if surface is not None:
-            # against the mesh itself, exactly, whichever collider stepped the hair
-            b = surface.bsp
-            measure_mesh_penetration(
-                st.vertex_pos, m.vertex_inv_mass, m.partition_vertex_offsets,
-                quat_to_matrix(st.base_quat), np.asarray(st.base_pos, dtype=np.float64),
-                b.node_plane, b.node_front, b.node_back, b.cell_origin, b.cell_inv_size,
-                b.cell_node, surface.tri, surface.node_lo, surface.node_hi, surface.node_child,
-                surface.node_start, surface.node_count, surface.order, self._depth,
-            )  # fmt: skip
-            penetration = float(self._depth.max())
-            fit = collider.fit
-            if fit is not None:  # the SDF grid's own error, measured when it was built
-                out = {
-                    "sdf_error_max": fit.error_max,
-                    "sdf_error_median": fit.error_median,
-                    "sdf_resolution": fit.resolution,
-                    "sdf_spacing": fit.grid.spacing,
-                }
-        elif collider is not None:
-            probe = st.vertex_pos.copy()
-            R = quat_to_matrix(st.base_quat)
-            self.base.collider.collide(
-                probe, m.vertex_inv_mass, m.partition_vertex_offsets, R, st.base_pos,
-                self._depth, self._count,
-            )  # fmt: skip
-            # the collider moves points to `margin` outside its surface: depth below the
-            # surface itself is what it moved beyond that margin
-            penetration = max(0.0, float(self._depth.max()) - self.spec.base.margin)
+        fit = collider.fit if collider is not None else None
+        if fit is not None:  # the SDF grid's own error, measured when it was built
+            out = {
+                "sdf_error_max": fit.error_max,
+                "sdf_error_median": fit.error_median,
+                "sdf_resolution": fit.resolution,
+                "sdf_spacing": fit.grid.spacing,
+            }
+        if self.followers is not None:
+            f = self.followers
+            out["follower_max_penetration"] = self._penetration(
+                f.positions, f.inv_mass, f.binding.partition_vertex_offsets
+            )
         out = {
             "max_stretch": float(self._stretch.max()),
             "max_speed": float(self._speed.max()),

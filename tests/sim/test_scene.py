@@ -77,20 +77,23 @@ def test_unknown_tables_are_warned_like_unknown_keys() -> None:
             "base": BASE,
             "render": {"samples": 4},
             "title": "a scene",
-            "hair": {"folowers": 8, "groom": {"file": "x.tfx"}},
+            "hair": {"wisps": 8, "groom": {"file": "x.tfx"}},
             "wind": {"velocity": [1.0, 0.0, 0.0]},
         }
     )
     assert spec.warnings == (
-        "hair.folowers: unknown key, ignored",
         "hair.groom: unknown table, ignored",
+        "hair.wisps: unknown key, ignored",
         "render: unknown table, ignored",
         "title: unknown key, ignored",
     )
-    assert spec.unknown_keys == ("hair.folowers", "hair.groom", "render", "title")
+    assert spec.unknown_keys == ("hair.groom", "hair.wisps", "render", "title")
     assert spec.wind.velocity == (1.0, 0.0, 0.0)  # the known tables are still read
     clean = parse_scene({"base": BASE, "hair": {"length": 0.2}})
     assert clean.warnings == () and clean.unknown_keys == ()
+    # hair.followers is known (#23): its misspelling is a typo
+    with pytest.raises(SceneError, match=r"hair\.folowers: unknown key; did you mean"):
+        parse_scene({"base": BASE, "hair": {"folowers": 8}})
 
 
 def test_interaction_table_is_known_and_its_misspelling_refused() -> None:
