@@ -166,7 +166,11 @@ def info_json(
     Keys: name, scene (the scene file parsed, as JSON), scene_name, scene_text,
     wire_version, wire_dtype, frame_rate [Hz], dt [s], substeps, integrator, strand_count,
     vertex_count, strand_offsets (S+1), colors (S x 3 linear RGB 0..1),
-    partition_strand_offsets and partition_vertex_offsets (P+1), surface (vertices [m]
+    partition_strand_offsets and partition_vertex_offsets (P+1), guides (the simulated
+    strands, which the frames carry) and drawn_strands (with their followers),
+    followers (with [hair] followers: what rebuilds them bit for bit from a float32
+    frame, `sim.followers.followers_from_info`), scene_source (the scene file's path, for
+    the relative paths in scene_text), surface (vertices [m]
     and faces in the base frame, per-face colours; or null), simulation (the effective
     solver settings: integrator, dt, substeps, dtype, partitions, iterations,
     length_tolerance, collision_iterations; what a recording needs to re-simulate), info_seq
@@ -186,6 +190,10 @@ def info_json(
             "colors": None if colors is None else np.round(np.asarray(colors, float), 4).tolist(),
         }
     simulation = spec.simulation
+    followers = getattr(sim, "followers", None)
+    binding = None if followers is None else followers.binding
+    drawn = int(model.strand_count) + (0 if binding is None else binding.follower_count)
+    extra = {} if binding is None else {"followers": binding.to_info()}
     return {
         "name": name,
         "scene": scene,
@@ -201,6 +209,10 @@ def info_json(
         "vertex_count": int(model.vertex_count),
         "strand_offsets": np.asarray(model.strand_offsets).tolist(),
         "colors": np.round(np.asarray(model.strand_color, dtype=float), 4).tolist(),
+        "guides": int(model.strand_count),
+        "drawn_strands": drawn,
+        **extra,
+        "scene_source": None if spec.source is None else str(spec.source),
         "partition_strand_offsets": np.asarray(model.partition_strand_offsets).tolist(),
         "partition_vertex_offsets": np.asarray(model.partition_vertex_offsets).tolist(),
         "surface": surface,
@@ -575,7 +587,8 @@ class Loop:
         fps (frames per wall second), target_fps, real_time_factor (simulated seconds per
         wall second; < 1 when the loop cannot keep up), ms_per_frame (wall time of one
         frame's substeps), ms_per_step (per solver step), ms_publish (median wall time of a
-        frame's encoding and hand-over to the sinks), strands, vertices, max_stretch
+        frame's encoding and hand-over to the sinks), strands, vertices (with [hair]
+        followers also guides, drawn_strands, ms_followers), max_stretch
         (largest |l/L - 1|), max_speed [m/s], max_penetration [m], solver_residual (an
         iterating solver's: Simulation.measure; all measured every `measure_interval`), resets (non-finite strand resets), frame (index), time
         (simulated [s]), paused, dropped_frames (by all sinks), frames_published,
@@ -614,6 +627,7 @@ class Loop:
             "dt": float(sim.spec.simulation.dt),
             "strands": int(sim.model.strand_count),
             "vertices": int(sim.model.vertex_count),
+            **_follower_stats(sim),
             # a blow-up that overflows (inf) reads as the largest float: stats stay valid JSON
             **{k: min(float(v), sys.float_info.max) for k, v in self._measures.items()},
             "resets": int(sim.stats.nonfinite_resets + sim.stats.runaway_resets),
@@ -649,8 +663,9 @@ class Loop:
             if self._info is not None and self._info_key == key:
                 return self._info
             snapshot = _Snapshot(
-                self.sim.model, self.sim.spec, self.sim.base, float(self.sim.frame_dt)
-            )
+                self.sim.model, self.sim.spec, self.sim.base, float(self.sim.frame_dt),
+                getattr(self.sim, "followers", None),
+            )  # fmt: skip
         info = info_json(snapshot, name=self.name, wire_dtype=self.wire_dtype)
         info["info_seq"] = self.info_seq
         with self._info_lock:
@@ -662,6 +677,20 @@ class Loop:
         return json.dumps(self.info(), separators=(",", ":")).encode()
 
 
+def _follower_stats(sim: Any) -> dict[str, Any]:
+    """guides, drawn_strands and ms_followers (the last frame's follower stage) of a
+    simulation with [hair] followers; nothing without."""
+    followers = getattr(sim, "followers", None)
+    if followers is None:
+        return {}
+    S = int(sim.model.strand_count)
+    return {
+        "guides": S,
+        "drawn_strands": S + followers.binding.follower_count,
+        "ms_followers": 1e3 * float(sim.stats.follower_seconds),
+    }
+
+
 @dataclasses.dataclass
 class _Snapshot:
     """The parts of a simulation that `info_json` reads, taken under the loop's lock."""
@@ -670,3 +699,4 @@ class _Snapshot:
     spec: Any
     base: Any
     frame_dt: float
+    followers: Any  # sim.followers.Followers or None

@@ -61,6 +61,7 @@ from server.mcap_format import (
     decode_metadata,
     frame_encoding_version,
 )
+from sim.followers import read_follower_binding
 from sim.frame import WIRE_VERSION, Frame, FrameDecodeError, decode_frame, decode_header
 
 __all__ = [
@@ -734,6 +735,9 @@ def _check(rec: Recording, channels: dict[int, Any], bad_frames: list[str]) -> N
         )
     if TOPIC_FOXGLOVE in rec.topics:
         pass  # Foxglove's channel plays in Foxglove; replay uses the frames
+    _, why = read_follower_binding(rec.info)
+    if why is not None:  # the frames still play: the guides alone
+        rec.problems.append(f"follower data: {why}")
 
 
 def iter_frames(rec: Recording) -> Iterator[Frame]:

@@ -37,14 +37,17 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numba import njit, prange
 
+from sim.bases import build_base
 from sim.control import quat_to_matrix
-from sim.scene import SceneError
+from sim.scene import SceneError, parse_scene
 
 __all__ = [
     "FOLLOWER_RULE",
@@ -55,7 +58,9 @@ __all__ = [
     "Followers",
     "bind_followers",
     "binding_from_info",
+    "followers_from_info",
     "interpolate_followers",
+    "read_follower_binding",
 ]
 
 FOLLOWER_RULE = 1
@@ -468,3 +473,65 @@ class Followers:
                 np.asarray(base_pos, dtype=np.float64), self.push_depth, self.push_count,
             )  # fmt: skip
         return self.positions
+
+
+def _asks_for_followers(info: dict[str, Any]) -> bool:
+    """Whether the info's scene draws followers (its binding may still be missing)."""
+    drawn, guides = info.get("drawn_strands"), info.get("guides")
+    if isinstance(drawn, int) and isinstance(guides, int) and drawn > guides:
+        return True
+    hair = info.get("scene", {}).get("hair", {}) if isinstance(info.get("scene"), dict) else {}
+    count = hair.get("followers", 0) if isinstance(hair, dict) else 0
+    return isinstance(count, int) and count > 0
+
+
+def read_follower_binding(info: dict[str, Any]) -> tuple[FollowerBinding | None, str | None]:
+    """The follower binding of an `info` object (a live service's or a recording's):
+    (binding, None); (None, None) where the scene has no followers; (None, why) where
+    its follower data is missing or damaged, so the guides are drawn alone."""
+    if "followers" not in info and not _asks_for_followers(info):
+        return None, None
+    try:
+        offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
+        parts = info.get("partition_strand_offsets") or [0, len(offsets) - 1]
+        binding = binding_from_info(
+            info, guide_offsets=offsets, partition_strand_offsets=np.asarray(parts, np.int64)
+        )
+    except (FollowerDataError, KeyError, TypeError, ValueError) as exc:
+        return None, f"{exc}: the guides are drawn alone, without their followers"
+    return binding, None
+
+
+# the collider of the last scene a subscriber rebuilt followers for (a mesh's BSP takes
+# seconds to build; an info change of the same scene keeps it)
+_COLLIDERS: dict[tuple[str, str], Any] = {}
+
+
+def followers_from_info(info: dict[str, Any]) -> tuple[Followers | None, str | None]:
+    """What a subscriber or a replay needs to rebuild the followers bit for bit from a
+    float32 frame of guides (`Followers.compute(frame.positions, frame.base_pos,
+    frame.base_quat)`): the binding of `info` and the collider of its scene (scene_text,
+    relative paths from scene_source). (followers, None); (None, None) without
+    followers; (None, why) where the follower data is missing or damaged or the
+    collider cannot be rebuilt: the guides are drawn alone."""
+    binding, why = read_follower_binding(info)
+    if binding is None:
+        return None, why
+    text = info.get("scene_text")
+    source = info.get("scene_source")
+    if not isinstance(text, str) or not text:
+        return None, "the info has no scene_text to rebuild the collider: the guides alone"
+    key = (text, source if isinstance(source, str) else "")
+    if key not in _COLLIDERS:
+        try:
+            path = Path(source) if isinstance(source, str) else None
+            spec = parse_scene(tomllib.loads(text), source=path, text=text)
+            collider = build_base(spec.base, spec.hair).collider
+        except (SceneError, OSError, tomllib.TOMLDecodeError) as exc:
+            return None, f"the scene's collider cannot be rebuilt ({exc}): the guides alone"
+        _COLLIDERS.clear()
+        _COLLIDERS[key] = collider
+    offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
+    parts = np.asarray(info.get("partition_strand_offsets") or [0, len(offsets) - 1], np.int64)
+    followers = Followers(binding, offsets, parts, _COLLIDERS[key], np.dtype(np.float32))
+    return followers, None

@@ -80,6 +80,7 @@ def _run_stats(sim: Any, frame_count: int, *, wall: float, build_s: float) -> di
         "substeps": spec.simulation.substeps,
         "strands": sim.model.strand_count,
         "vertices": sim.model.vertex_count,
+        **_followers(sim),
         "frames": frame_count,
         "steps": sim.stats.steps,
         "sim_s": sim.state.time,
@@ -94,6 +95,19 @@ def _run_stats(sim: Any, frame_count: int, *, wall: float, build_s: float) -> di
         **_root_shift(sim.base.root_shift),
         **_rest_fit(sim.base.rest_fit),
         "warnings": sim.stats.warnings,
+    }
+
+
+def _followers(sim: Any) -> dict[str, Any]:
+    """With [hair] followers: guides, drawn_strands and the follower stage's mean wall
+    time a frame [s] (follower_s_per_frame)."""
+    if sim.followers is None:
+        return {}
+    S = sim.model.strand_count
+    return {
+        "guides": S,
+        "drawn_strands": S + sim.followers.binding.follower_count,
+        "follower_s_per_frame": sim.stats.follower_wall_seconds / max(sim.stats.frames, 1),
     }
 
 
