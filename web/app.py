@@ -42,6 +42,7 @@ import viser
 
 from server.commands import parse_command
 from sim.control import EditError
+from sim.followers import Followers, followers_from_info
 from sim.frame import Frame
 from web.base_mesh import (
     add_base_meshes,
@@ -215,6 +216,18 @@ class View:
         self._last_shade = -1e9
         self._draw_errors = 0
         self._frames_carry_pose = False  # wire version 2 frames carry the base pose
+        # followers (sim.followers), rebuilt here from info and each frame's guides; the
+        # page's follower control picks how many per guide are drawn (None: all)
+        self._followers: Followers | None = None
+        self.follower_note: str | None = None  # why a scene's followers are not drawn
+        self._follower_count: int | None = None
+        self._layout_stale = threading.Event()  # the follower count changed
+        self._follower_slider: Any = None
+        self._guide_vertices = 0
+        self._follower_index: np.ndarray | None = None  # drawn follower vertices (a subset)
+        self._drawn_pos = np.zeros((0, 3), dtype=np.float32)
+        self._drawn_key: tuple[int, int] = (-1, -2)  # (layout id, frame index) of _drawn_pos
+        self.follower_seconds = 0.0  # [s] the last frame's follower rebuild
 
     def _add_panel(self, info: dict[str, Any]) -> None:
         """The controls (a replay: the timeline instead), the status line, and the hair
@@ -246,10 +259,25 @@ class View:
         self._info_seq = info.get("info_seq")
         scene = info.get("scene_name") or info.get("scene") or "scene"
         kind = "replay of " if self.replay else ""
+        note = "" if self.follower_note is None else f" ({self.follower_note})"
         self.controls.set_status(
             f"{kind}{scene if isinstance(scene, str) else 'scene'}: "
-            f"{self.levels.strand_count if self.levels else 0} strands"
+            f"{self.levels.strand_count if self.levels else 0} strands{note}"
         )
+        if self._followers is not None:
+            per_guide = self._followers.binding.per_guide
+            with self.server.gui.add_folder("Followers", order=8):
+                self._follower_slider = self.server.gui.add_slider(
+                    "Per guide", min=0, max=per_guide, step=1, initial_value=per_guide,
+                    hint="drawn follower strands per simulated guide, on every page (the "
+                    "view rebuilds them from the guides: the simulation is not touched)",
+                )  # fmt: skip
+            slider = self._follower_slider
+
+            @slider.on_update
+            def _(_: Any) -> None:
+                self.set_follower_count(int(slider.value))
+
         self._density_toggle: Any = None
         self._density_cloud: Any = None
         if _interaction(source) is not None:  # in-process only: a bus carries no grid
@@ -302,17 +330,52 @@ class View:
             self._base_frame.wxyz = tuple(float(v) for v in base["orientation"])
 
     def _build_hair(self, info: dict[str, Any]) -> None:
-        """(Re)build the levels of detail for the strand layout in `info`; each page's
-        nodes are rebuilt with its next update, at the finest level within the segments
-        its level had."""
-        offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
-        strand_count = offsets.shape[0] - 1
+        """(Re)build the drawn strand layout of `info`: its guides and the followers its
+        binding rebuilds (`sim.followers.followers_from_info`; data missing or damaged:
+        the guides alone, and the status line says so)."""
+        self._followers, self.follower_note = followers_from_info(info)
+        if self.follower_note is not None:
+            log.warning("view: %s", self.follower_note)
+        self._guide_offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
+        strand_count = self._guide_offsets.shape[0] - 1
         colors = as_array(info.get("colors"), np.float32, 3)
         if colors is None or colors.shape[0] not in (1, strand_count):
             colors = np.tile(np.float32([0.35, 0.22, 0.12]), (strand_count, 1))
+        elif colors.shape[0] == 1:
+            colors = np.repeat(colors, strand_count, axis=0)
+        self._guide_colors = colors
+        self._guide_vertices = int(self._guide_offsets[-1])
+        self._rest = self._rest_positions(info, self._guide_vertices)
+        if self._follower_slider is not None and self._followers is not None:
+            self._follower_slider.max = self._followers.binding.per_guide
+        self._build_layout()
+
+    def _build_layout(self) -> None:
+        """The levels of detail of the guides and the followers drawn (the first
+        `_follower_count` of each guide); the levels leave followers out before guides.
+        Each page's nodes are rebuilt with its next update, at the finest level within the
+        segments its level had."""
+        offsets, colors = self._guide_offsets, self._guide_colors
+        S = offsets.shape[0] - 1
+        self._follower_index = None
+        f = self._followers
+        if f is not None:
+            b = f.binding
+            rank = np.arange(b.follower_count) - b.guide_follower_offsets[b.guide]
+            keep = np.ones(b.follower_count, dtype=bool)
+            if self._follower_count is not None:
+                keep = rank < self._follower_count
+            counts = np.diff(b.strand_offsets)[keep]
+            offsets = np.concatenate([offsets, offsets[-1] + np.cumsum(counts)])
+            colors = np.concatenate([colors, colors[b.guide[keep]]])
+            if not keep.all():
+                starts = b.strand_offsets[:-1][keep]
+                slot = np.repeat(np.arange(len(counts)), counts)
+                first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+                self._follower_index = starts[slot] + (np.arange(int(counts.sum())) - first[slot])
         old = self.levels
-        levels = HairLevels(offsets, colors, spline_factor=self.spline_factor)
-        self._rest = self._rest_positions(info, levels.vertex_count)
+        levels = HairLevels(offsets, colors, spline_factor=self.spline_factor, keep_first=S)
+        self._drawn_pos = np.zeros((levels.vertex_count, 3), dtype=np.float32)
         self.levels = levels
         self._layout_id += 1
         self._drawn.clear()
@@ -324,6 +387,44 @@ class View:
                 budget = old.segment_count(page.policy.level) if old else self.start_segments
                 page.policy = self._policy(levels.finest_within(budget))
             page.level_changed()
+
+    def set_follower_count(self, per_guide: int | None) -> None:
+        """Draw the first `per_guide` followers of each guide (None: all) from the next
+        update on; the simulation is not touched (the followers are the view's own)."""
+        if per_guide is not None and per_guide < 0:
+            raise ValueError(f"followers per guide must be >= 0, got {per_guide}")
+        self._follower_count = per_guide
+        self._layout_stale.set()
+        self._slot.wake()
+
+    def _drawn_positions(self, frame: Frame | None) -> np.ndarray:
+        """[m] (V_drawn, 3) the guides of `frame` (None: the rest positions) and, after
+        them, the followers drawn, rebuilt from those guides once per frame."""
+        guides = frame.positions if frame is not None else self._rest
+        f = self._followers
+        if f is None:
+            return guides
+        key = (self._layout_id, frame.index if frame is not None else -1)
+        if key == self._drawn_key:
+            return self._drawn_pos
+        t0 = time.perf_counter()
+        base_pos = frame.base_pos if frame is not None else None
+        base_quat = frame.base_quat if frame is not None else None
+        pos = f.compute(
+            guides,
+            np.zeros(3) if base_pos is None else base_pos,
+            np.array([1.0, 0.0, 0.0, 0.0]) if base_quat is None else base_quat,
+        )
+        out = self._drawn_pos
+        n = self._guide_vertices
+        out[:n] = guides
+        if self._follower_index is None:
+            out[n:] = pos
+        else:
+            np.take(pos, self._follower_index, axis=0, out=out[n:])
+        self._drawn_key = key
+        self.follower_seconds = time.perf_counter() - t0
+        return out
 
     @staticmethod
     def _rest_positions(info: dict[str, Any], vertex_count: int) -> np.ndarray:
@@ -532,21 +633,24 @@ class View:
         if (
             self._info_stale.is_set()
             or levels is None
-            or (frame is not None and frame.vertex_count != levels.vertex_count)
+            or (frame is not None and frame.vertex_count != self._guide_vertices)
         ):
             self._info_stale.clear()
             self.info = self.source.info()
             self._build_hair(self.info)
             levels = self.levels
             assert levels is not None
-            if frame is not None and frame.vertex_count != levels.vertex_count:
+            if frame is not None and frame.vertex_count != self._guide_vertices:
                 return  # a frame from before a rebuild
+        elif self._layout_stale.is_set():
+            self._layout_stale.clear()
+            self._build_layout()
         if now - self._last_shade >= self.shade_interval or self._eye_moved:
             self._eye_moved = False
             self._shade_epoch += 1
             self._last_shade = now
         index = frame.index if frame is not None else -1
-        positions = frame.positions if frame is not None else self._rest
+        positions = self._drawn_positions(frame)
         if not pages:  # unwatched: full detail, sent nowhere
             samples, _ = self._level_drawing(0, index, positions)
             self._level_colors(0, samples)

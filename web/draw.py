@@ -353,6 +353,9 @@ class HairLevels:
         spline_factor: spline samples per simulated segment at level 0, >= 1.
         min_strands: the coarsest level keeps at least this many strands (or all).
         seed: of the shuffle that picks the strands.
+        keep_first: the strands [0, keep_first) come first in the shuffle (each group
+            shuffled alone), so the levels leave the others out first: the simulated guides
+            ahead of their followers (0: one shuffle of all).
 
     Attributes:
         strand_count: strands in the full layout.
@@ -367,6 +370,7 @@ class HairLevels:
         spline_factor: int = 2,
         min_strands: int = MIN_LEVEL_STRANDS,
         seed: int = 0,
+        keep_first: int = 0,
     ) -> None:
         if spline_factor < 1:
             raise ValueError(f"spline_factor must be >= 1, got {spline_factor}")
@@ -377,7 +381,14 @@ class HairLevels:
         self.strand_color = np.asarray(strand_color, dtype=np.float32).reshape(-1, 3)
         self.strand_count = offsets.shape[0] - 1
         self.vertex_count = int(offsets[-1])
-        self._order = np.random.default_rng(seed).permutation(self.strand_count)
+        rng = np.random.default_rng(seed)
+        first = min(max(int(keep_first), 0), self.strand_count)
+        if first:
+            self._order = np.concatenate(
+                [rng.permutation(first), first + rng.permutation(self.strand_count - first)]
+            )
+        else:
+            self._order = rng.permutation(self.strand_count)
         plan = [(self.strand_count, int(spline_factor))]
         if spline_factor > 1:
             plan.append((self.strand_count, 1))
