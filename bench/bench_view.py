@@ -1,6 +1,7 @@
 """Browser-view benchmark: hair updates per second arriving in a real page, and their cost.
 
-    uv run python -m bench.bench_view [--strands 2000] [--vertices 32] [--seconds 10] [--json]
+    uv run python -m bench.bench_view [--strands 2000] [--vertices 32] [--followers 0]
+        [--seconds 10] [--json]
     uv run python -m bench.bench_view --first-page [SCENE] [--runs 3] [--json]
     uv run python -m bench.bench_view --levels [--seconds 10] [--json]
     uv run python -m bench.bench_view --screenshot SCENE OUT.png   (README pictures)
@@ -123,22 +124,24 @@ def counter_js(big_bytes: int) -> str:
     return COUNTER_JS.replace("${BIG_BYTES}", str(int(big_bytes)))
 
 
-def bench_scene_text(strands: int, vertices: int) -> str:
-    """The head scene with `strands` strands of `vertices` masses."""
+def bench_scene_text(strands: int, vertices: int, followers: int = 0) -> str:
+    """The head scene with `strands` simulated strands of `vertices` masses, each drawn
+    with `followers` follower strands."""
     from sim.scene import SCENES_DIR
 
     text = (SCENES_DIR / "head.toml").read_text()
-    text = text.replace("strand_count = 5000", f"strand_count = {strands}")
+    text = text.replace("strand_count = 2000", f"strand_count = {strands}")
+    text = text.replace("followers = 9", f"followers = {followers}")
     return text.replace("segments = 24", f"segments = {vertices - 1}")
 
 
-def make_simulation(strands: int, vertices: int) -> Any:
+def make_simulation(strands: int, vertices: int, followers: int = 0) -> Any:
     import tomllib
 
     from sim.scene import SCENES_DIR, parse_scene
     from sim.simulation import Simulation
 
-    text = bench_scene_text(strands, vertices)
+    text = bench_scene_text(strands, vertices, followers)
     spec = parse_scene(
         tomllib.loads(text), name="bench", source=SCENES_DIR / "head.toml", text=text
     )
@@ -232,11 +235,13 @@ def measure_view(
     seconds: float,
     spline_factor: int,
     viewport: tuple[int, int] = (1000, 700),
+    followers: int = 0,
 ) -> dict[str, Any]:
-    """Part 1: updates/s arriving in the page, bytes per update, rendered fps, server cost."""
+    """Part 1: updates/s arriving in the page, bytes per update, rendered fps, server cost
+    (with `followers` per guide: the view rebuilds and draws them too)."""
     from web.app import View
 
-    sim = make_simulation(strands, vertices)
+    sim = make_simulation(strands, vertices, followers)
     frames = [sim.step_frame() for _ in range(30)]
     feeder = FrameFeeder(sim, frames, rate=60.0)
     from web.pages import DetailPolicy
@@ -270,6 +275,8 @@ def measure_view(
     hair = b["hair"] - a["hair"]
     return {
         "strands": strands,
+        "followers_per_guide": followers,
+        "drawn_strands": view.levels.strand_count,
         "vertices": vertices,
         "spline_factor": spline_factor,
         "viewport": list(viewport),
@@ -306,12 +313,14 @@ def _loop_rate(loop: Any, seconds: float) -> dict[str, float]:
     }
 
 
-def measure_loop(strands: int, vertices: int, seconds: float, spline_factor: int) -> dict[str, Any]:
+def measure_loop(
+    strands: int, vertices: int, seconds: float, spline_factor: int, followers: int = 0
+) -> dict[str, Any]:
     """Part 2: the loop's frame rate alone, with a view, and with a view and one page."""
     from server.loop import Loop
     from web.app import View
 
-    sim = make_simulation(strands, vertices)
+    sim = make_simulation(strands, vertices, followers)
     loop = Loop(sim, name="bench")
     loop.start()
     out: dict[str, Any] = {"strands": strands, "vertices": vertices, "target_fps": 1 / loop.period}
@@ -529,6 +538,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_view", description=__doc__.split("\n\n")[0])
     ap.add_argument("--strands", type=int, default=2000)
     ap.add_argument("--vertices", type=int, default=32)
+    ap.add_argument("--followers", type=int, default=0, help="drawn followers per guide")
     ap.add_argument("--spline-factor", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--skip-loop", action="store_true", help="part 1 only")
@@ -565,13 +575,18 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results: dict[str, Any] = {
         "view": measure_view(
-            args.strands, args.vertices, args.seconds, args.spline_factor, tuple(args.viewport)
+            args.strands,
+            args.vertices,
+            args.seconds,
+            args.spline_factor,
+            tuple(args.viewport),
+            args.followers,
         )
     }
     print(json.dumps(results["view"]), file=sys.stderr, flush=True)
     if not args.skip_loop:
         results["loop"] = measure_loop(
-            args.strands, args.vertices, args.seconds, args.spline_factor
+            args.strands, args.vertices, args.seconds, args.spline_factor, args.followers
         )
     if args.json:
         print(json.dumps(results))

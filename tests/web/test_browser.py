@@ -77,15 +77,20 @@ def errors() -> Iterator[_Errors]:
     root.removeHandler(handler)
 
 
-def small_head_scene(directory: Path, *, strands: int = 200, segments: int = 16) -> Path:
-    """The shipped head scene with fewer, shorter-chained strands and orange hair."""
+def small_head_scene(
+    directory: Path, *, strands: int = 200, segments: int = 16, followers: int = 0
+) -> Path:
+    """The shipped head scene with fewer, shorter-chained strands and orange hair, and
+    `followers` per guide (software WebGL draws a few hundred strands a few times a second)."""
     from sim.scene import SCENES_DIR
 
     text = (SCENES_DIR / "head.toml").read_text()
-    text = text.replace("strand_count = 5000", f"strand_count = {strands}")
+    text = text.replace("strand_count = 2000", f"strand_count = {strands}")
     text = text.replace("segments = 24", f"segments = {segments}")
     text = text.replace("color = [0.30, 0.18, 0.09]", f"color = {list(HAIR_RGB)}")
+    text = text.replace("followers = 9", f"followers = {followers}")
     assert f"strand_count = {strands}" in text and "0.9, 0.25" in text
+    assert f"followers = {followers}" in text
     path = directory / "small_head.toml"
     path.write_text(text)
     return path

@@ -3,7 +3,7 @@ chromium with software WebGL (SwiftShader), shows hair on the head and the whole
 panel within 20 s of the URL being printed (issue 18).
 
 `hairsim serve head` runs as a child process, exactly as `bash scripts/start` runs it
-(5,000 strands, the real loop, bus and view); the test reads only what a person would:
+(2,000 guides drawn as 20,000 strands, the real loop, bus and view); the test reads only what a person would:
 the URL it prints, then the page, through playwright. The picture is checked where the
 head is: the head's box is projected with the camera the view starts every page with
 (`web.app.initial_camera`), and the pixels of the scene's brown hair in it are counted.
@@ -142,13 +142,13 @@ def test_first_page_shows_hair_and_the_panel_within_20_s(tmp_path: Any) -> None:
                 assert seen <= FIRST_PAGE_S + 1.0, f"hair and panel took {seen:.1f} s"
                 print(f"first page: {'; '.join(log)}")  # shown with pytest -s
                 # The page says what it is sent: software WebGL cannot take every strand
-                # (240,000 segments) at full spline detail a few times a second.
+                # (960,000 segments) at full spline detail a few times a second.
                 text = page.evaluate("document.body.innerText")
                 m = re.search(r"This page: ([\d,]+) of ([\d,]+) strands.*detail level (\d+)", text)
                 assert m, text
                 line = m.group(0)
                 shown, total = (int(m.group(i).replace(",", "")) for i in (1, 2))
-                assert total == 5000 and 100 <= shown < total, line
+                assert total == 20_000 and 100 <= shown < total, line
             finally:
                 browser.close()
     finally:

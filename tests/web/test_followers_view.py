@@ -40,10 +40,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     from web.app import View
 
     directory = tmp_path_factory.mktemp("followers")
-    path = small_head_scene(directory, strands=GUIDES)
-    path.write_text(
-        path.read_text().replace('preset = "wisp"', f'preset = "wisp"\nfollowers = {PER_GUIDE}')
-    )
+    path = small_head_scene(directory, strands=GUIDES, followers=PER_GUIDE)
     sim = Simulation(load_scene(path))
     loop = Loop(sim, name="followers", warm_up=True)
     loop.start()

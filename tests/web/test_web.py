@@ -292,8 +292,9 @@ def small_scene(directory: Path, strands: int = 60, segments: int = 8) -> Path:
     from sim.scene import SCENES_DIR
 
     text = (SCENES_DIR / "head.toml").read_text()
-    text = text.replace("strand_count = 5000", f"strand_count = {strands}")
+    text = text.replace("strand_count = 2000", f"strand_count = {strands}")
     text = text.replace("segments = 24", f"segments = {segments}")
+    text = text.replace("followers = 9", "followers = 0")
     path = directory / "tiny_head.toml"
     path.write_text(text)
     return path
