@@ -374,40 +374,48 @@ def interpolate_followers(
                 w0 += base_rot[0, k] * guide_frame[g, 2, k]
                 w1 += base_rot[1, k] * guide_frame[g, 2, k]
                 w2 += base_rot[2, k] * guide_frame[g, 2, k]
-            x0 = np.float64(guide_pos[a, 0])
-            x1 = np.float64(guide_pos[a, 1])
-            x2 = np.float64(guide_pos[a, 2])
+            # two passes, so that the frame's chain along the strand is a few products per
+            # vertex: first the positions and unit tangents (d of vertex i >= 1 is the
+            # tangent of segment i - 1; a zero-length segment keeps the last one) ...
             for i in range(n):
-                y0 = np.float64(guide_pos[a + i, 0])
-                y1 = np.float64(guide_pos[a + i, 1])
-                y2 = np.float64(guide_pos[a + i, 2])
-                if i > 0:
-                    t0, t1, t2 = y0 - x0, y1 - x1, y2 - x2
-                    ln = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-                    if ln > 0.0:
-                        t0, t1, t2 = t0 / ln, t1 / ln, t2 / ln
-                        c = d0 * t0 + d1 * t1 + d2 * t2
-                        if c > -0.999999:
-                            # Rodrigues: the rotation taking d to t, k = d x t, applied to u1, u2
-                            k0 = d1 * t2 - d2 * t1
-                            k1 = d2 * t0 - d0 * t2
-                            k2 = d0 * t1 - d1 * t0
-                            q = 1.0 / (1.0 + c)
-                            kv = k0 * v0 + k1 * v1 + k2 * v2
-                            e0 = v0 * c + (k1 * v2 - k2 * v1) + k0 * kv * q
-                            e1 = v1 * c + (k2 * v0 - k0 * v2) + k1 * kv * q
-                            e2 = v2 * c + (k0 * v1 - k1 * v0) + k2 * kv * q
-                            kw = k0 * w0 + k1 * w1 + k2 * w2
-                            h0 = w0 * c + (k1 * w2 - k2 * w1) + k0 * kw * q
-                            h1 = w1 * c + (k2 * w0 - k0 * w2) + k1 * kw * q
-                            h2 = w2 * c + (k0 * w1 - k1 * w0) + k2 * kw * q
-                            v0, v1, v2, w0, w1, w2 = e0, e1, e2, h0, h1, h2
-                        else:  # a reversal: half a turn about u2
-                            v0, v1, v2 = -v0, -v1, -v2
-                        d0, d1, d2 = t0, t1, t2
-                x0, x1, x2 = y0, y1, y2
-                fr[i, 0], fr[i, 1], fr[i, 2] = y0, y1, y2
-                fr[i, 3], fr[i, 4], fr[i, 5] = d0, d1, d2
+                fr[i, 0] = np.float64(guide_pos[a + i, 0])
+                fr[i, 1] = np.float64(guide_pos[a + i, 1])
+                fr[i, 2] = np.float64(guide_pos[a + i, 2])
+            fr[0, 3], fr[0, 4], fr[0, 5] = d0, d1, d2
+            for i in range(1, n):
+                t0 = fr[i, 0] - fr[i - 1, 0]
+                t1 = fr[i, 1] - fr[i - 1, 1]
+                t2 = fr[i, 2] - fr[i - 1, 2]
+                ln2 = t0 * t0 + t1 * t1 + t2 * t2
+                if ln2 > 0.0:
+                    inv_ln = 1.0 / np.sqrt(ln2)
+                    fr[i, 3], fr[i, 4], fr[i, 5] = t0 * inv_ln, t1 * inv_ln, t2 * inv_ln
+                else:
+                    fr[i, 3], fr[i, 4], fr[i, 5] = fr[i - 1, 3], fr[i - 1, 4], fr[i - 1, 5]
+            # ... then u1, u2 carried from each tangent to the next: Rodrigues' rotation
+            # about k = d x t (|k| = sin, c = cos), v' = c v + k x v + k (k.v) / (1 + c)
+            fr[0, 6], fr[0, 7], fr[0, 8] = v0, v1, v2
+            fr[0, 9], fr[0, 10], fr[0, 11] = w0, w1, w2
+            for i in range(1, n):
+                d0, d1, d2 = fr[i - 1, 3], fr[i - 1, 4], fr[i - 1, 5]
+                t0, t1, t2 = fr[i, 3], fr[i, 4], fr[i, 5]
+                c = d0 * t0 + d1 * t1 + d2 * t2
+                if c > -0.999999:
+                    k0 = d1 * t2 - d2 * t1
+                    k1 = d2 * t0 - d0 * t2
+                    k2 = d0 * t1 - d1 * t0
+                    q = 1.0 / (1.0 + c)
+                    kv = k0 * v0 + k1 * v1 + k2 * v2
+                    e0 = v0 * c + (k1 * v2 - k2 * v1) + k0 * kv * q
+                    e1 = v1 * c + (k2 * v0 - k0 * v2) + k1 * kv * q
+                    e2 = v2 * c + (k0 * v1 - k1 * v0) + k2 * kv * q
+                    kw = k0 * w0 + k1 * w1 + k2 * w2
+                    h0 = w0 * c + (k1 * w2 - k2 * w1) + k0 * kw * q
+                    h1 = w1 * c + (k2 * w0 - k0 * w2) + k1 * kw * q
+                    h2 = w2 * c + (k0 * w1 - k1 * w0) + k2 * kw * q
+                    v0, v1, v2, w0, w1, w2 = e0, e1, e2, h0, h1, h2
+                else:  # a reversal: half a turn about u2
+                    v0, v1, v2 = -v0, -v1, -v2
                 fr[i, 6], fr[i, 7], fr[i, 8] = v0, v1, v2
                 fr[i, 9], fr[i, 10], fr[i, 11] = w0, w1, w2
             inv = 1.0 / (n - 1) if n > 1 else 0.0
