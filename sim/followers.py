@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 from numba import njit, prange
+from scipy.spatial import cKDTree
 
 from sim.bases import build_base
 from sim.control import quat_to_matrix
@@ -67,8 +68,11 @@ FOLLOWER_RULE = 1
 """Version of the per-frame rule (module docstring); a reader refuses other versions."""
 FOLLOWER_VERTEX_BUDGET = 2_000_000
 """Follower vertices a scene may ask for at most (24 MB of float32 positions a frame)."""
-FOLLOWER_SPREAD = 0.5
-"""Follower roots lie within this share of the distance to the nearest other guide root."""
+FOLLOWER_SPREAD = 0.6
+"""Follower roots lie within this share of the distance to the 4th nearest other guide
+root (0.5: a disk of the guide's share of the surface; a little more, so that the guides'
+disks overlap and the scalp is covered)."""
+NEIGHBOURS = 4
 
 
 class FollowerDataError(ValueError):
@@ -157,14 +161,16 @@ def _layout(
     return guide, offsets, pso, pvo, inv_mass
 
 
-def _nearest_distance(points: np.ndarray) -> np.ndarray:
-    """(S,) distance from each point to its nearest other point (inf for a lone one)."""
-    from scipy.spatial import cKDTree
-
+def _neighbour_distance(points: np.ndarray) -> np.ndarray:
+    """(S,) distance from each point to its NEIGHBOURS-th nearest other point (the
+    farthest there is where there are fewer; inf for a lone point): about twice the
+    radius of the disk that holds a point's share of the surface (a disk holds NEIGHBOURS
+    points at that radius), and steadier than the nearest one."""
     if len(points) < 2:
         return np.full(len(points), np.inf)
-    d, _ = cKDTree(points).query(points, k=2)
-    return d[:, 1]
+    k = min(NEIGHBOURS, len(points) - 1) + 1
+    d, _ = cKDTree(points).query(points, k=k)
+    return d[:, -1]
 
 
 def bind_followers(
@@ -184,7 +190,7 @@ def bind_followers(
     """Grow `per_guide` follower roots around each guide root and bind them to it.
 
     Each guide's followers are drawn uniformly in the disk of radius FOLLOWER_SPREAD x the
-    distance to the nearest other guide root in the root's tangent plane (u1, u2), with a
+    distance to the 4th nearest other guide root in the root's tangent plane (u1, u2), with a
     NumPy generator of `seed`, then put on the base surface by `snap` ((n, 3) base-frame
     points -> (n, 3) points on the surface; None keeps the tangent plane). Their tip
     offset is the root offset times (1 - clump) plus a sideways noise of up to `noise` [m]
@@ -205,7 +211,7 @@ def bind_followers(
     S = len(root_local)
     F = S * per_guide
     rng = np.random.default_rng([int(seed), 0x466F6C6C])  # "Foll": apart from the roots'
-    spacing = _nearest_distance(root_local)
+    spacing = _neighbour_distance(root_local)
     spacing = np.where(np.isfinite(spacing), spacing, 0.1 * strand_length)
     radius = np.repeat(FOLLOWER_SPREAD * spacing, per_guide)
     guide = np.repeat(np.arange(S, dtype=np.int64), per_guide)
@@ -486,8 +492,8 @@ class Followers:
 def _asks_for_followers(info: dict[str, Any]) -> bool:
     """Whether the info's scene draws followers (its binding may still be missing)."""
     drawn, guides = info.get("drawn_strands"), info.get("guides")
-    if isinstance(drawn, int) and isinstance(guides, int) and drawn > guides:
-        return True
+    if isinstance(drawn, int) and isinstance(guides, int):
+        return drawn > guides  # the effective count (an edit may differ from the text)
     hair = info.get("scene", {}).get("hair", {}) if isinstance(info.get("scene"), dict) else {}
     count = hair.get("followers", 0) if isinstance(hair, dict) else 0
     return isinstance(count, int) and count > 0

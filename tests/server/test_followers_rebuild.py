@@ -207,3 +207,14 @@ def test_missing_or_damaged_follower_data_plays_the_guides_alone(
         assert rec.frame(0).positions.shape == (rec.info["vertex_count"], 3)
     finally:
         rec.close()
+
+
+def test_no_followers_is_no_message() -> None:
+    """A scene whose followers are off (here by a spec change over a text that says 9)
+    rebuilds none and says nothing; the info's counts are the guides'."""
+    spec = load_scene("head")
+    sim = Simulation(replace(spec.with_hair(followers=0), base=replace(spec.base, strand_count=50)))
+    info = json.loads(json.dumps(info_json(sim, name="t")))
+    assert "followers = 9" in info["scene_text"] and "followers" not in info
+    assert info["guides"] == info["drawn_strands"] == 50
+    assert followers_from_info(info) == (None, None)
