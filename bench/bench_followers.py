@@ -7,8 +7,8 @@ bytes of a frame and of `info`, and the README pictures of the head with and wit
 Part 1, in one run on the shipped head scene (2,000 guides x 25 masses, followers = 9):
 after 1 s of gusts to settle, each of FRAMES frames is stepped and timed (the whole
 `Simulation.step_frame`, which includes the follower stage), and the follower stage is
-timed apart in its two halves (the interpolation kernel, then the collider's push-out),
-at 1 and 2 Numba threads; medians. The same scene with followers = 0 is timed alike, and
+timed apart in its two halves (the interpolation kernel, then the collider's push-out,
+wall time and the process's CPU time), at 1 and 2 Numba threads; medians. The same scene with followers = 0 is timed alike, and
 both frames are encoded (float32 wire) to compare their sizes; `info` is measured as
 JSON bytes.
 
@@ -83,13 +83,15 @@ def measure_engine(frames: int) -> dict[str, Any]:
     try:
         for threads in (1, 2):
             numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-            frame_s, follow_s, interp_s, push_s, plain_s = [], [], [], [], []
+            frame_s, follow_s, interp_s, push_s, plain_s, cpu_s = [], [], [], [], [], []
             for _ in range(frames):
                 t0 = time.perf_counter()
                 with_f.step_frame()
                 frame_s.append(time.perf_counter() - t0)
                 follow_s.append(with_f.stats.follower_seconds)
+                c0 = time.process_time()
                 a, p = _halves(with_f)
+                cpu_s.append(time.process_time() - c0)
                 interp_s.append(a)
                 push_s.append(p)
                 t0 = time.perf_counter()
@@ -100,6 +102,9 @@ def measure_engine(frames: int) -> dict[str, Any]:
                 "ms_followers": 1e3 * float(np.median(follow_s)),
                 "ms_interpolate": 1e3 * float(np.median(interp_s)),
                 "ms_push_out": 1e3 * float(np.median(push_s)),
+                # the process's CPU time over both halves (all threads): wall time above it
+                # is time the other jobs on the machine took
+                "cpu_ms_followers": 1e3 * float(np.median(cpu_s)),
                 "followers_share_of_frame": float(np.median(np.divide(follow_s, frame_s))),
                 "ms_frame_without_followers": 1e3 * float(np.median(plain_s)),
             }
