@@ -90,7 +90,7 @@ def test_unknown_key_or_table_fails_naming_it(tmp_path) -> None:
     scene = tmp_path / "typo.toml"
     scene.write_text(
         "[render]\nsamples=4\n"
-        "[hair]\npreset='human'\nlength=0.1\nsegments=8\nfolowers=8\n"
+        "[hair]\npreset='human'\nlength=0.1\nsegments=8\nwisps=8\n"
         "[base]\nkind='explicit'\nroots=[[0,0,0]]\ndirections=[[1,0,0]]\n"
     )
     rep, junit = tmp_path / "r.json", tmp_path / "r.xml"
@@ -99,7 +99,7 @@ def test_unknown_key_or_table_fails_naming_it(tmp_path) -> None:
     report = json.loads(rep.read_text())
     failed = [c for c in report["checks"] if not c["passed"]]
     assert [c["name"] for c in failed] == ["known_keys"]  # the run itself is fine
-    warnings = ["hair.folowers: unknown key, ignored", "render: unknown table, ignored"]
+    warnings = ["hair.wisps: unknown key, ignored", "render: unknown table, ignored"]
     assert failed[0]["message"] == "; ".join(warnings)
     assert all(w in report["warnings"] for w in warnings)
     assert all(f"warning: {w}" in res.stderr for w in warnings)
