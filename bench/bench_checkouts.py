@@ -6,7 +6,7 @@ so that the machine's drift (other jobs, its speed from minute to minute) falls 
     uv run python -m bench.bench_checkouts /tmp/old . [--rounds 6] [--json OUT]
 
 Figures: the engine's vertex-steps per second (bench.engine's cantilever forest, float32,
-1 and 2 threads, 1 s per figure) and ms a frame of the head, the penguin and the bunny at
+1 and 2 threads, 1 s per figure) and ms a frame of the head, the penguin, the bunny and Sintel at
 2 threads, each scene taken from the *old* checkout's scene file so that both run the same
 model (a scene the new code changed, such as a table it turned on, is not compared). It
 prints a Markdown table: medians (range) of old and new, and the median of the per-round
@@ -33,6 +33,7 @@ FIGURES = (
     "scene/head/2",
     "scene/penguin/2",
     "scene/bunny/2",
+    "scene/sintel/2",
 )
 
 # Runs inside each checkout (its own PYTHONPATH): reads a figure's key a line, answers its

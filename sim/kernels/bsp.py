@@ -24,6 +24,7 @@ cell's node ends in the leaf a walk from the root ends in, so they change no res
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -486,14 +487,17 @@ def _ray_exit(
     stack_node,
     stack_t0,
     stack_t1,
+    stack_plane,
 ):
-    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses;
-    returns the entry t of the first EMPTY leaf, or max_t if there is none. The three
-    stacks (BSP_MAX_DEPTH,) are scratch space."""
+    """Front-to-back traversal of the leaves the ray o + t d, t in [0, max_t], crosses:
+    (the entry t of the first EMPTY leaf, or max_t if there is none; the node whose plane
+    the ray crosses there, -1 at t = 0 or none). The four stacks (BSP_MAX_DEPTH,) are
+    scratch space."""
     top = 0
     node = 0
     t0 = 0.0
     t1 = max_t
+    plane = -1
     while True:
         while node >= 0:
             nx = node_plane[node, 0]
@@ -511,6 +515,7 @@ def _ray_exit(
                 stack_node[top] = far
                 stack_t0[top] = tc
                 stack_t1[top] = t1
+                stack_plane[top] = node
                 top += 1
                 node = near
                 t1 = tc
@@ -518,13 +523,14 @@ def _ray_exit(
                 s = s0 + sd * (0.5 * (t0 + t1))
                 node = node_front[node] if s >= -BSP_EPS else node_back[node]
         if node == BSP_EMPTY:
-            return t0
+            return t0, plane
         if top == 0:
-            return max_t
+            return max_t, -1
         top -= 1
         node = stack_node[top]
         t0 = stack_t0[top]
         t1 = stack_t1[top]
+        plane = stack_plane[top]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -543,7 +549,8 @@ def bsp_ray_exit(
     stack_node = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
     stack_t0 = np.empty(BSP_MAX_DEPTH)
     stack_t1 = np.empty(BSP_MAX_DEPTH)
-    return _ray_exit(
+    stack_plane = np.empty(BSP_MAX_DEPTH, dtype=np.int64)
+    t, _ = _ray_exit(
         node_plane,
         node_front,
         node_back,
@@ -557,7 +564,9 @@ def bsp_ray_exit(
         stack_node,
         stack_t0,
         stack_t1,
+        stack_plane,
     )
+    return t
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -576,12 +585,14 @@ def _push_distance(
     stack_node,
     stack_t0,
     stack_t1,
+    stack_plane,
 ):
-    """Distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
-    exit and outside; >= max_t if that is not found before max_t."""
+    """(distance to move (x, y, z) along d so that it lands ``margin`` beyond the first
+    exit and outside, >= max_t if that is not found before max_t; the node whose plane
+    the ray leaves the solid by there, -1 if none)."""
     start = 0.0
     for _ in range(_RECAST_COUNT):
-        t = start + _ray_exit(
+        t, plane = _ray_exit(
             node_plane,
             node_front,
             node_back,
@@ -595,16 +606,18 @@ def _push_distance(
             stack_node,
             stack_t0,
             stack_t1,
+            stack_plane,
         )
+        t += start
         if t + margin >= max_t:
-            return max_t
+            return max_t, -1
         land = t + margin
         if not bsp_classify_point(
             node_plane, node_front, node_back, x + land * dx, y + land * dy, z + land * dz
         ):
-            return land
+            return land, plane
         start = land  # landed in another solid part (a gap thinner than margin): go on
-    return max_t
+    return max_t, -1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -694,17 +707,33 @@ def bsp_cell_node(
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _push_bsp(collider, scratch, lx, ly, lz, it):
-    """The push-out of the sweep (sim.kernels.sweep) for the local point l: none unless
-    the early-out grid says it may be inside and the walk from the cell's node ends in a
-    solid leaf; else along the cheapest ray (`collide_bsp`) to margin beyond its exit,
-    none if no ray finds one. (The walk and the ray loop are written out: a call with the
-    tree's arrays costs more than the work of most vertices.)"""
+def _outward(node_plane, plane, dx, dy, dz):
+    """The unit normal of node ``plane``'s plane, turned along d (a ray that leaves the
+    solid by that plane crosses it outwards)."""
+    nx, ny, nz = node_plane[plane, 0], node_plane[plane, 1], node_plane[plane, 2]
+    if nx * dx + ny * dy + nz * dz < 0.0:
+        return -nx, -ny, -nz
+    return nx, ny, nz
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _push_bsp(collider, scratch, lx, ly, lz, it, px, py, pz):
+    """The push-out of the sweep (sim.kernels.sweep) for the local point l with parent p:
+    none unless the early-out grid says it may be inside and the walk from the cell's
+    node ends in a solid leaf. Then, with a parent outside, out through the face its
+    segment came in by: the ray from l towards p finds it, and l goes to ``margin`` above
+    that face's plane at the crossing (`contact_length` then slides it along that plane
+    to its length), so a taut strand over a thin rim (an ear) stays on its side instead
+    of leaving by the rim's far side. Otherwise (no parent, a parent inside, or that
+    landing inside another part) along the cheapest ray (`collide_bsp`) to margin beyond
+    its exit, none if no ray finds one. The contact normal is the exit face's. (The walk
+    and the ray loop are written out: a call with the tree's arrays costs more than the
+    work of most vertices.)"""
     (
         node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node, directions,
         margin,
     ) = collider  # fmt: skip
-    stack_node, stack_t0, stack_t1, path = scratch
+    stack_node, stack_t0, stack_t1, stack_plane, path = scratch
     cx, cy, cz = cell_node.shape
     # bsp_cell_node, then the walk from the cell's node: leaf_parent is the node whose
     # SOLID child holds the point (its plane is a face plane the point lies behind), or -1
@@ -719,13 +748,32 @@ def _push_bsp(collider, scratch, lx, ly, lz, it):
         leaf_parent = node
         node = node_front[node] if sd >= -BSP_EPS else node_back[node]
     if node != BSP_SOLID or leaf_parent < 0:
-        return False, 0.0, lx, ly, lz
+        return False, 0.0, lx, ly, lz, 0.0, 0.0, 0.0
+    # back along the segment (NaN p: no parent; the comparisons fail)
+    ex, ey, ez = px - lx, py - ly, pz - lz
+    reach = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if reach > 0.0:
+        ex, ey, ez = ex / reach, ey / reach, ez / reach
+        t, plane = _ray_exit(
+            node_plane, node_front, node_back, lx, ly, lz, ex, ey, ez, reach, stack_node,
+            stack_t0, stack_t1, stack_plane,
+        )  # fmt: skip
+        if t < reach and plane >= 0:
+            nx, ny, nz = _outward(node_plane, plane, ex, ey, ez)
+            # along the face's normal to margin above its plane
+            up = margin + t * (nx * ex + ny * ey + nz * ez)
+            x = lx + up * nx
+            y = ly + up * ny
+            z = lz + up * nz
+            if not bsp_classify_point(node_plane, node_front, node_back, x, y, z):
+                moved = math.sqrt((x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2)
+                return True, moved, x, y, z, nx, ny, nz
     bx = node_plane[leaf_parent, 0]
     by = node_plane[leaf_parent, 1]
     bz = node_plane[leaf_parent, 2]
-    best = _push_distance(
+    best, best_plane = _push_distance(
         node_plane, node_front, node_back, lx, ly, lz, bx, by, bz, margin, _FAR, stack_node,
-        stack_t0, stack_t1,
+        stack_t0, stack_t1, stack_plane,
     )  # fmt: skip
     # most other rays cannot leave the point's leaf before best
     limit = _push_limit(best, margin)
@@ -737,16 +785,17 @@ def _push_bsp(collider, scratch, lx, ly, lz, it):
         limit = _push_limit(best, margin)
         if near >= 0 and _cannot_exit_before(path, near, dx, dy, dz, limit):
             continue
-        t = _push_distance(
+        t, plane = _push_distance(
             node_plane, node_front, node_back, lx, ly, lz, dx, dy, dz, margin, best,
-            stack_node, stack_t0, stack_t1,
+            stack_node, stack_t0, stack_t1, stack_plane,
         )  # fmt: skip
         if t < best:
-            best = t
+            best, best_plane = t, plane
             bx, by, bz = dx, dy, dz
-    if not best < _FAR:
-        return False, 0.0, lx, ly, lz
-    return True, best, lx + best * bx, ly + best * by, lz + best * bz
+    if not best < _FAR or best_plane < 0:
+        return False, 0.0, lx, ly, lz, 0.0, 0.0, 0.0
+    nx, ny, nz = _outward(node_plane, best_plane, bx, by, bz)
+    return True, best, lx + best * bx, ly + best * by, lz + best * bz, nx, ny, nz
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -756,6 +805,7 @@ def _bsp_scratch():
         np.empty(BSP_MAX_DEPTH, dtype=np.int64),
         np.empty(BSP_MAX_DEPTH),
         np.empty(BSP_MAX_DEPTH),
+        np.empty(BSP_MAX_DEPTH, dtype=np.int64),
         np.empty((BSP_MAX_DEPTH, 4)),
     )
 
@@ -816,9 +866,10 @@ def collide_constrain_bsp(
 ) -> int:  # fmt: skip
     """The post-step stages with a BSP collider, one strand at a time in one pass: root
     to tip, each vertex, once its parent is final, alternates up to ``iterations`` times
-    between the push-out of :func:`collide_bsp` and the follow-the-leader length step
-    (``constraints.follow_leader``; none when ``length_tolerance`` is 0), ending on the
-    length step and stopping as soon as both hold; then v += (x - x_before) * inv_h and
+    between a push-out (as :func:`collide_bsp`'s, but first back through the face it came
+    in by: `_push_bsp`) and a length step that knows the contact (`sim.kernels.sweep`;
+    none when ``length_tolerance`` is 0), ending on the length step and stopping as soon
+    as both hold; then v += (x - x_before) * inv_h and
     the non-finite flag (``constraints.finish_strands``). Whole-strand rounds
     (:func:`collide_bsp`, then tests/reference/rounds.py) do the same stages, but
     test every moved vertex again in every round.
@@ -844,7 +895,7 @@ def collide_constrain_bsp(
     return _collide_constrain(
         (node_plane, node_front, node_back, cell_origin, cell_inv_size, cell_node, directions,
          margin), strand_offsets, partition_strand_offsets, vertex_inv_mass,
-        segment_rest_length, base_rot, base_pos, iterations, length_tolerance, inv_h,
+        segment_rest_length, base_rot, base_pos, iterations, length_tolerance, margin, inv_h,
         vertex_pos, vertex_vel, out_depth, out_count, out_bad,
     )  # fmt: skip
 

@@ -229,23 +229,27 @@ def _shallow_point(y0, y1, y2, ia0, ia1, ia2, g):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _push_ellipsoid(collider, scratch, y0, y1, y2, it):
+def _push_ellipsoid(collider, scratch, y0, y1, y2, it, p0, p1, p2):
     """The push-out of the sweep (sim.kernels.sweep) for the local point y: none if it is
     outside the expanded ellipsoid (after a first push, outside by less than CONTACT_SLOP
     counts as outside: a length step leaves it so), else to the closest point (a shallow
     one along the normal, `_shallow_point`) or, with ``closest`` False, along the ray from
-    the centre."""
+    the centre; the contact normal is the expanded ellipsoid's there. (The parent p is not
+    needed: the surface is convex, so the closest point is on the parent's side.)"""
     a0, a1, a2, ia0, ia1, ia2, g_slop, closest = collider
     g = _square(y0 * ia0) + _square(y1 * ia1) + _square(y2 * ia2)
     if not g < (1.0 if it == 0 else g_slop):
-        return False, 0.0, y0, y1, y2
+        return False, 0.0, y0, y1, y2, 0.0, 0.0, 0.0
     if closest:
         x0, x1, x2 = _shallow_point(y0, y1, y2, ia0, ia1, ia2, g)
         if x0 != x0:  # NaN: not shallow
             x0, x1, x2 = closest_point_on_ellipsoid(y0, y1, y2, a0, a1, a2)
     else:
         x0, x1, x2 = _radial_point(y0, y1, y2, a0, a1, a2, g)
-    return True, math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2)), x0, x1, x2
+    n0, n1, n2 = x0 * ia0 * ia0, x1 * ia1 * ia1, x2 * ia2 * ia2
+    n = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    moved = math.sqrt(_square(x0 - y0) + _square(x1 - y1) + _square(x2 - y2))
+    return True, moved, x0, x1, x2, n0 / n, n1 / n, n2 / n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -320,7 +324,7 @@ def collide_constrain_ellipsoid(
     return _collide_constrain(
         _ellipsoid(semi_axes, margin, True), strand_offsets, partition_strand_offsets,
         vertex_inv_mass, segment_rest_length, base_rot, base_pos, iterations,
-        length_tolerance, inv_h, vertex_pos, vertex_vel, out_depth, out_count, out_bad,
+        length_tolerance, margin, inv_h, vertex_pos, vertex_vel, out_depth, out_count, out_bad,
     )  # fmt: skip
 
 

@@ -868,9 +868,10 @@ def sdf_sample(
 @njit(cache=True, nogil=True, error_model="numpy")
 def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin):
     """(x, y, z) moved out to the level set phi = margin by Newton steps along the
-    normalised gradient."""
+    normalised gradient, and the last gradient's direction (0 if it took no step)."""
     h = 0.5 * sdf_spacing  # central-difference step of the interpolant's gradient
     tol = _PUSH_TOLERANCE * sdf_spacing
+    nx, ny, nz = 0.0, 0.0, 0.0
     for _ in range(_PUSH_ITERATIONS):
         phi = sdf_sample(sdf_origin, sdf_spacing, sdf_values, x, y, z)
         if phi >= margin - tol:
@@ -887,17 +888,20 @@ def _sdf_push(sdf_origin, sdf_spacing, sdf_values, x, y, z, margin):
         g = np.sqrt(gx * gx + gy * gy + gz * gz)
         if g <= 0.0:
             break  # flat spot (e.g. a medial plane): no direction to go
+        nx, ny, nz = gx / g, gy / g, gz / g
         step = (margin - phi) / g
         x += step * gx
         y += step * gy
         z += step * gz
-    return x, y, z
+    return x, y, z, nx, ny, nz
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _push_sdf(collider, scratch, lx, ly, lz, it):
+def _push_sdf(collider, scratch, lx, ly, lz, it, px, py, pz):
     """The push-out of the sweep (sim.kernels.sweep) for the local point l: none outside
-    the grid box or where phi >= margin, else `_sdf_push` (counted if it moved)."""
+    the grid box or where phi >= margin, else `_sdf_push` (counted if it moved), whose
+    last gradient is the contact normal. (The parent p is not used: the push follows the
+    field's gradient, which leads to the nearest surface.)"""
     sdf_origin, sdf_spacing, sdf_values, margin, hi_x, hi_y, hi_z = collider
     if not (
         sdf_origin[0] <= lx <= hi_x
@@ -905,11 +909,11 @@ def _push_sdf(collider, scratch, lx, ly, lz, it):
         and sdf_origin[2] <= lz <= hi_z
         and sdf_sample(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz) < margin
     ):
-        return False, 0.0, lx, ly, lz
-    x, y, z = _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin)
+        return False, 0.0, lx, ly, lz, 0.0, 0.0, 0.0
+    x, y, z, nx, ny, nz = _sdf_push(sdf_origin, sdf_spacing, sdf_values, lx, ly, lz, margin)
     dx, dy, dz = x - lx, y - ly, z - lz
     moved = np.sqrt(dx * dx + dy * dy + dz * dz)
-    return moved > 0.0, moved, x, y, z
+    return moved > 0.0, moved, x, y, z, nx, ny, nz
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -943,8 +947,8 @@ def collide_constrain_sdf(
     grid = _sdf(sdf_origin, sdf_spacing, sdf_values, margin)
     return _collide_constrain(
         grid, strand_offsets, partition_strand_offsets, vertex_inv_mass, segment_rest_length,
-        base_rot, base_pos, iterations, length_tolerance, inv_h, vertex_pos, vertex_vel,
-        out_depth, out_count, out_bad,
+        base_rot, base_pos, iterations, length_tolerance, margin, inv_h, vertex_pos,
+        vertex_vel, out_depth, out_count, out_bad,
     )  # fmt: skip
 
 

@@ -2,12 +2,15 @@
 
 A collider gives its push-out as an njit function of a point in the base frame,
 
-    push(collider, scratch, x, y, z, it) -> (pushed, moved, x', y', z')
+    push(collider, scratch, x, y, z, it, px, py, pz) -> (pushed, moved, x', y', z', nx, ny, nz)
 
 with ``collider`` a tuple of its data (scalars and arrays), ``scratch`` what
 ``new_scratch()`` made for the partition, (x, y, z) [m] the vertex taken into the base
-frame, ``it`` the push's index at that vertex (0: the first), and the result the vertex's
-new place [m] and the length of the push [m] if ``pushed`` (else the point as given).
+frame, ``it`` the push's index at that vertex (0: the first), (px, py, pz) its parent
+vertex in the base frame (NaN where the sweep has none: a push may use it to leave
+through the surface the segment came in by), and the result the vertex's new place [m],
+the length of the push [m] and the outward unit normal of the surface it was pushed out
+of, at the new place (the contact plane), if ``pushed`` (else the point as given).
 :func:`make_collider_kernels` specialises the sweep and its two parallel drivers on one
 push at compile time: the push is a constant of their closure, called directly (and, with
 ``inline="always"``, written into the loop), so the loop is what a sweep written out for
@@ -29,7 +32,13 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 
-from sim.kernels.constraints import finish_strands, follow_leader, next_parent
+from sim.kernels.constraints import (
+    contact_corner,
+    contact_length,
+    finish_strands,
+    follow_leader,
+    next_parent,
+)
 
 __all__ = ["make_collider_kernels", "make_sweep", "no_scratch"]
 
@@ -45,8 +54,8 @@ def make_sweep(push: Callable[..., Any]) -> Callable[..., Any]:
 
     @njit(nogil=True, error_model="numpy")
     def sweep(
-        collider, scratch, vertex_pos, vertex_inv_mass, rest_length, tolerance, offsets,
-        first, last, iterations, base_rot, base_pos,
+        collider, scratch, vertex_pos, vertex_vel, h, vertex_inv_mass, rest_length, tolerance,
+        offsets, first, last, iterations, margin, base_rot, base_pos,
     ):  # fmt: skip  # outputs: vertex_pos (rows offsets[first] .. offsets[last] - 1)
         """Push-out and length steps for the vertex ranges offsets[s]..offsets[s+1]-1 of
         s in first..last-1: returns (largest push [m], pushes).
@@ -54,13 +63,15 @@ def make_sweep(push: Callable[..., Any]) -> Callable[..., Any]:
         With ``tolerance`` 0 each free vertex (inv_mass > 0) is pushed out once.
         Otherwise each range is one strand, swept root to tip: each vertex, once its
         parent is final, alternates up to ``iterations`` times between the push-out and
-        the follow-the-leader length step (`constraints.follow_leader`), ending on the
-        length step and stopping as soon as both hold, as the whole-strand rounds (push
-        every vertex, then project every segment, tests/reference/rounds.py) do, but with
-        the parent already settled. The frame change and the position reads are written
-        out in the loop: a call with array arguments costs more than the work of most
-        vertices. Local point = base_rot.T @ (x - base_pos), back by base_rot @ local +
-        base_pos."""
+        a length step, ending on the length step and stopping as soon as both hold, as
+        the whole-strand rounds (push every vertex, then project every segment,
+        tests/reference/rounds.py) do, but with the parent already settled. The length
+        step after a push knows the contact (`constraints.contact_length`: the child
+        slides along the contact plane to its length bound where follow-the-leader would
+        pull it back in); without a push it is follow-the-leader. The frame change and
+        the position reads are written out in the loop: a call with array arguments costs
+        more than the work of most vertices. Local point = base_rot.T @ (x - base_pos),
+        back by base_rot @ local + base_pos."""
         p0, p1, p2 = base_pos[0], base_pos[1], base_pos[2]
         r00, r01, r02 = base_rot[0, 0], base_rot[0, 1], base_rot[0, 2]
         r10, r11, r12 = base_rot[1, 0], base_rot[1, 1], base_rot[1, 2]
@@ -74,15 +85,36 @@ def make_sweep(push: Callable[..., Any]) -> Callable[..., Any]:
             jx, jy, jz = vertex_pos[a, 0], vertex_pos[a, 1], vertex_pos[a, 2]  # the parent
             for v in range(a, offsets[s + 1]):
                 free = vertex_inv_mass[v] > 0.0
+                # where the vertex came from, in the base frame: before the step
+                # (x - h v) for the first push, the parent for the pushes after a length
+                # step (none at the root or without lengths)
+                k0, k1, k2 = np.nan, np.nan, np.nan
+                m0, m1, m2 = np.nan, np.nan, np.nan
+                if free and lengths and v > a:
+                    w0, w1, w2 = jx - p0, jy - p1, jz - p2
+                    k0 = r00 * w0 + r10 * w1 + r20 * w2
+                    k1 = r01 * w0 + r11 * w1 + r21 * w2
+                    k2 = r02 * w0 + r12 * w1 + r22 * w2
+                    w0 = vertex_pos[v, 0] - h * vertex_vel[v, 0] - p0
+                    w1 = vertex_pos[v, 1] - h * vertex_vel[v, 1] - p1
+                    w2 = vertex_pos[v, 2] - h * vertex_vel[v, 2] - p2
+                    m0 = r00 * w0 + r10 * w1 + r20 * w2
+                    m1 = r01 * w0 + r11 * w1 + r21 * w2
+                    m2 = r02 * w0 + r12 * w1 + r22 * w2
+                earlier = False  # a contact plane of this vertex's earlier push: c, u
+                c0, c1, c2, u0, u1, u2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
                 for it in range(iterations):
                     pushed = False
+                    if it > 0:
+                        m0, m1, m2 = k0, k1, k2
                     if free:
                         w0 = np.float64(vertex_pos[v, 0]) - p0
                         w1 = np.float64(vertex_pos[v, 1]) - p1
                         w2 = np.float64(vertex_pos[v, 2]) - p2
-                        pushed, moved, x0, x1, x2 = push(
+                        pushed, moved, x0, x1, x2, n0, n1, n2 = push(
                             collider, scratch, r00 * w0 + r10 * w1 + r20 * w2,
                             r01 * w0 + r11 * w1 + r21 * w2, r02 * w0 + r12 * w1 + r22 * w2, it,
+                            m0, m1, m2,
                         )  # fmt: skip
                         if pushed:
                             vertex_pos[v, 0] = r00 * x0 + r01 * x1 + r02 * x2 + p0
@@ -92,10 +124,30 @@ def make_sweep(push: Callable[..., Any]) -> Callable[..., Any]:
                             count += 1
                     if v == a or not lengths or (it > 0 and not pushed):
                         break
-                    go, x0, x1, x2 = follow_leader(
-                        rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz,
-                        vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2],
-                    )  # fmt: skip
+                    if pushed:
+                        # the contact plane in the world: through the new place, normal w
+                        w0 = r00 * n0 + r01 * n1 + r02 * n2
+                        w1 = r10 * n0 + r11 * n1 + r12 * n2
+                        w2 = r20 * n0 + r21 * n1 + r22 * n2
+                        y0, y1, y2 = vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2]
+                        if earlier and u0 * w0 + u1 * w1 + u2 * w2 < 1.0 - 1e-9:
+                            go = True
+                            x0, x1, x2 = contact_corner(
+                                rest_length[v - 1], tolerance, margin, jx, jy, jz, y0, y1, y2,
+                                c0, c1, c2, u0, u1, u2, w0, w1, w2,
+                            )  # fmt: skip
+                        else:
+                            go, x0, x1, x2 = contact_length(
+                                rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz, y0, y1,
+                                y2, w0, w1, w2,
+                            )  # fmt: skip
+                        earlier = True
+                        c0, c1, c2, u0, u1, u2 = y0, y1, y2, w0, w1, w2
+                    else:
+                        go, x0, x1, x2 = follow_leader(
+                            rest_length[v - 1], tolerance, qx, qy, qz, jx, jy, jz,
+                            vertex_pos[v, 0], vertex_pos[v, 1], vertex_pos[v, 2],
+                        )  # fmt: skip
                     if not go:
                         break
                     vertex_pos[v, 0] = x0
@@ -120,7 +172,7 @@ def make_collider_kernels(
     base_pos, out_depth, out_count) pushes every free vertex out once.
 
     collide_constrain(collider, strand_offsets, partition_strand_offsets, vertex_inv_mass,
-    segment_rest_length, base_rot, base_pos, iterations, length_tolerance, inv_h,
+    segment_rest_length, base_rot, base_pos, iterations, length_tolerance, margin, inv_h,
     vertex_pos, vertex_vel, out_depth, out_count, out_bad) is the post-step stages, one
     strand at a time in one pass: the sweep with length steps, then
     v += (x - x_before) * inv_h and the non-finite flag (`constraints.finish_strands`);
@@ -138,8 +190,8 @@ def make_collider_kernels(
         no_lengths = np.empty(0)
         for p in prange(partition_vertex_offsets.shape[0] - 1):
             depth, count = sweep(
-                collider, new_scratch(), vertex_pos, vertex_inv_mass, no_lengths, 0.0,
-                partition_vertex_offsets, p, p + 1, 1, base_rot, base_pos,
+                collider, new_scratch(), vertex_pos, vertex_pos, 0.0, vertex_inv_mass, no_lengths,
+                0.0, partition_vertex_offsets, p, p + 1, 1, 0.0, base_rot, base_pos,
             )  # fmt: skip
             out_depth[p] = depth
             out_count[p] = count
@@ -147,7 +199,7 @@ def make_collider_kernels(
     @njit(nogil=True, error_model="numpy", parallel=True)
     def collide_constrain(
         collider, strand_offsets, partition_strand_offsets, vertex_inv_mass,
-        segment_rest_length, base_rot, base_pos, iterations, length_tolerance, inv_h,
+        segment_rest_length, base_rot, base_pos, iterations, length_tolerance, margin, inv_h,
         vertex_pos, vertex_vel, out_depth, out_count, out_bad,
     ):  # fmt: skip  # outputs: vertex_pos, vertex_vel, out_depth, out_count, out_bad
         bad_count = 0
@@ -157,8 +209,9 @@ def make_collider_kernels(
             scratch = new_scratch()
             before = vertex_pos[strand_offsets[first] : strand_offsets[last]].copy()
             depth, count = sweep(
-                collider, scratch, vertex_pos, vertex_inv_mass, segment_rest_length,
-                length_tolerance, strand_offsets, first, last, iterations, base_rot, base_pos,
+                collider, scratch, vertex_pos, vertex_vel, 1.0 / inv_h, vertex_inv_mass,
+                segment_rest_length, length_tolerance, strand_offsets, first, last, iterations,
+                margin, base_rot, base_pos,
             )  # fmt: skip
             bad_count += finish_strands(
                 strand_offsets, first, last, vertex_pos, vertex_vel, before, inv_h, out_bad

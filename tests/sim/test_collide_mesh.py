@@ -20,7 +20,9 @@ Stated tolerances (measured values in brackets, seed fixed):
   > 95 % of the outside points in a box 3 cm larger than the body [99.0 %]; collision
   with it equals collision without it bit for bit.
 - collide_constrain_bsp's one-pass sweep holds both constraints, corrects the velocity
-  and flags the non-finite strand, for any partitions (float32 and float64).
+  and flags the non-finite strand, for any partitions (float32 and float64); it leaves
+  fewer vertices inside than whole-strand rounds [56 against 61], the deepest under half
+  as deep [1.31 against 3.66 mm; 3.11 mm before its contact knew the segment].
 """
 
 from __future__ import annotations
@@ -497,8 +499,8 @@ def test_collide_constrain_bsp_sweep_holds_both_constraints(tree, tri_bunny, dty
     """The one-pass sweep on strands bent into the body: every segment within 1 % of its
     rest length, the free vertices outside (or as far out as whole-strand rounds get
     them), v += (x - x_before) / h, the NaN strand flagged; the same for any partitions;
-    and close to whole-strand rounds (collide_bsp, then constrain_lengths) where those
-    end outside."""
+    and fewer vertices inside than whole-strand rounds (collide_bsp, then
+    constrain_lengths) leave, the deepest less than half as deep."""
     pos0, offsets, rest = _strands_through(tri_bunny, 120, 14, seed=31)
     pos0 = pos0.astype(dtype)
     pos0[5 * 14 + 3, 1] = np.nan  # a non-finite strand is flagged, not pushed
@@ -545,10 +547,14 @@ def test_collide_constrain_bsp_sweep_holds_both_constraints(tree, tri_bunny, dty
     local = lambda p: (p.astype(np.float64) - base) @ rot  # noqa: E731
     inside_sweep = _classify(tree, local(y[good]))
     inside_rounds = _classify(tree, local(x[good]))
-    assert inside_sweep.sum() <= inside_rounds.sum() + 2, (inside_sweep.sum(), inside_rounds.sum())
     expected = vel0.astype(np.float64) + (y - world0).astype(np.float64) * inv_h
     rtol = 1e-15 if dtype == np.float64 else 2e-7
     np.testing.assert_allclose(w[good], expected[good], rtol=rtol, atol=1e-12)
-    both_out = ~inside_sweep & ~inside_rounds
-    diff = np.linalg.norm((y[good] - x[good]).astype(np.float64), axis=1)[both_out]
-    assert np.mean(diff < 1e-6) > 0.9  # the same place, but where deep tips take other paths
+    # the contact that knows the segment (constraints.contact_length, the push back along
+    # it) leaves fewer vertices inside than the rounds, and the deepest less deep
+    deep = lambda p, inside: (  # noqa: E731
+        trimesh.proximity.closest_point(tri_bunny, local(p)[inside])[1] if inside.any() else [0]
+    )
+    assert inside_sweep.sum() < inside_rounds.sum()  # [56 against 61; 60 before it]
+    ours, theirs = max(deep(y[good], inside_sweep)), max(deep(x[good], inside_rounds))
+    assert ours < 0.5 * theirs, (ours, theirs)  # [1.31, 3.66 mm; 3.11 mm before]
