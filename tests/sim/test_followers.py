@@ -140,7 +140,7 @@ def test_followers_leave_the_guides_and_the_frame_alone() -> None:
 
 @pytest.mark.parametrize(
     ("name", "followers", "strands", "seconds"),
-    [("head", 4, 400, 2.0), ("penguin", 4, None, 2.0), ("sintel", 4, None, 1.0)],
+    [("head", 4, 400, 2.0), ("penguin", 4, None, 2.0), ("sintel", 4, None, 2.0)],
 )
 def test_no_follower_vertex_inside_the_collider(
     name: str, followers: int, strands: int | None, seconds: float
