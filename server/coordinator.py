@@ -199,6 +199,12 @@ class SimulationDistributed:
         return self.local.control
 
     @property
+    def followers(self) -> Any:
+        """The scene's followers (sim.followers.Followers, or None): `info` carries their
+        binding, and subscribers rebuild them from the assembled frames of guides."""
+        return self.local.followers
+
+    @property
     def frame_dt(self) -> float:
         return self.local.frame_dt
 

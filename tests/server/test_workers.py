@@ -543,3 +543,26 @@ def test_checkpoints_advance_and_a_fresh_worker_resumes_from_the_latest(
     for got, want in zip(frames[back:], expected[back:], strict=True):
         assert got.index == want.index
         assert got.positions.tobytes() == want.positions.tobytes(), got.index
+
+
+def test_coordinator_info_carries_the_followers() -> None:
+    """With [hair] followers the coordinator's `info` carries their binding (the workers'
+    frames are the guides alone), so a view draws them with --workers too."""
+    from dataclasses import replace
+
+    from server.loop import info_json
+    from sim.followers import followers_from_info
+
+    spec = load_scene("head")
+    spec = replace(spec.with_hair(followers=2), base=replace(spec.base, strand_count=40))
+    session = open_session(listen=[f"tcp/127.0.0.1:{_free_port()}"])
+    try:
+        coordinator = SimulationDistributed(spec, session, name="fol")
+        info = info_json(coordinator, name="fol")
+        coordinator.close()
+    finally:
+        session.close()
+    assert info["guides"] == 40 and info["drawn_strands"] == 120
+    followers, why = followers_from_info(info)
+    assert why is None and followers is not None
+    assert followers.binding.follower_count == 80
