@@ -5,15 +5,17 @@ bytes of a frame and of `info`, and the README pictures of the head with and wit
     uv run python -m bench.bench_followers --pictures DIR   (docs/img/followers_{0,8}.png)
 
 Part 1, in one run on the shipped head scene (2,000 guides x 25 masses, followers = 9):
-after 1 s of gusts to settle, each of FRAMES frames is stepped and timed (the whole
-`Simulation.step_frame`, which includes the follower stage), and the follower stage is
-timed apart in its two halves (the interpolation kernel, then the collider's push-out,
-wall time and the process's CPU time), at 1 and 2 Numba threads; medians. The same scene with followers = 0 is timed alike, and
+after 1 s of gusts to settle, each of FRAMES frames is stepped and timed
+(`Simulation.step_frame`: the guides), then its followers (`Simulation.follower_pos`,
+the follower stage, timed by the simulation), and the stage again in its two halves (the
+interpolation kernel, then the collider's push-out, wall time and the process's CPU
+time), at 1 and 2 Numba threads; medians. The same scene with followers = 0 is timed alike, and
 both frames are encoded (float32 wire) to compare their sizes; `info` is measured as
 JSON bytes.
 
-Part 2, the real `server.loop.Loop` on the shipped head for SECONDS: frames per second
-against its 60 Hz target, late frames, ms a frame and the follower stage's ms.
+Part 2, the real `server.loop.Loop` on the shipped head for SECONDS (no view: it
+publishes guides and computes no followers): frames per second against its 60 Hz
+target, late frames, ms a frame.
 
 --pictures: the head after 2 s of gusts with 0 and 8 followers per guide, drawn by the
 real `web.app.View` at full detail (its level pinned at 0) in headless chromium
@@ -88,6 +90,7 @@ def measure_engine(frames: int) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 with_f.step_frame()
                 frame_s.append(time.perf_counter() - t0)
+                assert with_f.follower_pos is not None  # stage 5, timed by the simulation
                 follow_s.append(with_f.stats.follower_seconds)
                 c0 = time.process_time()
                 a, p = _halves(with_f)
@@ -105,7 +108,8 @@ def measure_engine(frames: int) -> dict[str, Any]:
                 # the process's CPU time over both halves (all threads): wall time above it
                 # is time the other jobs on the machine took
                 "cpu_ms_followers": 1e3 * float(np.median(cpu_s)),
-                "followers_share_of_frame": float(np.median(np.divide(follow_s, frame_s))),
+                # the stage over the frame and the stage together (a drawn frame's cost)
+                "followers_share": float(np.median(np.divide(follow_s, np.add(frame_s, follow_s)))),
                 "ms_frame_without_followers": 1e3 * float(np.median(plain_s)),
             }
     finally:
@@ -134,8 +138,7 @@ def measure_loop(seconds: float) -> dict[str, Any]:
         end = t0 + seconds
         while time.perf_counter() < end:
             time.sleep(0.5)
-            s = loop.stats()
-            ms.append((s["ms_per_frame"], s.get("ms_followers", 0.0)))
+            ms.append(loop.stats()["ms_per_frame"])
         f1, l1, t1 = loop.frames, loop.late_frames, time.perf_counter()
     finally:
         loop.stop()
@@ -144,8 +147,7 @@ def measure_loop(seconds: float) -> dict[str, Any]:
         "fps": (f1 - f0) / (t1 - t0),
         "target_fps": 1.0 / loop.period,
         "late_frames": l1 - l0,
-        "ms_per_frame_median": float(np.median([a for a, _ in ms])),
-        "ms_followers_median": float(np.median([b for _, b in ms])),
+        "ms_per_frame_median": float(np.median(ms)),
     }
 
 

@@ -588,7 +588,7 @@ class Loop:
         wall second; < 1 when the loop cannot keep up), ms_per_frame (wall time of one
         frame's substeps), ms_per_step (per solver step), ms_publish (median wall time of a
         frame's encoding and hand-over to the sinks), strands, vertices (with [hair]
-        followers also guides, drawn_strands, ms_followers), max_stretch
+        followers also guides, drawn_strands), max_stretch
         (largest |l/L - 1|), max_speed [m/s], max_penetration [m], solver_residual (an
         iterating solver's: Simulation.measure; all measured every `measure_interval`), resets (non-finite strand resets), frame (index), time
         (simulated [s]), paused, dropped_frames (by all sinks), frames_published,
@@ -678,17 +678,13 @@ class Loop:
 
 
 def _follower_stats(sim: Any) -> dict[str, Any]:
-    """guides, drawn_strands and ms_followers (the last frame's follower stage) of a
-    simulation with [hair] followers; nothing without."""
+    """guides and drawn_strands of a simulation with [hair] followers; nothing without
+    (the loop publishes guides: the followers are drawn by whoever rebuilds them)."""
     followers = getattr(sim, "followers", None)
     if followers is None:
         return {}
     S = int(sim.model.strand_count)
-    return {
-        "guides": S,
-        "drawn_strands": S + followers.binding.follower_count,
-        "ms_followers": 1e3 * float(sim.stats.follower_seconds),
-    }
+    return {"guides": S, "drawn_strands": S + followers.binding.follower_count}
 
 
 @dataclasses.dataclass

@@ -19,9 +19,11 @@ Stage order of a frame (written down once):
        each of the ellipsoid, the BSP and the SDF): again the same stages. Without a
        collider and with the base at rest, the solver runs every substep of a strand
        (b, c, d each time) in one pass while the strand is in cache.
-    4. with [hair] followers: the follower strands from the guides (sim/followers.py;
-       drawn, never simulated: the frame carries the guides alone)
-    5. Frame(index, time, positions)
+    4. Frame(index, time, positions): the guides
+    5. with [hair] followers, where they are asked for (`follower_pos`, `measure`): the
+       follower strands from the frame's guides (sim/followers.py; drawn, never
+       simulated), once per frame; a view rebuilds its own from the frames before its
+       splines, so a loop that only publishes frames never pays for them
 """
 
 from __future__ import annotations
@@ -84,8 +86,7 @@ class StepStats:
     wall_seconds: float = 0.0  # wall time of all frames
     collide_seconds: float = 0.0  # of which collision and length projection
     interaction_seconds: float = 0.0  # of which the hair-hair stage (sim/interaction.py)
-    follower_seconds: float = 0.0  # wall time of the last frame's follower stage
-    follower_wall_seconds: float = 0.0  # ... of all frames' follower stages
+    follower_seconds: float = 0.0  # wall time of the follower stage, the last time it ran
     warnings: list[str] = field(default_factory=list)
 
 
@@ -163,6 +164,7 @@ class Simulation:
         self._seq = 0  # the last sequence number given to a submitted edit
         self._seq_lock = threading.Lock()
         self._modes = gust_modes(spec.wind.seed, spec.wind.gust_length, spec.wind.gust_period)
+        self._instant = 0  # raised whenever the positions may have changed (follower_pos)
         self._set_model(self.model)
         self.stats.warnings.extend(spec.warnings)
         self.stats.warnings.extend(self.base.warnings)
@@ -202,21 +204,23 @@ class Simulation:
         self.followers = None if binding is None else Followers(
             binding, m.strand_offsets, m.partition_strand_offsets, self.base.collider, m.dtype
         )  # fmt: skip
+        self._followed: tuple[int, int] | None = None  # the instant they were computed at
 
     @property
     def follower_pos(self) -> np.ndarray | None:
-        """[m] (V_f, 3) the followers of the last frame, world frame (None: no followers)."""
-        return None if self.followers is None else self.followers.positions
-
-    def _follow(self) -> None:
-        """Stage 4: the followers from the current guides."""
+        """[m] (V_f, 3) the followers of the current instant (stage 5), world frame,
+        computed on the first ask after a frame; None without followers. The array is
+        reused: copy it to keep it."""
         if self.followers is None:
-            return
-        t0 = time.perf_counter()
+            return None
         st = self.state
-        self.followers.compute(st.vertex_pos, st.base_pos, st.base_quat)
-        self.stats.follower_seconds = time.perf_counter() - t0
-        self.stats.follower_wall_seconds += self.stats.follower_seconds
+        key = (id(st), self._instant)
+        if key != self._followed:
+            t0 = time.perf_counter()
+            self.followers.compute(st.vertex_pos, st.base_pos, st.base_quat)
+            self.stats.follower_seconds = time.perf_counter() - t0
+            self._followed = key
+        return self.followers.positions
 
     def _push_roots_out(self) -> list[str]:
         """Roots that start inside the collision surface are moved out (with their
@@ -392,6 +396,7 @@ class Simulation:
         t = self.state.time
         self.state = rest_state(self.model, self.state.base_pos, self.state.base_quat)
         self.state.time = t
+        self._instant += 1
 
     # -- stepping -----------------------------------------------------------------------
     def _target_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -409,7 +414,6 @@ class Simulation:
                 self._pending_frames -= 1
             self.advance(self.spec.simulation.substeps)
             self.frame_index += 1
-        self._follow()
         return self.frame(edits=applied)
 
     def frame(self, *, edits: tuple[AppliedEdit, ...] = ()) -> Frame:
@@ -508,6 +512,7 @@ class Simulation:
         dt_wall = time.perf_counter() - t0
         self.stats.step_seconds = dt_wall
         self.stats.wall_seconds += dt_wall
+        self._instant += 1
 
     @staticmethod
     def _pose_key(p: np.ndarray, q: np.ndarray) -> bytes:
@@ -565,10 +570,10 @@ class Simulation:
         self.advance(1)
         for _ in range(frames):
             self.advance(self.spec.simulation.substeps)
-        self._follow()
         self.measure()
         warning = self.probe_warning(self.stats.max_solver_residual, frames * self.frame_dt)
         self.state, self.stats = saved, stats  # a State's copy is all a step carries over
+        self._instant += 1
         if warning is not None:
             log.warning("%s", warning)
             self.stats.warnings.append(warning)
@@ -632,7 +637,7 @@ class Simulation:
         frame's steps of what its last iteration left (Solver.residual); with [interaction] also
         max_density and target_density [kg/m^3] (the grid's largest node density in the
         last step, and the target); with [hair] followers follower_max_penetration [m],
-        measured alike on the last frame's followers."""
+        measured alike on the followers of this instant (`follower_pos`)."""
         m, st = self.model, self.state
         measure_strands(
             m.strand_offsets, m.partition_strand_offsets, m.segment_rest_length,
@@ -651,10 +656,11 @@ class Simulation:
                 "sdf_resolution": fit.resolution,
                 "sdf_spacing": fit.grid.spacing,
             }
-        if self.followers is not None:
+        follower_pos = self.follower_pos
+        if self.followers is not None and follower_pos is not None:
             f = self.followers
             out["follower_max_penetration"] = self._penetration(
-                f.positions, f.inv_mass, f.binding.partition_vertex_offsets
+                follower_pos, f.inv_mass, f.binding.partition_vertex_offsets
             )
         out = {
             "max_stretch": float(self._stretch.max()),

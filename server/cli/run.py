@@ -99,15 +99,15 @@ def _run_stats(sim: Any, frame_count: int, *, wall: float, build_s: float) -> di
 
 
 def _followers(sim: Any) -> dict[str, Any]:
-    """With [hair] followers: guides, drawn_strands and the follower stage's mean wall
-    time a frame [s] (follower_s_per_frame)."""
+    """With [hair] followers: guides, drawn_strands and the wall time [s] of the follower
+    stage on the last frame (follower_s; `measure` ran it)."""
     if sim.followers is None:
         return {}
     S = sim.model.strand_count
     return {
         "guides": S,
         "drawn_strands": S + sim.followers.binding.follower_count,
-        "follower_s_per_frame": sim.stats.follower_wall_seconds / max(sim.stats.frames, 1),
+        "follower_s": sim.stats.follower_seconds,
     }
 
 

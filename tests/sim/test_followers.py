@@ -129,8 +129,17 @@ def test_followers_leave_the_guides_and_the_frame_alone() -> None:
     assert b.follower_count == 800 and b.vertex_count == 800 * 25
     for _ in range(10):
         a, c = with_f.step_frame(), without.step_frame()
+        assert with_f.follower_pos is not None  # asked each frame: the guides are the same
     assert a.positions.shape == c.positions.shape
     assert a.positions.tobytes() == c.positions.tobytes()
+    # computed once an instant: asked again, the same array, not recomputed
+    seconds = with_f.stats.follower_seconds
+    with_f.stats.follower_seconds = -1.0
+    assert with_f.follower_pos is with_f.followers.positions
+    assert with_f.stats.follower_seconds == -1.0
+    with_f.stats.follower_seconds = seconds
+    with_f.reset()  # a new instant: computed again, for the rest shape
+    assert with_f.follower_pos is not None and with_f.stats.follower_seconds >= 0.0
     # the stage ran: each follower root sits at its own root on the head
     R = quat_to_matrix(with_f.state.base_quat)
     roots = with_f.follower_pos[b.strand_offsets[:-1]]
@@ -155,7 +164,7 @@ def test_no_follower_vertex_inside_the_collider(
     pushed = 0
     for i in range(frames):
         sim.step_frame()
-        assert sim.followers is not None
+        assert sim.followers is not None and sim.follower_pos is not None  # stage 5 runs
         pushed += int(sim.followers.push_count.sum())
         if i % 10 == 9:
             deepest = max(deepest, sim.measure()["follower_max_penetration"])
