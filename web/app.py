@@ -42,7 +42,6 @@ import viser
 
 from server.commands import parse_command
 from sim.control import EditError
-from sim.followers import Followers, followers_from_info
 from sim.frame import Frame
 from web.base_mesh import (
     add_base_meshes,
@@ -54,6 +53,7 @@ from web.base_mesh import (
 )
 from web.controls import Controls
 from web.draw import HairLevels, Shading
+from web.followers import DrawnFollowers
 from web.pages import DetailPolicy, Page
 from web.sender import REBUILD_KEYS, CommandSender
 from web.settings import apply_edit_to_settings, read_settings
@@ -216,18 +216,10 @@ class View:
         self._last_shade = -1e9
         self._draw_errors = 0
         self._frames_carry_pose = False  # wire version 2 frames carry the base pose
-        # followers (sim.followers), rebuilt here from info and each frame's guides; the
-        # page's follower control picks how many per guide are drawn (None: all)
-        self._followers: Followers | None = None
-        self.follower_note: str | None = None  # why a scene's followers are not drawn
-        self._follower_count: int | None = None
+        self.followers = DrawnFollowers({})  # drawn from info and each frame's guides
         self._layout_stale = threading.Event()  # the follower count changed
         self._follower_slider: Any = None
         self._guide_vertices = 0
-        self._follower_index: np.ndarray | None = None  # drawn follower vertices (a subset)
-        self._drawn_pos = np.zeros((0, 3), dtype=np.float32)
-        self._drawn_key: tuple[int, int] = (-1, -2)  # (layout id, frame index) of _drawn_pos
-        self.follower_seconds = 0.0  # [s] the last frame's follower rebuild
 
     def _add_panel(self, info: dict[str, Any]) -> None:
         """The controls (a replay: the timeline instead), the status line, and the hair
@@ -259,25 +251,20 @@ class View:
         self._info_seq = info.get("info_seq")
         scene = info.get("scene_name") or info.get("scene") or "scene"
         kind = "replay of " if self.replay else ""
-        note = "" if self.follower_note is None else f" ({self.follower_note})"
+        note = "" if self.followers.note is None else f" ({self.followers.note})"
         self.controls.set_status(
             f"{kind}{scene if isinstance(scene, str) else 'scene'}: "
             f"{self.levels.strand_count if self.levels else 0} strands{note}"
         )
-        if self._followers is not None:
-            per_guide = self._followers.binding.per_guide
+        if self.followers.followers is not None:
+            n = self.followers.per_guide
             with self.server.gui.add_folder("Followers", order=8):
-                self._follower_slider = self.server.gui.add_slider(
-                    "Per guide", min=0, max=per_guide, step=1, initial_value=per_guide,
+                slider = self._follower_slider = self.server.gui.add_slider(
+                    "Per guide", min=0, max=n, step=1, initial_value=n,
                     hint="drawn follower strands per simulated guide, on every page (the "
                     "view rebuilds them from the guides: the simulation is not touched)",
                 )  # fmt: skip
-            slider = self._follower_slider
-
-            @slider.on_update
-            def _(_: Any) -> None:
-                self.set_follower_count(int(slider.value))
-
+            slider.on_update(lambda _: self.set_follower_count(int(slider.value)))
         self._density_toggle: Any = None
         self._density_cloud: Any = None
         if _interaction(source) is not None:  # in-process only: a bus carries no grid
@@ -331,11 +318,11 @@ class View:
 
     def _build_hair(self, info: dict[str, Any]) -> None:
         """(Re)build the drawn strand layout of `info`: its guides and the followers its
-        binding rebuilds (`sim.followers.followers_from_info`; data missing or damaged:
-        the guides alone, and the status line says so)."""
-        self._followers, self.follower_note = followers_from_info(info)
-        if self.follower_note is not None:
-            log.warning("view: %s", self.follower_note)
+        binding rebuilds (`web.followers`; data missing or damaged: the guides alone, and
+        the status line says so)."""
+        self.followers = DrawnFollowers(info, self.followers.count)
+        if self.followers.note is not None:
+            log.warning("view: %s", self.followers.note)
         self._guide_offsets = np.asarray(info["strand_offsets"], dtype=np.int64)
         strand_count = self._guide_offsets.shape[0] - 1
         colors = as_array(info.get("colors"), np.float32, 3)
@@ -346,36 +333,17 @@ class View:
         self._guide_colors = colors
         self._guide_vertices = int(self._guide_offsets[-1])
         self._rest = self._rest_positions(info, self._guide_vertices)
-        if self._follower_slider is not None and self._followers is not None:
-            self._follower_slider.max = self._followers.binding.per_guide
+        if self._follower_slider is not None and self.followers.followers is not None:
+            self._follower_slider.max = self.followers.per_guide
         self._build_layout()
 
     def _build_layout(self) -> None:
-        """The levels of detail of the guides and the followers drawn (the first
-        `_follower_count` of each guide); the levels leave followers out before guides.
-        Each page's nodes are rebuilt with its next update, at the finest level within the
-        segments its level had."""
-        offsets, colors = self._guide_offsets, self._guide_colors
-        S = offsets.shape[0] - 1
-        self._follower_index = None
-        f = self._followers
-        if f is not None:
-            b = f.binding
-            rank = np.arange(b.follower_count) - b.guide_follower_offsets[b.guide]
-            keep = np.ones(b.follower_count, dtype=bool)
-            if self._follower_count is not None:
-                keep = rank < self._follower_count
-            counts = np.diff(b.strand_offsets)[keep]
-            offsets = np.concatenate([offsets, offsets[-1] + np.cumsum(counts)])
-            colors = np.concatenate([colors, colors[b.guide[keep]]])
-            if not keep.all():
-                starts = b.strand_offsets[:-1][keep]
-                slot = np.repeat(np.arange(len(counts)), counts)
-                first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-                self._follower_index = starts[slot] + (np.arange(int(counts.sum())) - first[slot])
+        """The levels of detail of the guides and the followers drawn (followers left out
+        first); each page's next update at the finest level within its level's segments."""
+        S = self._guide_offsets.shape[0] - 1
+        offsets, colors = self.followers.layout(self._guide_offsets, self._guide_colors)
         old = self.levels
         levels = HairLevels(offsets, colors, spline_factor=self.spline_factor, keep_first=S)
-        self._drawn_pos = np.zeros((levels.vertex_count, 3), dtype=np.float32)
         self.levels = levels
         self._layout_id += 1
         self._drawn.clear()
@@ -389,42 +357,12 @@ class View:
             page.level_changed()
 
     def set_follower_count(self, per_guide: int | None) -> None:
-        """Draw the first `per_guide` followers of each guide (None: all) from the next
-        update on; the simulation is not touched (the followers are the view's own)."""
+        """Draw the first `per_guide` followers of each guide (None: all); no command."""
         if per_guide is not None and per_guide < 0:
             raise ValueError(f"followers per guide must be >= 0, got {per_guide}")
-        self._follower_count = per_guide
+        self.followers.count = per_guide
         self._layout_stale.set()
         self._slot.wake()
-
-    def _drawn_positions(self, frame: Frame | None) -> np.ndarray:
-        """[m] (V_drawn, 3) the guides of `frame` (None: the rest positions) and, after
-        them, the followers drawn, rebuilt from those guides once per frame."""
-        guides = frame.positions if frame is not None else self._rest
-        f = self._followers
-        if f is None:
-            return guides
-        key = (self._layout_id, frame.index if frame is not None else -1)
-        if key == self._drawn_key:
-            return self._drawn_pos
-        t0 = time.perf_counter()
-        base_pos = frame.base_pos if frame is not None else None
-        base_quat = frame.base_quat if frame is not None else None
-        pos = f.compute(
-            guides,
-            np.zeros(3) if base_pos is None else base_pos,
-            np.array([1.0, 0.0, 0.0, 0.0]) if base_quat is None else base_quat,
-        )
-        out = self._drawn_pos
-        n = self._guide_vertices
-        out[:n] = guides
-        if self._follower_index is None:
-            out[n:] = pos
-        else:
-            np.take(pos, self._follower_index, axis=0, out=out[n:])
-        self._drawn_key = key
-        self.follower_seconds = time.perf_counter() - t0
-        return out
 
     @staticmethod
     def _rest_positions(info: dict[str, Any], vertex_count: int) -> np.ndarray:
@@ -599,8 +537,13 @@ class View:
         return (0, drawn[1]) if drawn is not None and drawn[0] == self._layout_id else (0, -2)
 
     def _wants(self, page: Page, index: int) -> bool:
-        """The page lacks the newest frame, or its nodes are for another level or layout."""
-        return page.frame_index != index or page.nodes_for != (self._layout_id, page.policy.level)
+        """The page lacks the newest frame, its nodes are for another level or layout, or
+        the follower count changed (a paused frame is drawn again with it)."""
+        return (
+            page.frame_index != index
+            or page.nodes_for != (self._layout_id, page.policy.level)
+            or self._layout_stale.is_set()
+        )
 
     def _yield_to_loop(self, stats: dict[str, Any]) -> None:
         """Space the hair updates out while the loop misses its frame deadlines, and close
@@ -650,7 +593,8 @@ class View:
             self._shade_epoch += 1
             self._last_shade = now
         index = frame.index if frame is not None else -1
-        positions = self._drawn_positions(frame)
+        guides = frame.positions if frame is not None else self._rest
+        positions = self.followers.positions(guides, frame, (self._layout_id, index))
         if not pages:  # unwatched: full detail, sent nowhere
             samples, _ = self._level_drawing(0, index, positions)
             self._level_colors(0, samples)

@@ -5,6 +5,7 @@ the levels of detail leave followers out before guides."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from types import SimpleNamespace
 from typing import Any
@@ -73,19 +74,27 @@ def test_followers_drawn_and_their_count_set_live(service: Any, page: Any) -> No
     view, sim = service.view, service.sim
     drawn = GUIDES * (1 + PER_GUIDE)
     assert view.levels.strand_count == drawn
-    assert view.follower_note is None
+    assert view.followers.note is None
     _wait(lambda: _page_strands(view) == drawn, 40, "the page at full detail with followers")
-    # the followers drawn are the simulation's: the view's rebuild of the newest frame it
-    # drew against the simulation's own rebuild of the same guides
-    frame = view._slot.newest
+    # the followers drawn are the simulation's: paused, the view's drawing of the newest
+    # frame against the simulation's own binding and collider on the same guides
+    assert service.loop.submit_command({"pause": True})["ok"]
+    try:
+        time.sleep(1.0)
+        frame = view._slot.newest
+        mine = view.followers
+        _wait(lambda: mine._key is not None and mine._key[1] == frame.index, 10, "drawn")
+        drawn_pos = mine._out.copy()
+    finally:
+        service.loop.submit_command({"pause": False})
+    _wait(lambda: not sim.control.paused, 10, "the simulation running again")
     assert frame is not None and sim.followers is not None
-    view._drawn_key = (-1, -2)
-    drawn_pos = view._drawn_positions(frame).copy()
     want = Followers(
         sim.followers.binding, sim.model.strand_offsets, sim.model.partition_strand_offsets,
         sim.base.collider, sim.model.dtype,
     ).compute(frame.positions, frame.base_pos, frame.base_quat)  # fmt: skip
     guides = sim.model.vertex_count
+    assert drawn_pos[:guides].tobytes() == np.asarray(frame.positions).tobytes()
     assert drawn_pos[guides:].tobytes() == want.tobytes()
     with_followers = _wait(lambda: (n := hair_pixels(scene_shot(page))) > 500 and n, 40, "hair")
     accepted = service.loop.commands_accepted
