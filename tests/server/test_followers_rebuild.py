@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from server.bus import open_session
+from server.cli import main
 from server.loop import info_json
 from server.mcap_format import METADATA_INFO, build_info
 from server.record import SinkMcap
@@ -194,10 +195,14 @@ def _damage(data: dict[str, str]) -> None:
     ],
 )
 def test_missing_or_damaged_follower_data_plays_the_guides_alone(
-    recording: tuple[Path, dict[int, bytes]], tmp_path: Path, change, said: str
+    recording: tuple[Path, dict[int, bytes]], tmp_path: Path, change, said: str, capsys
 ) -> None:
     path, _ = recording
-    rec = read_recording(_copy_with_info(path, tmp_path / "bad.mcap", change))
+    bad = _copy_with_info(path, tmp_path / "bad.mcap", change)
+    assert main(["replay", str(bad), "--summary"]) == 0  # `hairsim replay` says so
+    err = capsys.readouterr().err
+    assert f"hairsim replay: warning: follower data: {said}" in err
+    rec = read_recording(bad)
     try:
         assert any(said in p and "the guides are drawn alone" in p for p in rec.problems)
         followers, why = followers_from_info(rec.info)
