@@ -35,7 +35,6 @@ import numba
 import numpy as np
 
 from sim.control import quat_to_matrix
-from sim.followers import interpolate_followers
 from sim.frame import encode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
@@ -56,17 +55,11 @@ def _halves(sim: Simulation) -> tuple[float, float]:
     """[s] the follower stage's interpolation and push-out, timed apart, once."""
     f, st = sim.followers, sim.state
     assert f is not None
-    b = f.binding
     R = quat_to_matrix(st.base_quat)
     t0 = time.perf_counter()
-    interpolate_followers(
-        st.vertex_pos, f.guide_offsets, f.guide_partitions, b.guide_frame, R,
-        b.guide_follower_offsets, b.strand_offsets, b.root_offset, b.tip_offset, f._scratch,
-        f.positions,
-    )  # fmt: skip
+    f.interpolate(st.vertex_pos, R)
     t1 = time.perf_counter()
-    f.collider.collide(f.positions, f.inv_mass, b.partition_vertex_offsets, R, st.base_pos,
-                       f.push_depth, f.push_count)  # fmt: skip
+    f.push_out(R, np.asarray(st.base_pos, dtype=np.float64))
     return t1 - t0, time.perf_counter() - t1
 
 

@@ -473,20 +473,30 @@ class Followers:
         self, guide_pos: np.ndarray, base_pos: np.ndarray, base_quat: np.ndarray
     ) -> np.ndarray:
         """Follower positions [m] (V_f, 3), world frame, of guides at `guide_pos` (V, 3)
-        with the base at (`base_pos` [m], `base_quat` w, x, y, z); the array is reused."""
-        b = self.binding
+        with the base at (`base_pos` [m], `base_quat` w, x, y, z); the array is reused.
+        `interpolate`, then `push_out`."""
         R = quat_to_matrix(np.asarray(base_quat, dtype=np.float64))
+        self.interpolate(guide_pos, R)
+        self.push_out(R, np.asarray(base_pos, dtype=np.float64))
+        return self.positions
+
+    def interpolate(self, guide_pos: np.ndarray, base_rot: np.ndarray) -> None:
+        """The followers from the guides (`interpolate_followers`) into `positions`."""
+        b = self.binding
         interpolate_followers(
-            guide_pos, self.guide_offsets, self.guide_partitions, b.guide_frame, R,
+            guide_pos, self.guide_offsets, self.guide_partitions, b.guide_frame, base_rot,
             b.guide_follower_offsets, b.strand_offsets, b.root_offset, b.tip_offset,
             self._scratch, self.positions,
         )  # fmt: skip
-        if self.collider is not None:
-            self.collider.collide(
-                self.positions, self.inv_mass, b.partition_vertex_offsets, R,
-                np.asarray(base_pos, dtype=np.float64), self.push_depth, self.push_count,
-            )  # fmt: skip
-        return self.positions
+
+    def push_out(self, base_rot: np.ndarray, base_pos: np.ndarray) -> None:
+        """`positions` out of the collider: its own push, once, on every free vertex."""
+        if self.collider is None:
+            return
+        self.collider.collide(
+            self.positions, self.inv_mass, self.binding.partition_vertex_offsets, base_rot,
+            base_pos, self.push_depth, self.push_count,
+        )  # fmt: skip
 
 
 def _asks_for_followers(info: dict[str, Any]) -> bool:
