@@ -161,24 +161,19 @@ def splat_hair(
     """Splat each free vertex's mass m onto the 8 nodes around it with trilinear weights w,
     as int64(w m mass_scale), and its mass and momentum m v onto its nearest node, as
     int64(m mass_scale) and int64(m v momentum_scale): group g (< group_count) splats
-    partitions g, g + G, ... into grid_mass[g] and grid_near[g], zeroed here first for the
-    window's dims[0] * dims[1] * dims[2] nodes (node index (i0 * n1 + i1) * n2 + i2). The
+    partitions g, g + G, ... into grid_mass[g] and grid_near[g], which must be zero on
+    entry (reduce_grid leaves them so as it reads them: no pass of its own over 5 int64 a
+    node of every group), over the window's dims[0] * dims[1] * dims[2] nodes (node
+    index (i0 * n1 + i1) * n2 + i2). The
     scales must keep every sum within int64 (sim.interaction picks them); the truncation
     makes each term an integer, and integers add exactly in any order."""
     n1 = dims[1]
     n2 = dims[2]
-    nodes = dims[0] * n1 * n2
     s0 = n1 * n2  # strides of the x and y neighbours
     P = partition_vertex_offsets.shape[0] - 1
     for g in prange(group_count):
         flat = grid_mass[g]
         near = grid_near[g]
-        for n in range(nodes):
-            flat[n] = 0
-            near[n, 0] = 0
-            near[n, 1] = 0
-            near[n, 2] = 0
-            near[n, 3] = 0
         for p in range(g, P, group_count):
             for i in range(partition_vertex_offsets[p], partition_vertex_offsets[p + 1]):
                 if inv_mass[i] <= 0.0:
@@ -215,7 +210,10 @@ def splat_hair(
                 near[u, 3] += np.int64(q3)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+_REDUCE_CHUNKS = 16  # node ranges of reduce_grid's parallel loop
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def reduce_grid(
     grid_mass,
     grid_near,
@@ -229,44 +227,51 @@ def reduce_grid(
     out_density,
     out_psi,
     out_friction,
-):  # outputs: out_density, out_psi (N,); out_friction (N, 4)
-    """Sum the groups' integer grids (exact) and derive per node: the density
-    rho = M / cell^3 [kg/m^3] (the node's trilinear share of mass over a cell's volume),
+):  # outputs: out_density, out_psi (N,); out_friction (N, 4); grid_mass, grid_near: 0
+    """Sum the groups' integer grids (exact), leaving them zero, and derive per node: the
+    density rho = M / cell^3 [kg/m^3] (the node's trilinear share of mass over a cell's volume),
     the push potential psi = max(0, 1 - rho_0 / rho), and for the vertices nearest to it
     the friction blend beta = blend * min(1, rho / rho_0) (hair sparser than the target
     touches less) with beta V, V = P / M their mean velocity [m/s]: out_friction holds
-    (beta V x y z, beta). Returns the largest density. Serial: a few ns a node, less than
-    waking the threads for it."""
+    (beta V x y z, beta). Returns the largest density. In parallel over node ranges
+    (each node on its own: the same result for any thread count); ~10 ns a node, most of
+    them empty, and the head's window has ~90,000."""
     inv_mass_scale = 1.0 / mass_scale
     to_vel = mass_scale / momentum_scale
-    top = 0.0
-    for n in range(node_count):
-        m = np.int64(0)
-        mn = np.int64(0)
-        p0 = np.int64(0)
-        p1 = np.int64(0)
-        p2 = np.int64(0)
-        for g in range(group_count):
-            m += grid_mass[g, n]
-            mn += grid_near[g, n, 0]
-            p0 += grid_near[g, n, 1]
-            p1 += grid_near[g, n, 2]
-            p2 += grid_near[g, n, 3]
-        rho = float(m) * inv_mass_scale / cell_volume
-        top = max(top, rho)
-        out_density[n] = rho
-        out_psi[n] = max(0.0, 1.0 - target_density / rho) if m > 0 else 0.0
-        if mn > 0:
-            beta = blend * min(1.0, rho / target_density)
-            s = beta * to_vel / float(mn)
-            out_friction[n, 0] = s * float(p0)
-            out_friction[n, 1] = s * float(p1)
-            out_friction[n, 2] = s * float(p2)
-            out_friction[n, 3] = beta
-        else:
-            for c in range(4):
-                out_friction[n, c] = 0.0
-    return top
+    tops = np.zeros(_REDUCE_CHUNKS)
+    for c in prange(_REDUCE_CHUNKS):
+        top = 0.0
+        for n in range(c * node_count // _REDUCE_CHUNKS, (c + 1) * node_count // _REDUCE_CHUNKS):
+            m = np.int64(0)
+            mn = np.int64(0)
+            p0 = np.int64(0)
+            p1 = np.int64(0)
+            p2 = np.int64(0)
+            for g in range(group_count):
+                m += grid_mass[g, n]
+                mn += grid_near[g, n, 0]
+                p0 += grid_near[g, n, 1]
+                p1 += grid_near[g, n, 2]
+                p2 += grid_near[g, n, 3]
+                grid_mass[g, n] = 0  # the next splat starts from zero
+                for k in range(4):
+                    grid_near[g, n, k] = 0
+            rho = float(m) * inv_mass_scale / cell_volume
+            top = max(top, rho)
+            out_density[n] = rho
+            out_psi[n] = max(0.0, 1.0 - target_density / rho) if m > 0 else 0.0
+            if mn > 0:
+                beta = blend * min(1.0, rho / target_density)
+                s = beta * to_vel / float(mn)
+                out_friction[n, 0] = s * float(p0)
+                out_friction[n, 1] = s * float(p1)
+                out_friction[n, 2] = s * float(p2)
+                out_friction[n, 3] = beta
+            else:
+                for k in range(4):
+                    out_friction[n, k] = 0.0
+        tops[c] = top
+    return tops.max()
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
