@@ -11,13 +11,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from server.bus import open_session
 from server.cli import main
 from server.loop import info_json
-from server.mcap_format import METADATA_INFO, build_info
+from server.mcap_format import build_info
 from server.record import SinkMcap
 from server.recording import read_recording
 from server.replay import BusReplay, Replayer
@@ -27,6 +25,7 @@ from sim.frame import decode_frame, encode_frame
 from sim.scene import load_scene
 from sim.simulation import Simulation
 from tests.processes import free_port
+from tests.server.test_replay import rewrite
 
 FRAMES = 40
 
@@ -148,38 +147,6 @@ def test_bus_subscriber_rebuilds_followers_bit_for_bit(
         assert all(got[k] == want[k] for k in got)
 
 
-def _copy_with_info(src: Path, dst: Path, change) -> Path:
-    """Copy a recording with its info metadata changed by `change(dict of str)`."""
-    with open(src, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        atts = list(reader.iter_attachments())
-        metas = list(reader.iter_metadata())
-        messages = list(reader.iter_messages(log_time_order=False))
-    with open(dst, "wb") as out:
-        w = Writer(out)
-        w.start()
-        for a in atts:
-            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        for m in metas:
-            data = dict(m.metadata)
-            if m.name == METADATA_INFO:
-                change(data)
-            w.add_metadata(m.name, data)
-        sids = {
-            k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()
-        }
-        cids = {
-            k: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-            for k, c in summary.channels.items()
-        }
-        for _, channel, m in messages:
-            w.add_message(cids[channel.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()
-    return dst
-
-
 def _damage(data: dict[str, str]) -> None:
     fol = json.loads(data["followers"])
     text = fol["root_offset"]
@@ -198,7 +165,7 @@ def test_missing_or_damaged_follower_data_plays_the_guides_alone(
     recording: tuple[Path, dict[int, bytes]], tmp_path: Path, change, said: str, capsys
 ) -> None:
     path, _ = recording
-    bad = _copy_with_info(path, tmp_path / "bad.mcap", change)
+    bad = rewrite(path, tmp_path / "bad.mcap", info_change=change)
     assert main(["replay", str(bad), "--summary"]) == 0  # `hairsim replay` says so
     err = capsys.readouterr().err
     assert f"hairsim replay: warning: follower data: {said}" in err

@@ -19,7 +19,7 @@ from mcap.writer import Writer
 
 from server.bus import open_session, process_udp_sockets
 from server.cli import main
-from server.mcap_format import TOPIC_CONTROL, TOPIC_FRAME, build_info
+from server.mcap_format import METADATA_INFO, TOPIC_CONTROL, TOPIC_FRAME, build_info
 from server.record import SinkMcap
 from server.recording import read_recording
 from server.replay import BusReplay, Replayer
@@ -74,8 +74,10 @@ def rewrite(
     frame_data: Callable[[bytes], bytes] | None = None,
     topic_map: dict[str, str] | None = None,
     chunk_size: int = 1024 * 1024,
+    info_change: Callable[[dict[str, str]], None] | None = None,
 ) -> Path:
-    """Copy a finished recording with changes (through the mcap library, not server.record)."""
+    """Copy a finished recording with changes (through the mcap library, not server.record);
+    ``info_change`` edits the info metadata's dict of str in place."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -91,7 +93,10 @@ def rewrite(
                 w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
         if metadata:
             for m in metas:
-                w.add_metadata(m.name, m.metadata)
+                data = dict(m.metadata)
+                if m.name == METADATA_INFO and info_change is not None:
+                    info_change(data)
+                w.add_metadata(m.name, data)
         schema_ids = {
             sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
         }
