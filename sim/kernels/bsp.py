@@ -3,7 +3,8 @@
 The tree is built once per scene in NumPy (:func:`build_bsp_tree`) into flat arrays;
 the Numba kernels classify points (:func:`bsp_classify_point`), cast rays from inside
 to the first solid-to-empty crossing (:func:`bsp_ray_exit`) and push penetrating hair
-vertices out along the cheapest of a few directions (:func:`collide_bsp`).
+vertices out: in the strand sweep first back through the face a vertex came in by, else
+(and in :func:`collide_bsp`) along the cheapest of a few directions.
 
 Tree layout (Thibault & Naylor 1987, "Set operations on polyhedra using binary space
 partitioning trees"; Ericson 2005, "Real-Time Collision Detection", section 8.4):

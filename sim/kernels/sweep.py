@@ -68,7 +68,8 @@ def make_sweep(push: Callable[..., Any]) -> Callable[..., Any]:
         tests/reference/rounds.py) do, but with the parent already settled. The length
         step after a push knows the contact (`constraints.contact_length`: the child
         slides along the contact plane to its length bound where follow-the-leader would
-        pull it back in); without a push it is follow-the-leader. The frame change and
+        pull it back in; after a second push by another face, `constraints.contact_corner`
+        keeps it above both planes); without a push it is follow-the-leader. The frame change and
         the position reads are written out in the loop: a call with array arguments costs
         more than the work of most vertices. Local point = base_rot.T @ (x - base_pos),
         back by base_rot @ local + base_pos."""
